@@ -1,0 +1,96 @@
+"""Collisions with the scene's sphere and plane, as CS184 resolves them.
+
+Both move a penetrating mass to a point on the surface and then keep only ``1 - friction`` of its motion from the
+pre-step position: ``x = x_last + (1 - friction) * (target - x_last)``. The state's displacement is set to match.
+Pinned masses are never moved. Each kernel reads ``x_last`` (the positions before this step), ``x_in`` and writes
+new arrays, so that a differentiable rollout can keep every intermediate on the tape.
+"""
+
+
+import functools
+
+import warp as wp
+
+from .stencil import vector_type
+
+SURFACE_OFFSET = 1e-4  # CS184 leaves a mass this far off the plane, on the side it came from
+
+
+@functools.cache
+def sphere_kernel(dtype):
+    vec3 = vector_type(dtype)
+
+    @wp.kernel(module="unique")
+    def collide_sphere(
+        # Model:
+        n: int,
+        pinned: wp.array(dtype=wp.int32),
+        origin: vec3,
+        radius: dtype,
+        friction: wp.array(dtype=dtype),
+        # State in:
+        x_last: wp.array(dtype=vec3),
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        # Out:
+        x_out: wp.array(dtype=vec3),
+        v_out: wp.array(dtype=vec3),
+    ):
+        tid = wp.tid()
+        copy = tid // n
+        p = x_in[tid]
+        offset = p - origin
+        dist = wp.length(offset)
+        if pinned[tid - copy * n] == 0 and dist < radius and dist > dtype(0.0):
+            target = origin + offset * (radius / dist)
+            last = x_last[tid]
+            v = (target - last) * (dtype(1.0) - friction[copy])
+            x_out[tid] = last + v
+            v_out[tid] = v
+        else:
+            x_out[tid] = p
+            v_out[tid] = v_in[tid]
+
+    return collide_sphere
+
+
+@functools.cache
+def plane_kernel(dtype):
+    vec3 = vector_type(dtype)
+
+    @wp.kernel(module="unique")
+    def collide_plane(
+        # Model:
+        n: int,
+        pinned: wp.array(dtype=wp.int32),
+        point: vec3,
+        normal: vec3,
+        friction: wp.array(dtype=dtype),
+        # State in:
+        x_last: wp.array(dtype=vec3),
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        # Out:
+        x_out: wp.array(dtype=vec3),
+        v_out: wp.array(dtype=vec3),
+    ):
+        tid = wp.tid()
+        copy = tid // n
+        p = x_in[tid]
+        last = x_last[tid]
+        cur = wp.dot(p - point, normal)
+        prev = wp.dot(last - point, normal)
+        # A crossing (or arriving on the plane from one side) is a sign change of the signed distance.
+        if pinned[tid - copy * n] == 0 and cur != dtype(0.0) and cur * prev <= dtype(0.0):
+            side = dtype(SURFACE_OFFSET)
+            if prev < dtype(0.0):
+                side = -side
+            target = p - normal * (cur - side)
+            v = (target - last) * (dtype(1.0) - friction[copy])
+            x_out[tid] = last + v
+            v_out[tid] = v
+        else:
+            x_out[tid] = p
+            v_out[tid] = v_in[tid]
+
+    return collide_plane

@@ -1,0 +1,24 @@
+"""Grid-stencil helpers shared by the spring-force and Provot kernels.
+
+Mass ``i = y * nw + x`` anchors the spring of direction ``d`` that goes to ``(x + dx, y + dy)`` and is the far end of
+the spring of the same direction anchored at ``(x - dx, y - dy)``. Gathering both gives every spring incident to a
+mass without atomics: each spring is evaluated twice (once per end), which costs arithmetic but no write conflicts.
+"""
+
+
+import functools
+
+import warp as wp
+
+# (dx, dy) of the six directions, in the order of warpcloth.model.SPRING_DIRECTIONS.
+DIRECTION_OFFSETS = ((-1, 0), (0, -1), (-1, -1), (1, -1), (-2, 0), (0, -2))
+
+
+@functools.cache
+def vector_type(dtype):
+    return wp.types.vector(3, dtype)
+
+
+@wp.func
+def in_grid(x: int, y: int, nw: int, nh: int):
+    return x >= 0 and x < nw and y >= 0 and y < nh

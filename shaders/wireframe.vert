@@ -1,0 +1,13 @@
+#version 330
+
+uniform mat4 u_view_projection;
+
+in vec3 in_position;  // world position, scene units
+in vec3 in_color;     // colour of the spring's type
+
+out vec3 v_color;
+
+void main() {
+    v_color = in_color;
+    gl_Position = u_view_projection * vec4(in_position, 1.0);
+}

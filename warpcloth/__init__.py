@@ -1,0 +1,30 @@
+"""warpcloth: a differentiable CS184 mass-spring cloth simulator on NVIDIA Warp."""
+
+from .scene import Cloth, Plane, Scene, SceneError, SimulationSettings, Sphere, load_scene, parse_scene
+from .simulator import Simulator
+from .stability import DivergenceError, PrecisionError, scene_warnings, stable_timestep
+
+
+def write_usd(path, scene, trajectory, **kwargs):
+    """Writes an animated USD stage of a trajectory; see :func:`warpcloth.usd.write_usd`."""
+    from .usd import write_usd as _write_usd  # pxr is heavy: import it only when writing
+
+    return _write_usd(path, scene, trajectory, **kwargs)
+
+
+__all__ = [
+    "Cloth",
+    "DivergenceError",
+    "Plane",
+    "PrecisionError",
+    "Scene",
+    "SceneError",
+    "SimulationSettings",
+    "Simulator",
+    "Sphere",
+    "load_scene",
+    "parse_scene",
+    "scene_warnings",
+    "stable_timestep",
+    "write_usd",
+]

@@ -1,0 +1,186 @@
+"""Triangle meshes of what is drawn: the cloth grid (rebuilt from positions each frame), the sphere and the plane.
+
+Every mesh carries what the materials need: positions, area-weighted normals, UVs and the two surface derivatives
+``dP/du`` and ``dP/dv`` that span the tangent frame of bump mapping. Triangles wind counter-clockwise seen from the
+side their normal points to, so ``gl_FrontFacing`` tells which side of the cloth the eye sees.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model import SPRING_DIRECTIONS, SPRING_KINDS
+
+__all__ = ["Mesh", "cloth_mesh", "grid_triangles", "plane_quad", "spring_pairs", "uv_sphere", "vertex_normals"]
+
+# CS184 draws the sphere slightly smaller than it collides, so the cloth resting on it never dips into it on screen.
+SPHERE_DRAW_SCALE = 0.92
+# CS184 draws a plane as a square reaching 2 scene units from its point along both in-plane axes.
+PLANE_HALF_SIZE = 2.0
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """An indexed triangle mesh in world space.
+
+    Attributes:
+        positions: (V, 3) float32, scene units.
+        normals: (V, 3) float32, unit.
+        uvs: (V, 2) float32.
+        dp_du: (V, 3) float32, scene units per unit of u (the tangent of bump mapping).
+        dp_dv: (V, 3) float32, scene units per unit of v.
+        triangles: (T, 3) int32 vertex indices, counter-clockwise about the normal.
+    """
+
+    positions: np.ndarray
+    normals: np.ndarray
+    uvs: np.ndarray
+    dp_du: np.ndarray
+    dp_dv: np.ndarray
+    triangles: np.ndarray
+
+    def interleaved(self) -> np.ndarray:
+        """(V, 14) float32 rows ``position, normal, uv, dp_du, dp_dv`` for one vertex buffer."""
+        return np.hstack([self.positions, self.normals, self.uvs, self.dp_du, self.dp_dv]).astype(np.float32)
+
+
+def grid_triangles(nw: int, nh: int) -> np.ndarray:
+    """Two triangles per grid cell, as CS184's ``buildClothMesh``: (A, C, B) and (B, C, D).
+
+    With A = (x, y), B = (x + 1, y), C = (x, y + 1), D = (x + 1, y + 1), the normal of a horizontal cloth points
+    up (+y).
+
+    Returns:
+        (2 (nw - 1) (nh - 1), 3) int32 point indices ``y * nw + x``.
+    """
+    x, y = np.meshgrid(np.arange(nw - 1), np.arange(nh - 1))
+    a = (y * nw + x).ravel()
+    b, c = a + 1, a + nw
+    d = c + 1
+    return np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)]).astype(np.int32)
+
+
+def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals: the sum of the unnormalised face normals around each vertex, normalised.
+
+    Args:
+        positions: (V, 3) vertex positions.
+        triangles: (T, 3) vertex indices.
+
+    Returns:
+        (V, 3) float64 unit normals; a vertex with no area around it gets (0, 1, 0).
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    face = np.cross(p[triangles[:, 1]] - p[triangles[:, 0]], p[triangles[:, 2]] - p[triangles[:, 0]])
+    normals = np.zeros_like(p)
+    for k in range(3):
+        for axis in range(3):
+            normals[:, axis] += np.bincount(triangles[:, k], weights=face[:, axis], minlength=len(p))
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.where(length > 1e-20, normals / np.maximum(length, 1e-20), np.array([0.0, 1.0, 0.0]))
+
+
+def cloth_mesh(positions: np.ndarray, nw: int, nh: int) -> Mesh:
+    """The cloth surface at one frame, with ``uv = (x / (nw - 1), y / (nh - 1))`` as CS184.
+
+    Args:
+        positions: (nw * nh, 3) point positions, index ``y * nw + x``.
+        nw, nh: grid points along the width and the height (at least 2 each).
+    """
+    if nw < 2 or nh < 2:
+        raise ValueError(f"a cloth mesh needs at least 2 x 2 points, got {nw} x {nh}")
+    p = np.asarray(positions, dtype=np.float64)
+    if p.shape != (nw * nh, 3):
+        raise ValueError(f"positions must have shape ({nw * nh}, 3) for a {nw} x {nh} cloth, got {p.shape}")
+    triangles = grid_triangles(nw, nh)
+    grid = p.reshape(nh, nw, 3)
+    # Derivatives by finite differences on the grid: u runs along x (columns), v along y (rows).
+    dp_du = np.gradient(grid, axis=1) * (nw - 1)
+    dp_dv = np.gradient(grid, axis=0) * (nh - 1)
+    u, v = np.meshgrid(np.arange(nw) / (nw - 1), np.arange(nh) / (nh - 1))
+    return Mesh(
+        positions=p.astype(np.float32),
+        normals=vertex_normals(p, triangles).astype(np.float32),
+        uvs=np.stack([u.ravel(), v.ravel()], 1).astype(np.float32),
+        dp_du=dp_du.reshape(-1, 3).astype(np.float32),
+        dp_dv=dp_dv.reshape(-1, 3).astype(np.float32),
+        triangles=triangles,
+    )
+
+
+def uv_sphere(origin: tuple, radius: float, num_lat: int = 40, num_lon: int = 40) -> Mesh:
+    """A latitude-longitude sphere, CS184's ``-a`` (latitude) and ``-o`` (longitude) resolution.
+
+    ``u = longitude / 2 pi`` (0 facing +z), ``v = colatitude / pi`` (0 at the top); the seam and the poles repeat
+    vertices so the UVs stay continuous.
+    """
+    if num_lat < 2 or num_lon < 3:
+        raise ValueError(f"a sphere needs at least 2 latitudes and 3 longitudes, got {num_lat} x {num_lon}")
+    theta = np.linspace(0.0, np.pi, num_lat + 1)  # colatitude
+    phi = np.linspace(0.0, 2.0 * np.pi, num_lon + 1)
+    tt, pp = np.meshgrid(theta, phi, indexing="ij")
+    direction = np.stack([np.sin(tt) * np.sin(pp), np.cos(tt), np.sin(tt) * np.cos(pp)], axis=-1)
+    # dP/du shrinks to zero at the poles; the first ring's length keeps the tangent frame defined there.
+    ring = np.maximum(np.sin(tt), np.sin(np.pi / num_lat))
+    dp_du = 2.0 * np.pi * radius * ring[..., None] * np.stack([np.cos(pp), np.zeros_like(pp), -np.sin(pp)], -1)
+    dp_dv = np.pi * radius * np.stack([np.cos(tt) * np.sin(pp), -np.sin(tt), np.cos(tt) * np.cos(pp)], -1)
+    i, j = np.meshgrid(np.arange(num_lat), np.arange(num_lon), indexing="ij")
+    a = (i * (num_lon + 1) + j).ravel()
+    b, c = a + 1, a + num_lon + 1
+    d = c + 1
+    # Counter-clockwise seen from outside; the pole rows' degenerate halves are dropped.
+    top = np.stack([a, c, b], 1)[i.ravel() > 0]
+    bottom = np.stack([b, c, d], 1)[i.ravel() < num_lat - 1]
+    u = pp / (2.0 * np.pi)
+    v = tt / np.pi
+    return Mesh(
+        positions=(np.asarray(origin) + radius * direction).reshape(-1, 3).astype(np.float32),
+        normals=direction.reshape(-1, 3).astype(np.float32),
+        uvs=np.stack([u.ravel(), v.ravel()], 1).astype(np.float32),
+        dp_du=dp_du.reshape(-1, 3).astype(np.float32),
+        dp_dv=dp_dv.reshape(-1, 3).astype(np.float32),
+        triangles=np.concatenate([top, bottom]).astype(np.int32),
+    )
+
+
+def plane_quad(point: tuple, normal: tuple, half_size: float = PLANE_HALF_SIZE) -> Mesh:
+    """The square CS184 draws for a plane, with one texture repeat per scene unit."""
+    n = np.asarray(normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    # CS184's in-plane axis; any vector not parallel to n would do.
+    parallel = np.array([n[1] - n[2], n[2] - n[0], n[0] - n[1]])
+    if np.linalg.norm(parallel) < 1e-9:  # n along (1, 1, 1) / sqrt(3)
+        parallel = np.cross(n, [1.0, 0.0, 0.0])
+    parallel /= np.linalg.norm(parallel)
+    cross = np.cross(n, parallel)
+    corners = np.array([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]])  # (along parallel, along cross)
+    p = np.asarray(point) + half_size * (corners[:, :1] * parallel + corners[:, 1:] * cross)
+    # (parallel, cross, n) is right-handed, so (0, 1, 3) and (0, 3, 2) are counter-clockwise about n.
+    triangles = np.array([[0, 1, 3], [0, 3, 2]], dtype=np.int32)
+    extent = 2.0 * half_size
+    return Mesh(
+        positions=p.astype(np.float32),
+        normals=np.tile(n, (4, 1)).astype(np.float32),
+        uvs=((corners + 1.0) * half_size).astype(np.float32),
+        dp_du=np.tile(parallel * extent / (2.0 * half_size), (4, 1)).astype(np.float32),
+        dp_dv=np.tile(cross * extent / (2.0 * half_size), (4, 1)).astype(np.float32),
+        triangles=triangles,
+    )
+
+
+def spring_pairs(nw: int, nh: int) -> dict[str, np.ndarray]:
+    """The springs of an ``nw`` x ``nh`` grid by type, in the solver's layout (see :mod:`warpcloth.model`).
+
+    Returns:
+        ``{"structural": (M, 2), "shearing": (M, 2), "bending": (M, 2)}`` int32 point index pairs.
+    """
+    x, y = np.meshgrid(np.arange(nw), np.arange(nh))
+    x, y = x.ravel(), y.ravel()
+    pairs: dict[str, list] = {kind: [] for kind in SPRING_KINDS}
+    for dx, dy, kind in SPRING_DIRECTIONS:
+        ok = (x + dx >= 0) & (x + dx < nw) & (y + dy >= 0) & (y + dy < nh)
+        i = (y * nw + x)[ok]
+        pairs[SPRING_KINDS[kind]].append(np.stack([i, i + dy * nw + dx], 1))
+    return {kind: np.concatenate(p).astype(np.int32) for kind, p in pairs.items()}

@@ -1,0 +1,222 @@
+"""The cloth solver: a scene's step assembled once as a list of named kernel launches.
+
+A step is ``verlet`` (gravity + springs + Verlet), then, only where the scene has them, ``self_collision``,
+``plane`` and ``sphere``, and always ``provot`` last. Each stage reads the previous stage's ``(x, v)`` and writes
+new arrays; ``v`` is the displacement of this step (``x - x_last``), see kernels/integrate.py for why.
+
+Several copies of one cloth with different materials (``ks``, ``damping``, ``density``, friction) can run in the
+same launches: material arrays have one entry per copy and the state holds ``copies * N`` masses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .kernels.collide import plane_kernel, sphere_kernel
+from .kernels.integrate import verlet_kernel
+from .kernels.provot import provot_kernel
+from .kernels.stencil import vector_type
+
+from .model import ClothGrid, build_grid
+from .scene import Scene
+from .self_collision import make_self_collision_stage
+
+__all__ = ["Material", "State", "Solver", "PRECISIONS"]
+
+PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
+
+
+@dataclass
+class State:
+    """Per-step state of all copies.
+
+    Attributes:
+        x: (copies * N,) vec3 positions, scene units.
+        v: (copies * N,) vec3 displacement over the last step (``x - x_last``), scene units.
+    """
+
+    x: wp.array
+    v: wp.array
+
+
+@dataclass
+class Material:
+    """Per-copy material, each a (copies,) array that the tape can differentiate.
+
+    Attributes:
+        ks: N per unit length (bending springs use 0.2 * ks).
+        damping: fraction of the displacement removed per step (the scene's percent / 100).
+        mass: kg per point.
+        sphere_friction, plane_friction: in [0, 1].
+    """
+
+    ks: wp.array
+    damping: wp.array
+    mass: wp.array
+    sphere_friction: wp.array
+    plane_friction: wp.array
+
+
+class Solver:
+    """Builds the launches of one step for a scene and runs them on given states.
+
+    Args:
+        scene: the scene (its cloth topology, colliders and settings; material values are the defaults of
+            :meth:`material`).
+        device: Warp device name.
+        precision: ``"float32"`` or ``"float64"``.
+        copies: number of cloth copies simulated together.
+        differentiable: build stages whose launches the tape can differentiate (the self-collision neighbour
+            search then runs outside the differentiated path, over listed candidate pairs).
+    """
+
+    def __init__(
+        self, scene: Scene, device: str = "cpu", precision: str = "float32", copies: int = 1, differentiable: bool = False
+    ):
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        if copies < 1:
+            raise ValueError(f"copies must be >= 1, got {copies}")
+        self.scene = scene
+        self.device = wp.get_device(device)
+        self.precision = precision
+        self.dtype = PRECISIONS[precision]
+        self.vec3 = vector_type(self.dtype)
+        self.copies = copies
+        self.differentiable = differentiable
+        self.grid: ClothGrid = build_grid(scene)
+        self.num_points = self.grid.num_points
+        c = scene.cloth
+        s = scene.simulation
+        self.dt = s.dt
+        with wp.ScopedDevice(self.device):
+            self.rest_length = wp.array(self.grid.rest_length, dtype=self.dtype)
+            self.pinned = wp.array(self.grid.pinned.astype(np.int32), dtype=wp.int32)
+            self.gravity = self.vec3(*s.gravity)
+        self._stages = self._build_stages(c.enable_structural, c.enable_shearing, c.enable_bending)
+
+    # --- set-up -----------------------------------------------------------------------------------------------
+
+    @property
+    def stage_names(self) -> list[str]:
+        """The launches of one step, in order (what this scene pays for)."""
+        return [name for name, _ in self._stages]
+
+    def material(
+        self,
+        ks: Sequence[float] | float | None = None,
+        damping: Sequence[float] | float | None = None,
+        mass: Sequence[float] | float | None = None,
+        sphere_friction: Sequence[float] | float | None = None,
+        plane_friction: Sequence[float] | float | None = None,
+        requires_grad: bool = False,
+    ) -> Material:
+        """Per-copy material arrays; values left out are the scene's (damping given as a fraction per step)."""
+        c = self.scene.cloth
+        defaults = {
+            "ks": c.ks,
+            "damping": c.damping / 100.0,
+            "mass": c.mass_per_point,
+            "sphere_friction": self.scene.sphere.friction if self.scene.sphere else 0.0,
+            "plane_friction": self.scene.plane.friction if self.scene.plane else 0.0,
+        }
+        given = {"ks": ks, "damping": damping, "mass": mass, "sphere_friction": sphere_friction,
+                 "plane_friction": plane_friction}
+        arrays = {}
+        for name, value in given.items():
+            values = np.broadcast_to(np.asarray(defaults[name] if value is None else value, dtype=np.float64),
+                                     (self.copies,))
+            arrays[name] = wp.array(values, dtype=self.dtype, device=self.device, requires_grad=requires_grad)
+        return Material(**arrays)
+
+    def initial_state(self, requires_grad: bool = False) -> State:
+        x0 = np.tile(self.grid.rest_positions, (self.copies, 1))
+        return State(
+            x=wp.array(x0, dtype=self.vec3, device=self.device, requires_grad=requires_grad),
+            v=wp.zeros(len(x0), dtype=self.vec3, device=self.device, requires_grad=requires_grad),
+        )
+
+    def new_state(self, requires_grad: bool = False) -> State:
+        n = self.copies * self.num_points
+        return State(
+            x=wp.empty(n, dtype=self.vec3, device=self.device, requires_grad=requires_grad),
+            v=wp.empty(n, dtype=self.vec3, device=self.device, requires_grad=requires_grad),
+        )
+
+    def scratch(self, requires_grad: bool = False) -> list[State]:
+        """Intermediate states between the stages of one step (one fewer than the stages)."""
+        return [self.new_state(requires_grad) for _ in range(len(self._stages) - 1)]
+
+    def _build_stages(self, structural: bool, shearing: bool, bending: bool) -> list[tuple[str, Callable]]:
+        g, s, dt, n = self.grid, self.scene, self.dtype, self.num_points
+        dim = self.copies * n
+        dev = self.device
+        stages: list[tuple[str, Callable]] = []
+
+        verlet = verlet_kernel(dt, structural, shearing, bending)
+
+        def run_verlet(mat: Material, last: State, src: State, dst: State) -> None:
+            wp.launch(verlet, dim, device=dev,
+                      inputs=[g.nw, g.nh, self.rest_length, self.pinned, mat.ks, mat.damping, mat.mass,
+                              self.gravity, dt(self.dt), src.x, src.v], outputs=[dst.x, dst.v])
+
+        stages.append(("verlet", run_verlet))
+
+        if s.self_collision_active:
+            stages.append(("self_collision", make_self_collision_stage(self, differentiable=self.differentiable)))
+
+        # CS184 order: the plane before the sphere where a scene has both.
+        if s.plane is not None:
+            collide_plane = plane_kernel(dt)
+            point, normal = self.vec3(*s.plane.point), self.vec3(*s.plane.normal)
+
+            def run_plane(mat: Material, last: State, src: State, dst: State) -> None:
+                wp.launch(collide_plane, dim, device=dev,
+                          inputs=[n, self.pinned, point, normal, mat.plane_friction, last.x, src.x, src.v],
+                          outputs=[dst.x, dst.v])
+
+            stages.append(("plane", run_plane))
+
+        if s.sphere is not None:
+            collide_sphere = sphere_kernel(dt)
+            origin, radius = self.vec3(*s.sphere.origin), dt(s.sphere.radius)
+
+            def run_sphere(mat: Material, last: State, src: State, dst: State) -> None:
+                wp.launch(collide_sphere, dim, device=dev,
+                          inputs=[n, self.pinned, origin, radius, mat.sphere_friction, last.x, src.x, src.v],
+                          outputs=[dst.x, dst.v])
+
+            stages.append(("sphere", run_sphere))
+
+        provot = provot_kernel(dt)
+
+        def run_provot(mat: Material, last: State, src: State, dst: State) -> None:
+            wp.launch(provot, dim, device=dev, inputs=[g.nw, g.nh, self.rest_length, self.pinned, src.x, src.v],
+                      outputs=[dst.x, dst.v])
+
+        stages.append(("provot", run_provot))
+        return stages
+
+    # --- stepping ---------------------------------------------------------------------------------------------
+
+    def step(self, material: Material, state_in: State, state_out: State, scratch: list[State]) -> None:
+        """One substep from ``state_in`` to ``state_out`` through the ``scratch`` intermediates.
+
+        ``state_out`` may be ``state_in`` (the last stage reads only the scratch); a differentiable rollout passes
+        fresh ``state_out`` and ``scratch`` arrays each step so the tape keeps every intermediate.
+        """
+        chain = [state_in, *scratch, state_out]
+        for k, (_, run) in enumerate(self._stages):
+            run(material, state_in, chain[k], chain[k + 1])
+
+    def run_stage(self, name: str, material: Material, last: State, src: State, dst: State) -> None:
+        """Launches one named stage alone (for tests and the per-stage benchmark)."""
+        for stage_name, run in self._stages:
+            if stage_name == name:
+                run(material, last, src, dst)
+                return
+        raise KeyError(f"this scene's step has no stage {name!r}; it has {self.stage_names}")
