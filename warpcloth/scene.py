@@ -18,6 +18,8 @@ __all__ = ["Cloth", "Plane", "Scene", "SceneError", "SimulationSettings", "Spher
 
 HORIZONTAL = 0
 VERTICAL = 1
+REFERENCE_DT = 1.0 / 90.0 / 30.0  # CS184's default substep (s): the reference of the "per_second" damping mode
+DAMPING_MODES = ("per_step", "per_second")
 
 
 class SceneError(ValueError):
@@ -80,11 +82,22 @@ class SimulationSettings:
     gravity: tuple[float, float, float] = (0.0, -9.8, 0.0)  # scene units per s^2
     seed: int = 0  # seed of the random z offset of vertical cloths
     self_collision: bool = True
+    # "per_step": cloth.damping is the percent removed each substep, as CS184 (so another substep count is
+    # another material). "per_second": cloth.damping is that percent at CS184's default substep (1/2700 s) and the
+    # per-step factor is rescaled so the displacement decays by the same amount per second at any substep count.
+    damping_mode: str = "per_step"
 
     @property
     def dt(self) -> float:
         """Seconds per substep."""
         return 1.0 / self.frames_per_sec / self.simulation_steps
+
+    def step_damping(self, damping_percent: float) -> float:
+        """The fraction of the displacement removed per substep, for a cloth damping in percent."""
+        d = damping_percent / 100.0
+        if self.damping_mode == "per_step":
+            return d
+        return 1.0 - (1.0 - d) ** (self.dt / REFERENCE_DT)
 
 
 @dataclass(frozen=True)
@@ -173,6 +186,7 @@ _SIMULATION_KEYS = {
     "gravity": "vec3",
     "seed": "int",
     "self_collision": "bool",
+    "damping_mode": "damping_mode",
 }
 
 
@@ -204,7 +218,7 @@ def parse_scene(data: Any, source: str = "<scene>") -> Scene:
         p = _fields(_section(data, "plane", source), "plane", _PLANE_KEYS, source)
         norm = math.sqrt(sum(c * c for c in p["normal"]))
         if norm == 0.0:
-            raise SceneError(f"{source}: plane.normal must be a non-zero vector, got {list(p['normal'])}")
+            raise SceneError(f"{source}: 'plane.normal' must be a non-zero vector, got {list(p['normal'])}")
         p["normal"] = tuple(c / norm for c in p["normal"])
         plane = Plane(**p)
 
@@ -213,6 +227,11 @@ def parse_scene(data: Any, source: str = "<scene>") -> Scene:
         sim = _section(data, "simulation", source)
         settings = SimulationSettings(**_fields(sim, "simulation", _SIMULATION_KEYS, source, all_optional=True))
     return Scene(cloth=cloth, sphere=sphere, plane=plane, simulation=settings, source=source)
+
+
+def _kind_of(value: Any) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null"}.get(
+        type(value), "a number")
 
 
 def _section(data: dict, key: str, source: str) -> dict:
@@ -254,6 +273,7 @@ _EXPECTED = {
     "bool": "expected true or false",
     "orientation": "expected 0 (horizontal) or 1 (vertical)",
     "vec3": "expected a list of 3 finite numbers",
+    "damping_mode": "expected \"per_step\" or \"per_second\"",
 }
 
 
@@ -265,6 +285,10 @@ def _field(value: Any, where: str, kind: str, source: str) -> Any:
     def fail() -> SceneError:
         return SceneError(f"{source}: '{where}' {_EXPECTED[kind]}, got {json.dumps(value)}")
 
+    if kind == "damping_mode":
+        if value not in DAMPING_MODES:
+            raise fail()
+        return value
     if kind == "bool":
         if not isinstance(value, bool):
             raise fail()

@@ -115,11 +115,14 @@ class Solver:
         plane_friction: Sequence[float] | float | None = None,
         requires_grad: bool = False,
     ) -> Material:
-        """Per-copy material arrays; values left out are the scene's (damping given as a fraction per step)."""
+        """Per-copy material arrays; values left out are the scene's.
+
+        ``damping`` is the fraction removed per substep (see ``SimulationSettings.step_damping`` for the scene's).
+        """
         c = self.scene.cloth
         defaults = {
             "ks": c.ks,
-            "damping": c.damping / 100.0,
+            "damping": self.scene.simulation.step_damping(c.damping),
             "mass": c.mass_per_point,
             "sphere_friction": self.scene.sphere.friction if self.scene.sphere else 0.0,
             "plane_friction": self.scene.plane.friction if self.scene.plane else 0.0,
