@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import warp as wp
@@ -23,18 +23,30 @@ class Simulator:
         precision: ``"float32"`` (default) or ``"float64"``.
         graph: replay each frame's substeps as a captured graph (``wp.ScopedCapture``), which removes the
             per-launch overhead. ``None`` chooses it on CUDA.
+        variants: simulate K copies of the cloth with different materials in the same launches, e.g.
+            ``{"ks": [500, 5000, 50000]}``; keys among ``ks``, ``density``, ``damping`` (percent, as in the scene),
+            ``sphere_friction``, ``plane_friction``; each a list of K values (a key left out keeps the scene's).
+            Positions and rollouts then have a leading copy axis.
 
     Raises:
         PrecisionError: float32 cannot represent the scene's motion at its substep count.
     """
 
-    def __init__(self, scene: Scene, device: str = "cpu", precision: str = "float32", graph: bool | None = None):
+    def __init__(
+        self,
+        scene: Scene,
+        device: str = "cpu",
+        precision: str = "float32",
+        graph: bool | None = None,
+        variants: dict[str, Sequence[float]] | None = None,
+    ):
         wp.init()
         self.scene = scene
-        self.solver = Solver(scene, device=device, precision=precision)
+        self.copies = _count_variants(variants)
+        self.solver = Solver(scene, device=device, precision=precision, copies=self.copies or 1)
         check_precision(scene, precision, self.solver.grid.rest_positions)
         self.device = self.solver.device
-        self.material = self.solver.material()
+        self.material = self.solver.material(**_material_values(scene, variants or {}))
         self.state = self.solver.initial_state()
         self._scratch = self.solver.scratch()
         self.frame = 0  # frames completed
@@ -44,8 +56,9 @@ class Simulator:
 
     @property
     def positions(self) -> np.ndarray:
-        """Current positions, (N, 3) float64, scene units."""
-        return self.state.x.numpy().astype(np.float64)
+        """Current positions, (N, 3) float64 in scene units; (K, N, 3) with variants."""
+        x = self.state.x.numpy().astype(np.float64)
+        return x.reshape(self.copies, -1, 3) if self.copies else x
 
     def step(self) -> None:
         """One substep (``1 / frames_per_sec / simulation_steps`` seconds)."""
@@ -80,7 +93,7 @@ class Simulator:
         """
         if frames < 0:
             raise ValueError(f"frames must be >= 0, got {frames}")
-        out = np.empty((frames + 1, self.solver.num_points, 3))
+        out = np.empty((frames + 1, *self.positions.shape))
         out[0] = self.positions
         for k in range(1, frames + 1):
             self.advance_frame()
@@ -108,3 +121,44 @@ class Simulator:
             f"{s.source}: the simulation diverged (non-finite positions) at frame {self.frame} "
             f"(substep {self.steps}); likely cause: " + "; ".join(causes)
         )
+
+
+_VARIANT_KEYS = ("ks", "density", "damping", "sphere_friction", "plane_friction")
+
+
+def _count_variants(variants: dict[str, Sequence[float]] | None) -> int:
+    """The number of copies K asked for (0 for a plain single simulation)."""
+    if not variants:
+        return 0
+    lengths = set()
+    for key, values in variants.items():
+        if key not in _VARIANT_KEYS:
+            raise ValueError(f"unknown variant parameter {key!r}; expected some of {', '.join(_VARIANT_KEYS)}")
+        values = np.atleast_1d(np.asarray(values, dtype=np.float64))
+        if values.ndim != 1 or not np.isfinite(values).all():
+            raise ValueError(f"variant {key!r} must be a flat list of finite numbers")
+        lengths.add(len(values))
+    if len(lengths) != 1:
+        raise ValueError(f"all variant lists must have the same length, got lengths {sorted(lengths)}")
+    return lengths.pop()
+
+
+def _material_values(scene: Scene, variants: dict[str, Sequence[float]]) -> dict[str, np.ndarray]:
+    """Solver material arguments from variants given in the scene's own units (validated like a scene)."""
+    out = {}
+    for key, values in variants.items():
+        for v in np.atleast_1d(values):
+            # Reuse the scene validation so a bad value gets the same message as in a scene file.
+            if key in ("ks", "density", "damping"):
+                scene.with_cloth(**{key: float(v)})
+            elif not 0.0 <= v <= 1.0:
+                raise ValueError(f"variant {key!r} = {v:g} is outside [0, 1]")
+        values = np.atleast_1d(np.asarray(values, dtype=np.float64))
+        if key == "density":
+            c = scene.cloth
+            out["mass"] = values * c.width * c.height / c.num_points
+        elif key == "damping":
+            out["damping"] = np.array([scene.simulation.step_damping(v) for v in values])
+        else:
+            out[key] = values
+    return out

@@ -1,0 +1,47 @@
+"""Shared helpers of the benchmark scripts: the machine's name and scaled CS184 scenes."""
+
+from __future__ import annotations
+
+import platform
+import subprocess
+
+from warpcloth import load_scene
+from warpcloth.scene import Scene
+from importlib.resources import files
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def gpu_name() -> str:
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                             text=True, timeout=20)
+        return out.stdout.strip().splitlines()[0]
+    except (OSError, IndexError, subprocess.SubprocessError):
+        return "unknown GPU"
+
+
+def shipped_scene(name: str) -> Scene:
+    return load_scene(files("warpcloth.scenes") / f"{name}.json")
+
+
+def grid_scene(base: Scene, points: int, self_collision: bool) -> Scene:
+    """``base`` with a ``points`` x ``points`` cloth of the same size and material per area.
+
+    The mass per point falls as 1 / points^2, so the explicit stability limit of the CS184 ks shrinks like
+    1 / points; ks is scaled by (49 / (points - 1))^2 to keep the CS184 substep stable on every grid. The thickness
+    keeps its ratio to the grid spacing (CS184: 0.0095 against 1/49).
+    """
+    c = base.cloth
+    ratio = 49.0 / (points - 1)
+    return base.with_cloth(num_width_points=points, num_height_points=points, ks=c.ks * ratio * ratio,
+                           thickness=c.thickness * ratio).with_simulation(self_collision=self_collision)

@@ -1,0 +1,139 @@
+"""GPU speed: ms per step on large grids against the device's copy bandwidth, batches, and Newton's cloth solvers.
+
+Run on a CUDA machine: ``python -m benchmarks.gpu_speed [--sizes 64,256,512,1024] [--out results.md]``.
+Every figure comes from this run: the copy bandwidth is measured first, and each step time is also given as a
+multiple of the bandwidth floor, the time to move the bytes one step must move at that bandwidth (read x and v,
+write x and v: 48 bytes per mass in float32). All timings use CUDA graph capture of whole frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import warp as wp
+
+from warpcloth import Simulator
+
+from .common import gpu_name, grid_scene, shipped_scene
+
+FLOOR_BYTES_PER_MASS = 48  # float32 x and v, read once and written once
+
+
+def copy_bandwidth(device: str, nbytes: int = 1 << 30, repeats: int = 20) -> float:
+    """Device-to-device copy bandwidth in GB/s, counting bytes read and written."""
+    a = wp.zeros(nbytes // 4, dtype=wp.float32, device=device)
+    b = wp.zeros_like(a)
+    wp.copy(b, a)
+    wp.synchronize_device(device)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        wp.copy(b, a)
+    wp.synchronize_device(device)
+    return 2 * nbytes * repeats / (time.perf_counter() - t) / 1e9
+
+
+def time_simulator(sim: Simulator, frames: int) -> float:
+    """Seconds per substep, from whole captured frames after a warm-up frame."""
+    sim.advance_frame()
+    wp.synchronize_device(sim.device)
+    t = time.perf_counter()
+    for _ in range(frames):
+        sim.advance_frame()
+    wp.synchronize_device(sim.device)
+    elapsed = time.perf_counter() - t
+    if not np.isfinite(sim.state.x.numpy()).all():
+        raise RuntimeError("benchmark state diverged")
+    return elapsed / (frames * sim.scene.simulation.simulation_steps)
+
+
+def frames_for(points: int) -> int:
+    return max(2, min(60, int(3e7 / (points * points * 30))))
+
+
+def our_grids(sizes, device, bandwidth):
+    rows = []
+    base = shipped_scene("plane")
+    for points in sizes:
+        for self_collision in (False, True):
+            scene = grid_scene(base, points, self_collision)
+            sim = Simulator(scene, device=device, graph=True)
+            per_step = time_simulator(sim, frames_for(points))
+            floor = points * points * FLOOR_BYTES_PER_MASS / (bandwidth * 1e9)
+            rows.append({"grid": points, "self_collision": self_collision, "stages": sim.solver.stage_names,
+                         "ms_per_step": per_step * 1e3, "floor_ms": floor * 1e3, "x_floor": per_step / floor,
+                         "sim_s_per_wall_s": scene.simulation.dt / per_step})
+            print(f"  warpcloth {points}x{points} self_collision={self_collision}: {per_step * 1e3:.4f} ms/step, "
+                  f"{per_step / floor:.1f}x the bandwidth floor", flush=True)
+    return rows
+
+
+def batches(device, points=64, ks=(200.0, 500.0, 1000.0, 2000.0, 5000.0, 10000.0, 20000.0, 50000.0)):
+    """K copies with different ks in one launch against K separate simulators run one after the other."""
+    scene = grid_scene(shipped_scene("plane"), points, self_collision=False)
+    rows = []
+    for k in (1, 4, len(ks)):
+        values = list(ks[:k])
+        batched = time_simulator(Simulator(scene, device=device, graph=True, variants={"ks": values}), 20)
+        separate = sum(time_simulator(Simulator(scene.with_cloth(ks=v), device=device, graph=True), 20)
+                       for v in values)
+        rows.append({"grid": points, "copies": k, "batched_ms_per_step": batched * 1e3,
+                     "separate_ms_per_step": separate * 1e3, "speedup": separate / batched})
+        print(f"  batch of {k} at {points}x{points}: {batched * 1e3:.4f} ms/step vs {separate * 1e3:.4f} separately "
+              f"({separate / batched:.1f}x)", flush=True)
+    return rows
+
+
+def newton_rows(sizes, device):
+    try:
+        import newton  # noqa: F401
+    except ImportError:
+        print("  newton is not installed: no peer comparison", flush=True)
+        return []
+    from .newton_cloth import time_newton
+
+    rows = []
+    for points in sizes:
+        for solver, self_contact in (("xpbd", False), ("vbd", False), ("vbd", True)):
+            try:
+                per_substep, substeps = time_newton(solver, points, device, self_contact)
+            except Exception as e:  # a peer that cannot launch at this size is a result too
+                print(f"  newton {solver} {points}x{points}: failed ({type(e).__name__}: {e})", flush=True)
+                rows.append({"grid": points, "solver": solver, "self_contact": self_contact, "error": str(e)})
+                continue
+            frame_dt = 1.0 / 60.0
+            rows.append({"grid": points, "solver": solver, "self_contact": self_contact,
+                         "ms_per_substep": per_substep * 1e3,
+                         "sim_s_per_wall_s": frame_dt / (per_substep * substeps)})
+            print(f"  newton {solver} self_contact={self_contact} {points}x{points}: {per_substep * 1e3:.3f} ms per "
+                  f"substep", flush=True)
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--sizes", default="64,256,512,1024")
+    parser.add_argument("--newton-sizes", default="256,512")
+    parser.add_argument("--device", default="cuda:0")
+    parser.add_argument("--out", default=None, help="write the results as JSON here")
+    args = parser.parse_args(argv)
+    wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    sizes = [int(s) for s in args.sizes.split(",") if s]
+    device = args.device
+    print(f"device: {gpu_name()} ({device}), warp {wp.__version__}", flush=True)
+    bandwidth = copy_bandwidth(device)
+    print(f"copy bandwidth: {bandwidth:.0f} GB/s (read + write)", flush=True)
+    results = {"gpu": gpu_name(), "warp": wp.__version__, "copy_bandwidth_gbs": bandwidth,
+               "grids": our_grids(sizes, device, bandwidth), "batches": batches(device),
+               "newton": newton_rows([int(s) for s in args.newton_sizes.split(",") if s], device)}
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
