@@ -93,7 +93,10 @@ def _bad_input(message: str) -> int:
 
 # Subcommands that live with their features: (module, function adding the subparser). Imported when the parser is
 # built, but each module keeps its heavy imports (moderngl, pxr) inside the functions that run the command.
-_FEATURE_COMMANDS: tuple[tuple[str, str], ...] = ()
+_FEATURE_COMMANDS: tuple[tuple[str, str], ...] = (
+    (".render.cli", "add_render_command"),
+    (".render.cli", "add_study_command"),
+)
 
 
 def _optional_commands(sub) -> None:

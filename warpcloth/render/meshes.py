@@ -87,7 +87,8 @@ def cloth_mesh(positions: np.ndarray, nw: int, nh: int) -> Mesh:
 
     Args:
         positions: (nw * nh, 3) point positions, index ``y * nw + x``.
-        nw, nh: grid points along the width and the height (at least 2 each).
+        nw: grid points along the width (at least 2).
+        nh: grid points along the height (at least 2).
     """
     if nw < 2 or nh < 2:
         raise ValueError(f"a cloth mesh needs at least 2 x 2 points, got {nw} x {nh}")
@@ -134,6 +135,8 @@ def uv_sphere(origin: tuple, radius: float, num_lat: int = 40, num_lon: int = 40
     top = np.stack([a, c, b], 1)[i.ravel() > 0]
     bottom = np.stack([b, c, d], 1)[i.ravel() < num_lat - 1]
     u = pp / (2.0 * np.pi)
+    # One u for every copy of a pole, so displacement moves the copies together and the pole stays closed.
+    u[0, :] = u[-1, :] = 0.5
     v = tt / np.pi
     return Mesh(
         positions=(np.asarray(origin) + radius * direction).reshape(-1, 3).astype(np.float32),
@@ -159,13 +162,12 @@ def plane_quad(point: tuple, normal: tuple, half_size: float = PLANE_HALF_SIZE) 
     p = np.asarray(point) + half_size * (corners[:, :1] * parallel + corners[:, 1:] * cross)
     # (parallel, cross, n) is right-handed, so (0, 1, 3) and (0, 3, 2) are counter-clockwise about n.
     triangles = np.array([[0, 1, 3], [0, 3, 2]], dtype=np.int32)
-    extent = 2.0 * half_size
     return Mesh(
         positions=p.astype(np.float32),
         normals=np.tile(n, (4, 1)).astype(np.float32),
         uvs=((corners + 1.0) * half_size).astype(np.float32),
-        dp_du=np.tile(parallel * extent / (2.0 * half_size), (4, 1)).astype(np.float32),
-        dp_dv=np.tile(cross * extent / (2.0 * half_size), (4, 1)).astype(np.float32),
+        dp_du=np.tile(parallel, (4, 1)).astype(np.float32),
+        dp_dv=np.tile(cross, (4, 1)).astype(np.float32),
         triangles=triangles,
     )
 

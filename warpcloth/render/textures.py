@@ -97,9 +97,10 @@ def sky_direction_colors(directions: np.ndarray, sun_direction: np.ndarray) -> n
     # Ground: a checker on the plane one unit below the eye, blended into the horizon with distance.
     below = np.clip(-y, 1e-3, 1.0)
     gx, gz = directions[..., 0:1] / below, directions[..., 2:3] / below
-    tile = (np.floor(gx * 2.0) + np.floor(gz * 2.0)) % 2
+    tile = (np.floor(gx) + np.floor(gz)) % 2
     ground = np.where(tile > 0.5, _GROUND_LIGHT, _GROUND_DARK)
-    fade = np.clip(np.sqrt(np.clip(-y, 0.0, 1.0)) * 3.0, 0.0, 1.0)
+    # Distant tiles are finer than a texel; fading them out early keeps curved mirrors free of moire.
+    fade = np.clip(-y * 2.0, 0.0, 1.0) ** 1.5
     ground = _HORIZON + (ground - _HORIZON) * fade
     color = np.where(y >= 0.0, sky, ground)
     sun = np.clip(directions @ sun_direction, 0.0, 1.0)[..., None]

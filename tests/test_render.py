@@ -1,0 +1,325 @@
+"""Headless rendering: the images themselves are checked against geometry and lighting computed here in NumPy.
+
+Runs on Mesa's llvmpipe through EGL on a machine without a GPU. Images are small and single-sampled, so masks are
+exact and pixels deterministic.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from warpcloth import parse_scene
+from warpcloth.render import Camera, default_camera, render_frame
+from warpcloth.render.meshes import cloth_mesh, grid_triangles, spring_pairs, uv_sphere, vertex_normals
+from warpcloth.render.textures import checker, solid_cubemap
+
+SIZE = (160, 120)
+BLACK = (0.0, 0.0, 0.0)
+LIGHT = np.array([0.5, 2.0, 2.0])
+SPHERE_CAMERA = Camera(eye=(0.5, 0.45, 1.6), target=(0.5, 0.2, 0.5))
+
+
+def make_scene(n: int = 12, orientation: int = 1, sphere: bool = False, plane: bool = False):
+    cloth = {
+        "damping": 0.2,
+        "density": 150.0,
+        "ks": 5000.0,
+        "enable_structural": True,
+        "enable_shearing": True,
+        "enable_bending": True,
+        "orientation": orientation,
+        "width": 1,
+        "height": 1,
+        "num_width_points": n,
+        "num_height_points": n,
+        "thickness": 0.0095,
+    }
+    data = {"cloth": cloth}
+    if sphere:
+        data["sphere"] = {"origin": [0.5, 0.2, 0.5], "radius": 0.2, "friction": 0.3}
+    if plane:
+        data["plane"] = {"point": [0, 0, 0], "normal": [0, 1, 0], "friction": 0.5}
+    return parse_scene(data)
+
+
+def flat_positions(n: int, vertical: bool, level: float = 0.0) -> np.ndarray:
+    """A flat n x n cloth spanning [0, 1]^2: in the xy-plane at z = level, or the xz-plane at y = level."""
+    u, v = np.meshgrid(np.linspace(0.0, 1.0, n), np.linspace(0.0, 1.0, n))
+    u, v, c = u.ravel(), v.ravel(), np.full(n * n, level)
+    return np.stack([u, v, c], 1) if vertical else np.stack([u, c, v], 1)
+
+
+def render(scene, positions, shader="phong", camera=None, **options) -> np.ndarray:
+    options.setdefault("background", BLACK)
+    options.setdefault("samples", 0)
+    return render_frame(scene, positions, shader, size=SIZE, camera=camera, **options)
+
+
+def mask(image: np.ndarray) -> np.ndarray:
+    return image.max(axis=2) > 0
+
+
+def sphere_only(shader: str, **options) -> np.ndarray:
+    scene = make_scene(sphere=True)
+    return render(scene, flat_positions(12, True), shader, SPHERE_CAMERA, draw_cloth=False, **options)
+
+
+# Geometry and camera.
+
+
+def test_default_camera_is_cs184s():
+    scene = make_scene(orientation=0)
+    camera = default_camera(scene)
+    # ClothSimulator::init: target = mean position with y halved; eye 2 * 0.9 * max(width, height) along +z.
+    np.testing.assert_allclose(camera.target, (0.5, 0.5, 0.5))
+    np.testing.assert_allclose(camera.eye, (0.5, 0.5, 2.3))
+    assert camera.fov_y == 35.0
+
+
+def test_cloth_coverage_matches_projected_quad():
+    scene = make_scene()
+    camera = Camera(eye=(0.5, 0.5, 2.2), target=(0.5, 0.5, 0.0))
+    image = render(scene, flat_positions(12, True), camera=camera)
+    corners = camera.project(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=float), SIZE)
+    x, y = corners[:, 0], corners[:, 1]
+    expected = 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1))) / (SIZE[0] * SIZE[1])
+    assert 0.2 < expected < 0.8
+    assert mask(image).mean() == pytest.approx(expected, abs=0.01)
+    centre = camera.project(np.array([0.5, 0.5, 0.0]), SIZE).astype(int)
+    assert mask(image)[centre[1], centre[0]]
+    assert not mask(image)[0, 0] and not mask(image)[-1, -1]
+
+
+def test_grid_normals_face_up_and_are_area_weighted():
+    n = 5
+    tri = grid_triangles(n, n)
+    normals = vertex_normals(flat_positions(n, vertical=False, level=1.0), tri)
+    np.testing.assert_allclose(normals, np.tile([0.0, 1.0, 0.0], (n * n, 1)), atol=1e-12)
+    # A vertex shared by a large and a small triangle leans towards the large one's normal.
+    p = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 0.1]], dtype=float)
+    normal = vertex_normals(p, np.array([[0, 1, 2], [0, 3, 1]]))[0]
+    big, small = np.array([0, 0, 1.0]), np.array([0, 1.0, 0])
+    np.testing.assert_allclose(normal, (big * 0.5 + small * 0.05) / np.linalg.norm(big * 0.5 + small * 0.05))
+
+
+def test_sphere_triangles_wind_outwards():
+    mesh = uv_sphere((0.5, 0.2, 0.5), 0.2, 8, 12)
+    p = mesh.positions[mesh.triangles].astype(np.float64)
+    face = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    outward = p.mean(axis=1) - np.array([0.5, 0.2, 0.5])
+    assert (np.einsum("ij,ij->i", face, outward) > 0).all()
+
+
+def test_spring_pairs_follow_cs184_topology():
+    nw, nh = 6, 4
+    pairs = spring_pairs(nw, nh)
+    assert len(pairs["structural"]) == nh * (nw - 1) + nw * (nh - 1)
+    assert len(pairs["shearing"]) == 2 * (nw - 1) * (nh - 1)
+    assert len(pairs["bending"]) == nh * (nw - 2) + nw * (nh - 2)
+    grid = np.stack(np.meshgrid(np.arange(nw), np.arange(nh)), -1).reshape(-1, 2)
+    step = {kind: {tuple(np.abs(grid[a] - grid[b])) for a, b in p} for kind, p in pairs.items()}
+    assert step == {"structural": {(1, 0), (0, 1)}, "shearing": {(1, 1)}, "bending": {(2, 0), (0, 2)}}
+
+
+# Materials.
+
+
+def test_specular_highlight_where_the_light_reflects_to_the_eye():
+    scene = make_scene()
+    camera = Camera(eye=(0.5, 0.0, 1.5), target=(0.5, 0.5, 0.0))
+    image = render(scene, flat_positions(12, True), camera=camera, terms="specular").astype(float).sum(axis=2)
+    # Reference: Blinn-Phong's specular term on the plane z = 0 (normal +z towards the eye), at its maximum.
+    g = np.linspace(0.0, 1.0, 801)
+    p = np.stack([*np.meshgrid(g, g), np.zeros((801, 801))], -1)
+    to_light, to_eye = LIGHT - p, np.asarray(camera.eye) - p
+    h = (
+        to_light / np.linalg.norm(to_light, axis=-1, keepdims=True)
+        + to_eye / np.linalg.norm(to_eye, axis=-1)[..., None]
+    )
+    h /= np.linalg.norm(h, axis=-1, keepdims=True)
+    spec = np.clip(h[..., 2], 0, None) ** 128 / np.sum(to_light**2, axis=-1)
+    peak = p.reshape(-1, 3)[np.argmax(spec)]
+    expected = camera.project(peak, SIZE)
+    rows, cols = np.nonzero(image >= 0.9 * image.max())
+    assert image.max() > 300  # a real highlight, not noise
+    assert np.hypot(cols.mean() + 0.5 - expected[0], rows.mean() + 0.5 - expected[1]) < 2.5
+
+
+def test_each_blinn_phong_term_alone_is_darker_than_the_sum():
+    full = sphere_only("phong").astype(int)
+    terms = {t: sphere_only("phong", terms=t).astype(int) for t in ("ambient", "diffuse", "specular")}
+    for name, image in terms.items():
+        assert image.mean() < full.mean(), name
+        assert (image <= full + 1).all(), name
+    total = np.minimum(sum(terms.values()), 255)
+    assert np.abs(total - full).max() <= 2  # the terms add up (rounding of three 8-bit images aside)
+    assert terms["specular"].max() > 100
+    assert abs(terms["ambient"].max() - 0.1 * 255) <= 1  # ka * ambient * albedo = 0.1
+
+
+def test_bump_keeps_the_silhouette_and_displacement_changes_it():
+    options = {"sphere_resolution": (64, 64), "height_scale": 0.03}
+    phong, bump, displaced = (sphere_only(s, **options) for s in ("phong", "bump", "displacement"))
+    assert (mask(bump) == mask(phong)).all()
+    assert np.abs(bump.astype(int) - phong).mean() > 2  # the bumps shade
+    changed = (mask(displaced) != mask(phong)).sum()
+    assert changed > 0.05 * mask(phong).sum()
+
+
+def test_displacement_silhouette_follows_the_tessellation():
+    coarse = sphere_only("displacement", sphere_resolution=(8, 8))
+    fine = sphere_only("displacement", sphere_resolution=(96, 96))
+    assert (mask(coarse) != mask(fine)).sum() > 50
+
+
+def test_mirror_pixels_take_the_cubemap_colours():
+    faces = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (0, 1, 1), (1, 0, 1)]  # +X -X +Y -Y +Z -Z
+    environment = solid_cubemap(faces)
+    scene = make_scene()
+    # A cloth facing the eye sends the view rays back towards +z; one seen from above sends them up, to +y.
+    front = render(
+        scene, flat_positions(12, True), "mirror", Camera((0.5, 0.5, 1.8), (0.5, 0.5, 0.0)), environment=environment
+    )
+    above = render(
+        make_scene(orientation=0),
+        flat_positions(12, False, 1.0),
+        "mirror",
+        Camera((0.5, 2.6, 0.7), (0.5, 1.0, 0.5)),
+        environment=environment,
+    )
+    for image, face in ((front, 4), (above, 2)):
+        pixels = image[mask(image)]
+        assert len(pixels) > 0.2 * image.shape[0] * image.shape[1]
+        np.testing.assert_array_equal(pixels, np.tile(np.array(faces[face]) * 255, (len(pixels), 1)))
+
+
+def test_toon_has_few_distinct_intensities():
+    toon, phong = sphere_only("toon"), sphere_only("phong")
+    levels = np.unique(toon[mask(toon)], axis=0)
+    assert 3 <= len(levels) <= 8  # three bands, the highlight, each darkened at the rim
+    assert len(np.unique(phong[mask(phong)], axis=0)) > 50
+
+
+def test_texture_shows_the_checker_pattern():
+    squares, colors = 4, ((1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    scene = make_scene()
+    camera = Camera(eye=(0.5, 0.5, 2.0), target=(0.5, 0.5, 0.0))
+    image = render(scene, flat_positions(12, True), "texture", camera, texture=checker(256, squares, colors))
+    # Vertical cloth: u runs along x, v along y, and texture row 0 is v = 0.
+    for i in range(squares):
+        for j in range(squares):
+            col, row = camera.project(np.array([(j + 0.5) / squares, (i + 0.5) / squares, 0.0]), SIZE).astype(int)
+            np.testing.assert_array_equal(image[row, col], np.array(colors[(i + j) % 2]) * 255)
+
+
+def test_normal_shader_shows_the_facing_normal():
+    image = render(
+        make_scene(orientation=0), flat_positions(12, False, 1.0), "normal", Camera((0.5, 2.6, 0.7), (0.5, 1.0, 0.5))
+    )
+    np.testing.assert_allclose(image[mask(image)].mean(axis=0), (127.5, 255, 127.5), atol=1)
+
+
+def test_wireframe_colours_springs_by_type():
+    scene = make_scene()
+    camera = Camera(eye=(0.5, 0.5, 1.6), target=(0.5, 0.5, 0.0))
+    colours = {}
+    for kind in ("structural", "shearing", "bending"):
+        image = render(scene, flat_positions(12, True), "wireframe", camera, springs=(kind,))
+        colours[kind] = {tuple(c) for c in np.unique(image[mask(image)], axis=0)}
+        assert len(colours[kind]) == 1
+    assert len(set.union(*colours.values())) == 3
+
+
+def test_colliders_are_drawn():
+    scene = make_scene(sphere=True, plane=True)
+    camera = Camera(eye=(0.5, 0.6, 1.6), target=(0.5, 0.1, 0.5))
+    with_colliders = render(scene, flat_positions(12, True, -5.0), camera=camera)
+    without = render(scene, flat_positions(12, True, -5.0), camera=camera, colliders=False)
+    centre = camera.project(np.array([0.5, 0.2, 0.5]), SIZE).astype(int)
+    assert mask(with_colliders)[centre[1], centre[0]] and mask(with_colliders).mean() > 0.4
+    assert not mask(without).any()
+
+
+def test_cloth_mesh_uvs_and_tangents():
+    mesh = cloth_mesh(flat_positions(5, vertical=False, level=1.0), 5, 5)
+    np.testing.assert_allclose(mesh.uvs[6], (0.25, 0.25))
+    np.testing.assert_allclose(mesh.dp_du, np.tile([1.0, 0.0, 0.0], (25, 1)), atol=1e-6)
+    np.testing.assert_allclose(mesh.dp_dv, np.tile([0.0, 0.0, 1.0], (25, 1)), atol=1e-6)
+
+
+def test_bad_requests_are_refused():
+    scene = make_scene()
+    with pytest.raises(ValueError, match="unknown shader"):
+        render(scene, flat_positions(12, True), "glossy")
+    with pytest.raises(ValueError, match="terms"):
+        render(scene, flat_positions(12, True), terms="glow")
+    with pytest.raises(ValueError, match="shape"):
+        render(scene, flat_positions(11, True))
+    with pytest.raises(TypeError):
+        render(scene, flat_positions(12, True), shininess=3)
+
+
+# Command line, USD and the study.
+
+
+def _render_cli(tmp_path, input_path, name: str, *extra: str) -> tuple[int, np.ndarray | None]:
+    import argparse
+
+    from PIL import Image
+
+    from warpcloth.render.cli import add_render_arguments, run_render
+
+    parser = argparse.ArgumentParser()
+    add_render_arguments(parser)
+    out = tmp_path / f"{name}.png"
+    args = parser.parse_args([str(input_path), "--out", str(out), "--size", "96x72", "--samples", "0", *extra])
+    code = run_render(args)
+    return code, np.asarray(Image.open(out)) if out.exists() else None
+
+
+def test_usd_stage_renders_the_same_frame_as_its_scene(tmp_path):
+    pytest.importorskip("pxr")
+    import json
+
+    from warpcloth import Simulator, load_scene, write_usd
+
+    data = make_scene(n=8, orientation=0, sphere=True).to_dict()
+    data["simulation"]["self_collision"] = False  # keeps the two simulations bit-identical and quick
+    scene_path = tmp_path / "small.json"
+    scene_path.write_text(json.dumps(data))
+    scene = load_scene(scene_path)
+    write_usd(tmp_path / "small.usda", scene, Simulator(scene).rollout(4))
+    code, from_scene = _render_cli(tmp_path, scene_path, "scene", "--frame", "4")
+    assert code == 0
+    code, from_stage = _render_cli(tmp_path, tmp_path / "small.usda", "stage", "--frame", "4")
+    assert code == 0
+    background = round(0.25 * 255)
+    assert (np.abs(from_scene.astype(int) - background).max(axis=2) > 0).mean() > 0.01
+    np.testing.assert_array_equal(from_scene, from_stage)
+    code, image = _render_cli(tmp_path, tmp_path / "small.usda", "missing", "--frame", "99")
+    assert code == 2 and image is None
+
+
+def test_study_writes_every_sheet(tmp_path):
+    from importlib.resources import files
+
+    from PIL import Image
+
+    from warpcloth import load_scene
+    from warpcloth.study import SHEETS, run_study
+
+    # The shipped scenes on a 6 x 6 grid, a few frames each: every sheet is built, quickly.
+    small = {}
+    for name, pins in (("pinned2", [[0, 0], [5, 0]]), ("sphere", []), ("selfCollision", [])):
+        scene = load_scene(files("warpcloth.scenes").joinpath(f"{name}.json"))
+        small[name] = scene.with_cloth(num_width_points=6, num_height_points=6, pinned=pins)
+    paths = run_study(
+        tmp_path, frames=3, size=(48, 36), self_collision_frames=(1, 2, 3), scenes=small, damping_frames=(1, 3)
+    )
+    assert [os.path.basename(p) for p in paths] == [f"{s}.png" for s in SHEETS]
+    for path in paths:
+        image = np.asarray(Image.open(path))
+        assert image.shape[0] > 36 and image.shape[1] > 48 and image.std() > 5

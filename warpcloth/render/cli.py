@@ -1,0 +1,251 @@
+"""The ``warpcloth render`` and ``warpcloth study`` subcommands, wired into :mod:`warpcloth.cli`.
+
+``add_render_command`` / ``add_study_command`` take the subparsers object of the main parser; the four functions
+they use (``add_*_arguments``, ``run_render``, ``run_study_cli``) work on any parser too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+DEFAULT_FRAME = 90  # a scene is simulated this many frames unless --frame says otherwise, as `simulate` does
+
+
+def add_render_command(subparsers) -> None:
+    """Adds ``render`` to the main parser's subcommands."""
+    parser = subparsers.add_parser(
+        "render",
+        help="render one frame of a scene or of a USD stage to PNG",
+        description="Render one frame headlessly (OpenGL through EGL) with one of the CS184 materials.",
+    )
+    add_render_arguments(parser)
+    parser.set_defaults(run=run_render)
+
+
+def add_study_command(subparsers) -> None:
+    """Adds ``study`` to the main parser's subcommands."""
+    parser = subparsers.add_parser(
+        "study",
+        help="simulate and render the CS184 writeup's comparison images as contact sheets",
+        description="Simulate the shipped scenes with one parameter changed at a time and write labelled PNGs.",
+    )
+    add_study_arguments(parser)
+    parser.set_defaults(run=run_study_cli)
+
+
+def add_render_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``warpcloth render``."""
+    from .renderer import SHADERS
+
+    parser.add_argument("input", help="scene JSON (simulated to --frame first) or a .usda/.usdc stage")
+    parser.add_argument("--out", required=True, help="output PNG file")
+    parser.add_argument("--shader", choices=SHADERS, default="phong", help="material (default phong)")
+    parser.add_argument(
+        "--frame",
+        type=int,
+        default=None,
+        help=f"frame to render: a scene is simulated up to it (default {DEFAULT_FRAME}); "
+        "a stage's frame number (default its last)",
+    )
+    parser.add_argument("--size", default="800x600", help="image size WIDTHxHEIGHT (default 800x600)")
+    parser.add_argument(
+        "--camera",
+        default=None,
+        help="EX,EY,EZ[,TX,TY,TZ[,FOV]]: eye, target and vertical field of view in degrees, or 'cs184' for "
+        "CS184's initial view (default: fov 35 from the +z side, 20 degrees up, fitting the cloth and the sphere)",
+    )
+    parser.add_argument(
+        "--terms", default="ambient,diffuse,specular", help="Blinn-Phong terms: ambient, diffuse, specular or all"
+    )
+    parser.add_argument("--texture", default=None, help="image file of the texture shader (default a checker)")
+    parser.add_argument(
+        "--height-map", default=None, help="grey image of bump and displacement heights (default tileable noise)"
+    )
+    parser.add_argument("--height-scale", type=float, default=0.02, help="displacement per unit height, scene units")
+    parser.add_argument("--normal-scale", type=float, default=1.0, help="multiplier on the bump slopes")
+    parser.add_argument(
+        "--sphere-resolution",
+        default="40x40",
+        help="sphere LATITUDESxLONGITUDES, CS184's -a/-o (default 40x40); displacement needs many",
+    )
+    parser.add_argument("--springs", default=None, help="wireframe spring types, e.g. structural,shearing")
+    parser.add_argument("--background", default="0.25,0.25,0.25", help="R,G,B clear colour in [0, 1]")
+    parser.add_argument("--samples", type=int, default=4, help="multisampling samples per pixel (0 for none)")
+    parser.add_argument("--device", default="cpu", help="Warp device when simulating a scene (default cpu)")
+
+
+def add_study_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``warpcloth study``."""
+    from ..study import SHEETS, StudySettings
+
+    d = StudySettings()
+    parser.add_argument("--out", default="study", help="output folder (default ./study)")
+    parser.add_argument("--sheets", default=None, help=f"comma-separated subset of: {', '.join(SHEETS)}")
+    parser.add_argument("--frames", type=int, default=d.frames, help=f"frames to the rest state (default {d.frames})")
+    parser.add_argument("--size", default="x".join(map(str, d.size)), help="panel size WIDTHxHEIGHT")
+    parser.add_argument("--device", default=d.device, help="Warp device (default cpu)")
+    parser.add_argument("--ks", default=_numbers(d.ks_values), help="spring constants compared")
+    parser.add_argument("--density", default=_numbers(d.density_values), help="densities compared")
+    parser.add_argument("--damping", default=_numbers(d.damping_values), help="dampings compared (low, high)")
+    parser.add_argument(
+        "--self-collision-frames", default=_numbers(d.self_collision_frames), help="early, mid and rest frames"
+    )
+    parser.add_argument(
+        "--sphere-resolutions",
+        default=",".join(f"{a}x{b}" for a, b in d.sphere_resolutions),
+        help="sphere resolutions of the bump / displacement sheet",
+    )
+
+
+def run_render(args: argparse.Namespace) -> int:
+    """Runs ``warpcloth render``; returns the exit code."""
+    from .camera import default_camera, framing_camera, parse_camera
+    from .renderer import render_frame, save_png
+
+    try:
+        size = parse_size(args.size)
+        resolution = parse_resolution(args.sphere_resolution)
+        background = _floats(args.background, 3, "--background")
+        springs = tuple(s.strip() for s in args.springs.split(",")) if args.springs else None
+        if not args.out.lower().endswith(".png"):
+            raise ValueError(f"--out {args.out}: the output must be a .png file")
+        scene, positions = load_frame(args.input, args.frame, args.device)
+        camera = framing_camera(scene, positions)
+        if args.camera == "cs184":
+            camera = default_camera(scene)
+        elif args.camera is not None:
+            camera = parse_camera(args.camera, camera)
+        image = render_frame(
+            scene,
+            positions,
+            args.shader,
+            size=size,
+            camera=camera,
+            terms=args.terms,
+            texture=args.texture,
+            height_map=args.height_map,
+            height_scale=args.height_scale,
+            normal_scale=args.normal_scale,
+            sphere_resolution=resolution,
+            springs=springs,
+            background=background,
+            samples=args.samples,
+        )
+    except (ValueError, OSError) as e:  # SceneError is a ValueError: bad input too
+        return _bad_input(str(e))
+    save_png(args.out, image)
+    print(f"wrote {args.out}: {args.shader}, {size[0]}x{size[1]}")
+    return EXIT_OK
+
+
+def run_study_cli(args: argparse.Namespace) -> int:
+    """Runs ``warpcloth study``; returns the exit code."""
+    from ..study import SHEETS, run_study
+
+    try:
+        sheets = [s.strip() for s in args.sheets.split(",")] if args.sheets else list(SHEETS)
+        changes = {
+            "frames": args.frames,
+            "size": parse_size(args.size),
+            "device": args.device,
+            "ks_values": _floats(args.ks, None, "--ks"),
+            "density_values": _floats(args.density, None, "--density"),
+            "damping_values": _floats(args.damping, None, "--damping"),
+            "self_collision_frames": tuple(
+                int(v) for v in _floats(args.self_collision_frames, 3, "--self-collision-frames")
+            ),
+            "sphere_resolutions": tuple(parse_resolution(r) for r in args.sphere_resolutions.split(",")),
+        }
+        if args.frames < 1:
+            raise ValueError(f"--frames must be >= 1, got {args.frames}")
+        paths = run_study(args.out, sheets, progress=_progress_factory(), **changes)
+    except ValueError as e:
+        return _bad_input(str(e))
+    for path in paths:
+        print(f"wrote {path}")
+    return EXIT_OK
+
+
+def load_frame(path: str, frame: int | None, device: str = "cpu"):
+    """The scene and the cloth positions of one frame of a scene JSON (simulated) or of a USD stage.
+
+    Returns:
+        ``(scene, positions)`` with positions (N, 3) float64.
+
+    Raises:
+        ValueError: the frame is not in the stage, or the stage holds no warpcloth scene.
+        SceneError: the file is not a valid scene or stage.
+    """
+    if os.path.splitext(path)[1].lower() in (".usda", ".usdc", ".usd"):
+        from ..usd import read_trajectory
+
+        trajectory = read_trajectory(path)
+        if trajectory.scene is None:
+            raise ValueError(f"{path}: the stage has no warpcloth scene (write it with `warpcloth simulate`)")
+        if frame is None:
+            return trajectory.scene, trajectory.points[-1]
+        if frame not in trajectory.frames:
+            raise ValueError(
+                f"{path}: no frame {frame} (frames {trajectory.frames[0]} to {trajectory.frames[-1]} are stored)"
+            )
+        return trajectory.scene, trajectory.points[trajectory.frames.index(frame)]
+    from ..scene import load_scene
+    from ..simulator import Simulator
+
+    scene = load_scene(path)
+    frame = DEFAULT_FRAME if frame is None else frame
+    if frame < 0:
+        raise ValueError(f"--frame must be >= 0, got {frame}")
+    simulator = Simulator(scene, device=device)
+    trajectory = simulator.rollout(frame, progress=_progress_factory()(f"simulating {os.path.basename(path)}"))
+    return scene, trajectory[-1]
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"800x600"`` -> ``(800, 600)``."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts):
+        raise ValueError(f"size must be WIDTHxHEIGHT in pixels, e.g. 800x600, got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    """``"40x40"`` or ``"40"`` -> ``(40, 40)`` sphere latitudes and longitudes."""
+    parts = text.lower().split("x")
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or not all(p.isdigit() for p in parts) or int(parts[0]) < 2 or int(parts[1]) < 3:
+        raise ValueError(f"sphere resolution must be LATxLON with LAT >= 2 and LON >= 3, got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
+def _floats(text: str, count: int | None, option: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or (count is not None and len(values) != count) or not np.all(np.isfinite(values)):
+        expected = f"{count} comma-separated numbers" if count else "comma-separated numbers"
+        raise ValueError(f"{option} expects {expected}, got {text!r}")
+    return values
+
+
+def _numbers(values) -> str:
+    return ",".join(f"{v:g}" for v in values)
+
+
+def _progress_factory():
+    from ..cli import progress_printer  # the bar `simulate` draws: on a terminal only
+
+    return progress_printer
+
+
+def _bad_input(message: str) -> int:
+    print(f"warpcloth: error: {message}", file=sys.stderr)
+    return EXIT_BAD_INPUT

@@ -1,0 +1,329 @@
+"""Rendering one frame of a cloth scene to an RGB image, headlessly."""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..scene import Scene
+from . import textures
+from .camera import Camera, framing_camera
+from .meshes import SPHERE_DRAW_SCALE, Mesh, cloth_mesh, plane_quad, spring_pairs, uv_sphere
+from .programs import MATERIALS, FrameUniforms, Material, WireframeProgram
+
+__all__ = ["SHADERS", "SPRING_COLORS", "TERMS", "RenderOptions", "render_frame", "save_png"]
+
+SHADERS = (*MATERIALS, "wireframe")
+TERMS = ("ambient", "diffuse", "specular")
+SPRING_COLORS = {"structural": (0.95, 0.95, 0.95), "shearing": (1.0, 0.55, 0.15), "bending": (0.3, 0.65, 1.0)}
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Everything about a rendering besides the scene, the positions, the shader, the size and the camera.
+
+    Attributes:
+        terms: Blinn-Phong terms drawn (``"ambient"``, ``"diffuse"``, ``"specular"``), a name or several.
+        texture: image of the texture shader: a file path or an (H, W, 3) uint8 array; default a checker.
+        height_map: heights of bump and displacement: a file path (grey levels), or an (H, W) array in [0, 1] or
+            uint8; default tileable noise.
+        environment: cubemap of the mirror shader, (6, S, S, 3) uint8 faces +X, -X, +Y, -Y, +Z, -Z; default a
+            gradient sky.
+        sphere_resolution: (latitudes, longitudes) of the drawn sphere; displacement needs many to show.
+        height_scale: scene units of displacement per unit of height.
+        normal_scale: multiplier on the bump slopes (1 shades bumps as the displaced surface would be).
+        light_position, light_intensity, ambient, ka, kd, ks, p: Blinn-Phong lighting (CS184's by default).
+        background: RGB clear colour in [0, 1].
+        samples: multisampling samples per pixel (0 for none).
+        springs: spring types of the wireframe; None shows those the scene enables.
+        colliders: draw the sphere and the plane.
+        draw_cloth: draw the cloth (off to study a material on the sphere alone).
+        cloth_color, sphere_color, plane_color: albedos.
+    """
+
+    terms: str | tuple[str, ...] = TERMS
+    texture: str | os.PathLike | np.ndarray | None = None
+    height_map: str | os.PathLike | np.ndarray | None = None
+    environment: np.ndarray | None = None
+    sphere_resolution: tuple[int, int] = (40, 40)
+    height_scale: float = 0.02
+    normal_scale: float = 1.0
+    light_position: tuple[float, float, float] = (0.5, 2.0, 2.0)
+    light_intensity: tuple[float, float, float] = (3.0, 3.0, 3.0)
+    ambient: tuple[float, float, float] = (0.1, 0.1, 0.1)
+    ka: float = 1.0
+    kd: float = 1.0
+    ks: float = 0.95
+    p: float = 128.0
+    background: tuple[float, float, float] = (0.25, 0.25, 0.25)
+    samples: int = 4
+    springs: tuple[str, ...] | None = None
+    colliders: bool = True
+    draw_cloth: bool = True
+    cloth_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    sphere_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    plane_color: tuple[float, float, float] = (0.7, 0.7, 0.7)
+
+
+def render_frame(
+    scene: Scene,
+    positions: np.ndarray,
+    shader: str = "phong",
+    size: tuple[int, int] = (800, 600),
+    camera: Camera | None = None,
+    **options: Any,
+) -> np.ndarray:
+    """Renders the cloth at ``positions`` with the scene's sphere and plane.
+
+    Args:
+        scene: the scene (its cloth grid, sphere and plane).
+        positions: (N, 3) cloth point positions, scene units, index ``y * nw + x``.
+        shader: one of :data:`SHADERS`.
+        size: (width, height) in pixels.
+        camera: the view; default :func:`~warpcloth.render.camera.framing_camera`, which fits the cloth and
+            the sphere in the frame.
+        **options: fields of :class:`RenderOptions`.
+
+    Returns:
+        (height, width, 3) uint8 image, row 0 at the top.
+
+    Raises:
+        ValueError: unknown shader or term, or positions that do not fit the cloth grid.
+        TypeError: an unknown option.
+    """
+    if shader not in SHADERS:
+        raise ValueError(f"unknown shader {shader!r} (expected one of: {', '.join(SHADERS)})")
+    opts = RenderOptions(**options)
+    camera = camera if camera is not None else framing_camera(scene, positions)
+    width, height = int(size[0]), int(size[1])
+    gpu = _gpu()
+    ctx = gpu.ctx
+    owned: list[Any] = []  # GPU objects made for this frame, released at the end
+    try:
+        frame = FrameUniforms(
+            view_projection=camera.view_projection(width / height),
+            cam_pos=camera.eye,
+            light_position=opts.light_position,
+            light_intensity=opts.light_intensity,
+            ambient=opts.ambient,
+            ka=opts.ka,
+            kd=opts.kd,
+            ks=opts.ks,
+            p=opts.p,
+            terms=_terms_mask(opts.terms),
+            height_scale=opts.height_scale,
+            normal_scale=opts.normal_scale,
+            texture=gpu.texture(opts.texture, owned),
+            height_map=gpu.height_map(opts.height_map, owned),
+            environment=gpu.environment(opts.environment, owned),
+        )
+        target, resolved = _framebuffers(ctx, (width, height), opts.samples, owned)
+        target.use()
+        target.clear(*opts.background, 1.0)
+        _draw(gpu, scene, positions, shader, frame, opts, owned)
+        if resolved is not target:
+            ctx.copy_framebuffer(resolved, target)
+        pixels = np.frombuffer(resolved.read(components=3, alignment=1), dtype=np.uint8)
+        # OpenGL's row 0 is the bottom of the image.
+        return pixels.reshape(height, width, 3)[::-1].copy()
+    finally:
+        for obj in reversed(owned):
+            obj.release()
+
+
+def save_png(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Writes an (H, W, 3) uint8 image as PNG, creating the folder if needed."""
+    from PIL import Image
+
+    folder = os.path.dirname(os.fspath(path))
+    if folder:
+        os.makedirs(folder, exist_ok=True)
+    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(path)
+
+
+def _draw(
+    gpu: _Gpu, scene: Scene, positions: np.ndarray, shader: str, frame: FrameUniforms, opts: RenderOptions, owned: list
+) -> None:
+    import moderngl
+
+    ctx = gpu.ctx
+    ctx.enable(moderngl.DEPTH_TEST)
+    ctx.disable(moderngl.CULL_FACE)  # the cloth is seen from both sides
+    c = scene.cloth
+    cloth = cloth_mesh(positions, c.num_width_points, c.num_height_points)
+    # The wireframe's colliders are solid Blinn-Phong, so the springs stand out in front of them.
+    surface = gpu.material("phong" if shader == "wireframe" else shader)
+    surface.use(frame)
+    if opts.draw_cloth and shader == "wireframe":
+        gpu.wireframe().draw_lines(frame, _spring_segments(scene, cloth.positions, opts.springs))
+    elif opts.draw_cloth:
+        _draw_mesh(surface, cloth, opts.cloth_color, owned)
+    if not opts.colliders:
+        return
+    if scene.sphere is not None:
+        s = scene.sphere
+        sphere = uv_sphere(s.origin, s.radius * SPHERE_DRAW_SCALE, *opts.sphere_resolution)
+        _draw_mesh(surface, sphere, opts.sphere_color, owned)
+    if scene.plane is not None:
+        # Cloth resting on the plane sits a hair above it; push the plane back in depth so the cloth wins.
+        ctx.polygon_offset = (1.0, 4.0)
+        _draw_mesh(surface, plane_quad(scene.plane.point, scene.plane.normal), opts.plane_color, owned, curved=False)
+        ctx.polygon_offset = (0.0, 0.0)
+
+
+def _draw_mesh(material: Material, mesh: Mesh, color: tuple, owned: list, curved: bool = True) -> None:
+    ctx = material.ctx
+    vbo = ctx.buffer(mesh.interleaved().tobytes())
+    ibo = ctx.buffer(np.ascontiguousarray(mesh.triangles, dtype=np.int32).tobytes())
+    owned += [vbo, ibo]
+    vao = material.vertex_array(vbo, ibo)
+    owned.append(vao)
+    material.draw(vao, color, curved)
+
+
+def _spring_segments(scene: Scene, positions: np.ndarray, springs: Iterable[str] | None) -> np.ndarray:
+    c = scene.cloth
+    if springs is None:
+        enabled = {"structural": c.enable_structural, "shearing": c.enable_shearing, "bending": c.enable_bending}
+        springs = [kind for kind, on in enabled.items() if on]
+    springs = [springs] if isinstance(springs, str) else list(springs)
+    unknown = set(springs) - set(SPRING_COLORS)
+    if unknown:
+        raise ValueError(f"unknown spring types {sorted(unknown)} (expected: {', '.join(SPRING_COLORS)})")
+    pairs = spring_pairs(c.num_width_points, c.num_height_points)
+    # Bending first and structural last, so the grid's own lines are drawn on top.
+    rows = [np.zeros((0, 6), dtype=np.float32)]
+    for kind in ("bending", "shearing", "structural"):
+        if kind in springs:
+            ends = positions[pairs[kind].ravel()]
+            rows.append(np.hstack([ends, np.tile(SPRING_COLORS[kind], (len(ends), 1))]))
+    return np.concatenate(rows).astype(np.float32)
+
+
+def _terms_mask(terms: str | Iterable[str]) -> tuple[float, float, float]:
+    names = [t.strip() for t in terms.split(",")] if isinstance(terms, str) else list(terms)
+    if names == ["all"]:
+        names = list(TERMS)
+    unknown = set(names) - set(TERMS)
+    if unknown:
+        raise ValueError(f"unknown Blinn-Phong terms {sorted(unknown)} (expected: {', '.join(TERMS)} or all)")
+    return tuple(1.0 if t in names else 0.0 for t in TERMS)
+
+
+def _framebuffers(ctx: Any, size: tuple[int, int], samples: int, owned: list) -> tuple[Any, Any]:
+    """The framebuffer drawn into and the single-sample one read back (the same one without multisampling)."""
+    samples = min(max(int(samples), 0), ctx.max_samples)
+    color = ctx.renderbuffer(size, components=4, samples=samples)
+    depth = ctx.depth_renderbuffer(size, samples=samples)
+    target = ctx.framebuffer(color_attachments=[color], depth_attachment=depth)
+    owned += [color, depth, target]
+    if samples == 0:
+        return target, target
+    resolved_color = ctx.renderbuffer(size, components=4)
+    resolved = ctx.framebuffer(color_attachments=[resolved_color])
+    owned += [resolved_color, resolved]
+    return target, resolved
+
+
+class _Gpu:
+    """The context, its compiled programs and the default textures, kept for the life of the process."""
+
+    def __init__(self) -> None:
+        from .context import get_context
+
+        self.ctx = get_context()
+        self._materials: dict[str, Material] = {}
+        self._wireframe: WireframeProgram | None = None
+        self._defaults: dict[str, Any] = {}
+
+    def material(self, name: str) -> Material:
+        if name not in self._materials:
+            self._materials[name] = MATERIALS[name](self.ctx)
+        return self._materials[name]
+
+    def wireframe(self) -> WireframeProgram:
+        if self._wireframe is None:
+            self._wireframe = WireframeProgram(self.ctx)
+        return self._wireframe
+
+    def texture(self, image: Any, owned: list) -> Any:
+        if image is None:
+            return self._default("texture", lambda: _upload_image(self.ctx, textures.checker()))
+        if not isinstance(image, np.ndarray):
+            image = textures.load_image(image)
+        tex = _upload_image(self.ctx, image)
+        owned.append(tex)
+        return tex
+
+    def height_map(self, heights: Any, owned: list) -> Any:
+        if heights is None:
+            return self._default("height_map", lambda: _upload_height(self.ctx, textures.noise_height()))
+        if not isinstance(heights, np.ndarray):
+            heights = textures.load_image(heights).mean(axis=2) / 255.0
+        tex = _upload_height(self.ctx, heights)
+        owned.append(tex)
+        return tex
+
+    def environment(self, faces: np.ndarray | None, owned: list) -> Any:
+        if faces is None:
+            return self._default("environment", lambda: _upload_cubemap(self.ctx, textures.sky_cubemap()))
+        tex = _upload_cubemap(self.ctx, faces)
+        owned.append(tex)
+        return tex
+
+    def _default(self, key: str, make: Any) -> Any:
+        if key not in self._defaults:
+            self._defaults[key] = make()
+        return self._defaults[key]
+
+
+@functools.cache
+def _gpu() -> _Gpu:
+    return _Gpu()
+
+
+def _upload_image(ctx: Any, image: np.ndarray) -> Any:
+    import moderngl
+
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise ValueError(f"a texture image must be (H, W, 3) or (H, W, 4), got shape {image.shape}")
+    if image.dtype != np.uint8:
+        image = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
+    rgb = np.ascontiguousarray(image[..., :3])
+    tex = ctx.texture((rgb.shape[1], rgb.shape[0]), 3, rgb.tobytes(), alignment=1)
+    tex.build_mipmaps()
+    tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+    tex.anisotropy = 8.0  # the cloth is often seen at a grazing angle
+    return tex
+
+
+def _upload_height(ctx: Any, heights: np.ndarray) -> Any:
+    import moderngl
+
+    h = np.asarray(heights)
+    if h.ndim != 2:
+        raise ValueError(f"a height map must be (H, W), got shape {h.shape}")
+    h = h / 255.0 if h.dtype == np.uint8 else h
+    data = np.ascontiguousarray(h, dtype=np.float32)
+    tex = ctx.texture((data.shape[1], data.shape[0]), 1, data.tobytes(), dtype="f4")
+    tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+    return tex
+
+
+def _upload_cubemap(ctx: Any, faces: np.ndarray) -> Any:
+    import moderngl
+
+    faces = np.asarray(faces, dtype=np.uint8)
+    if faces.ndim != 4 or faces.shape[0] != 6 or faces.shape[1] != faces.shape[2] or faces.shape[3] != 3:
+        raise ValueError(f"a cubemap must be (6, S, S, 3) uint8 faces, got shape {faces.shape}")
+    size = faces.shape[1]
+    tex = ctx.texture_cube((size, size), 3, np.ascontiguousarray(faces).tobytes(), alignment=1)
+    tex.build_mipmaps()
+    tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+    return tex
