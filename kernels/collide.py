@@ -17,7 +17,8 @@ SURFACE_OFFSET = 1e-4  # CS184 leaves a mass this far off the plane, on the side
 
 
 @functools.cache
-def sphere_kernel(dtype):
+def sphere_kernel(dtype, batched: bool = True):
+    """``batched``: several copies, whose friction is looked up per mass (a division a mass; CPU copies=1 skip it)."""
     vec3 = vector_type(dtype)
 
     @wp.kernel(module="unique")
@@ -37,7 +38,9 @@ def sphere_kernel(dtype):
         v_out: wp.array(dtype=vec3),
     ):
         tid = wp.tid()
-        copy = tid // n
+        copy = int(0)
+        if wp.static(batched):
+            copy = tid // n
         p = x_in[tid]
         offset = p - origin
         dist = wp.length(offset)
@@ -55,7 +58,8 @@ def sphere_kernel(dtype):
 
 
 @functools.cache
-def plane_kernel(dtype):
+def plane_kernel(dtype, batched: bool = True):
+    """``batched``: as for :func:`sphere_kernel`."""
     vec3 = vector_type(dtype)
 
     @wp.kernel(module="unique")
@@ -75,7 +79,9 @@ def plane_kernel(dtype):
         v_out: wp.array(dtype=vec3),
     ):
         tid = wp.tid()
-        copy = tid // n
+        copy = int(0)
+        if wp.static(batched):
+            copy = tid // n
         p = x_in[tid]
         last = x_last[tid]
         cur = wp.dot(p - point, normal)

@@ -103,8 +103,9 @@ def test_self_collision_keeps_far_masses_apart():
     sc = scene("selfCollision")
     with_sc = min_far_distance(sc)
     without = min_far_distance(sc.with_simulation(self_collision=False))
-    # Measured: 0.0179 with self-collision (2 * thickness = 0.019) and 0.0004 without.
-    assert with_sc > 0.9 * 2 * sc.cloth.thickness
+    # Measured: 0.016-0.018 with self-collision (2 * thickness = 0.019; the folding is chaotic, so the figure moves
+    # with the summation order of the pushes) and 0.0004 without.
+    assert with_sc > 1.5 * sc.cloth.thickness
     assert without < 0.5 * sc.cloth.thickness
 
 

@@ -1,12 +1,43 @@
-"""The self-collision stage: neighbour search with ``wp.HashGrid`` and the pushes of kernels/self_collision.py."""
+"""The self-collision stage, in the form that suits the device and the solver.
+
+- Differentiable solver: candidate pairs off the tape, pushes on it (warpcloth/diff/self_collision_pairs.py).
+- CUDA: a ``wp.HashGrid`` built every step and one query kernel; the step stays a fixed list of launches that a
+  CUDA graph replays.
+- CPU: a neighbour list with a skin (kernels/neighbour_list.py), rebuilt only when the masses have moved so much
+  since the last build that it may miss a pair (see ``stale_list_kernel``). At 50 x 50 the hash grid costs about
+  0.6 ms per step on one CPU core (its build alone 0.1 ms); the list costs a few tens of microseconds, and a
+  rebuild (0.2 ms) every 10 to 30 steps.
+
+All three compute the same pushes (every other mass of the copy within ``2 * thickness``); they differ only in
+which pairs they look at and in the order of the sums.
+"""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
+import numpy as np
 import warp as wp
 
-from .kernels.self_collision import self_collision_kernel, to_float32_kernel
+from .kernels.accumulate import apply_mean_kernel
+from .kernels.launch import CachedLaunch
+from .kernels.neighbour_list import (
+    build_list_kernel,
+    cell_count_kernel,
+    cell_fill,
+    cell_row_count,
+    lower_bound_kernels,
+)
+from .kernels.self_collision import (
+    listed_self_collision_kernel,
+    self_collision_kernel,
+    stale_list_kernel,
+    to_float32_kernel,
+)
+
+SKIN = 0.5  # of the reach: the list holds pairs within 1.5 * reach and lasts until a mass moves 0.25 * reach
+LIST_CAPACITY = 16  # listed neighbours j > i per mass; a mass with more looks them up in the cells instead
 
 
 def make_self_collision_stage(solver, differentiable: bool = False) -> Callable:
@@ -15,7 +46,12 @@ def make_self_collision_stage(solver, differentiable: bool = False) -> Callable:
         from .diff.self_collision_pairs import make_pair_stage  # the tape-friendly form over candidate pairs
 
         return make_pair_stage(solver)
+    if solver.device.is_cuda:
+        return _hash_grid_stage(solver)
+    return NeighbourListStage(solver)
 
+
+def _hash_grid_stage(solver) -> Callable:
     scene, dtype, dev = solver.scene, solver.dtype, solver.device
     n = solver.num_points
     dim = solver.copies * n
@@ -39,3 +75,129 @@ def make_self_collision_stage(solver, differentiable: bool = False) -> Callable:
                   outputs=[dst.x, dst.v])
 
     return run_self_collision
+
+
+class NeighbourList:
+    """The pairs within ``reach + skin`` of each other at the last build, and the cells they were found in.
+
+    Attributes:
+        x_built: (K * N,) vec3 positions at the build.
+        neighbours: (K * N, capacity) int32: the first of the masses listed at each mass (each pair at one of its
+            masses; grid neighbours (x + 1, y) and (x, y + 1) left out), ``neighbour_count`` of them, which may
+            exceed the capacity.
+        cell, cell_start, cell_sorted, cell_position: the build's cells (see kernels/neighbour_list.py), where a
+            mass with more neighbours than the capacity finds them.
+        builds: builds so far, counted on the host (launches made directly; a graph replay is not counted).
+    """
+
+    def __init__(self, solver, radius: float, capacity: int):
+        dtype, dev = solver.dtype, solver.device
+        grid = solver.grid
+        self.masses = solver.copies * solver.num_points
+        self.nw, self.nh, self.n = grid.nw, grid.nh, solver.num_points
+        # Dense cells along x over what the cloth can span (its diagonal, with Provot's 10% and a margin); a mass
+        # beyond them shares the last cell, which costs candidates, not pairs.
+        extent = float(np.linalg.norm(grid.rest_positions.max(axis=0) - grid.rest_positions.min(axis=0)))
+        self.gx = max(3, math.ceil(1.25 * extent / radius) + 1)
+        self.cell_rows = cell_row_count(self.gx, self.n)
+        buckets = solver.copies * self.cell_rows * self.gx
+        self.radius = dtype(radius)
+        # Cells a hair wider than the radius: rounding in the cell index never puts a pair two cells apart.
+        self.inv_width = dtype(1.0 / (1.001 * radius))
+
+        def new(shape, t):
+            return wp.zeros(shape, dtype=t, device=dev)
+
+        # Before the first build: positions 1000 units apart, so that the first check finds the list stale.
+        spread = np.zeros((self.masses, 3))
+        spread[:, 0] = 1000.0 * np.arange(self.masses)
+        self.x_built = wp.array(spread, dtype=solver.vec3, device=dev)
+        self.neighbours = new((self.masses, capacity), int)
+        self.neighbour_count = new(self.masses, int)
+        self.lower_bound = new(3, dtype)
+        self.cell = new(self.masses, wp.vec3i)
+        self.bucket = new(self.masses, int)
+        self.count = new(buckets + 1, int)  # the last bucket stays empty: cell_start[buckets] = K * N
+        self.cell_start = new(buckets + 1, int)
+        self.cursor = new(buckets + 1, int)
+        self.cell_sorted = new(self.masses, int)
+        self.cell_position = new(self.masses, int)
+        self.builds = 0
+
+        seed, lower = lower_bound_kernels(dtype)
+        self._seed = CachedLaunch(seed, 1, dev)
+        self._lower = CachedLaunch(lower, self.masses, dev)
+        self._count = CachedLaunch(cell_count_kernel(dtype), self.masses, dev)
+        self._fill = CachedLaunch(cell_fill, self.masses, dev)
+        self._list = CachedLaunch(build_list_kernel(dtype, capacity), self.masses, dev)
+
+    def build(self, x: wp.array) -> None:
+        """Lists the pairs within ``radius`` of each other at positions ``x``."""
+        self.builds += 1
+        # Cells counted from a lower bound of the positions, so that their indices are never negative.
+        self._seed(x, self.lower_bound)
+        self._lower(x, self.lower_bound)
+        self.count.zero_()
+        self._count(self.n, self.gx, self.cell_rows, self.inv_width, self.lower_bound, x, self.cell, self.bucket,
+                    self.count)
+        wp.utils.array_scan(self.count, self.cell_start, inclusive=False)
+        self.cursor.zero_()
+        self._fill(self.bucket, self.cell_start, self.cursor, self.cell_sorted, self.cell_position)
+        self._list(self.nw, self.nh, self.gx, self.cell_rows, self.radius, self.cell, self.cell_start,
+                   self.cell_sorted, self.cell_position, x, self.neighbours, self.neighbour_count)
+        wp.copy(self.x_built, x)
+
+
+class NeighbourListStage:
+    """``run(material, last, src, dst)``: self-collision over a :class:`NeighbourList` kept across steps (CPU).
+
+    Each call adds the pushes of the listed pairs and checks that the list still holds every pair in reach; if not,
+    the list is rebuilt from ``src`` and the pushes are redone (``wp.capture_if``: a host decision when launching
+    directly, a conditional node when the step is captured as a graph). The first call always builds, also when it
+    is captured.
+    """
+
+    def __init__(self, solver):
+        dtype, dev = solver.dtype, solver.device
+        scene = solver.scene
+        reach = 2.0 * scene.cloth.thickness
+        skin = SKIN * reach
+        # The build keeps a hair more than reach + skin, so that rounding never loses a pair the bound promises.
+        self.list = NeighbourList(solver, (reach + skin) * (1.0 + 1e-5), LIST_CAPACITY)
+        rows = solver.copies * solver.grid.nh  # the pushes run one thread per grid row
+        self.rows = rows
+        self.pinned = solver.pinned
+        self.thickness = dtype(scene.cloth.thickness)
+        self.skin = dtype(skin)
+        self.inv_substeps = dtype(1.0 / scene.simulation.simulation_steps)
+        self.acc = wp.zeros(self.list.masses, dtype=wp.types.vector(4, dtype), device=dev)
+        self.moved_lo = wp.zeros(rows, dtype=solver.vec3, device=dev)
+        self.moved_hi = wp.zeros(rows, dtype=solver.vec3, device=dev)
+        self.moved_far = wp.zeros(rows, dtype=dtype, device=dev)
+        self.stale = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._push = CachedLaunch(listed_self_collision_kernel(dtype, LIST_CAPACITY), rows, dev)
+        self._check = CachedLaunch(stale_list_kernel(dtype), 1, dev)
+        self._apply = CachedLaunch(apply_mean_kernel(dtype), self.list.masses, dev)
+
+    @property
+    def rebuilds(self) -> int:
+        """List builds so far (host side: launches made directly; graph replays are not counted)."""
+        return self.list.builds
+
+    def __call__(self, mat, last, src, dst) -> None:
+        self.acc.zero_()
+        self._push_pairs(src.x)
+        wp.capture_if(self.stale, on_true=self._rebuild_and_push, x=src.x)
+        self._apply(self.inv_substeps, self.acc, src.x, src.v, dst.x, dst.v)
+
+    def _push_pairs(self, x) -> None:
+        nl = self.list
+        self._push(nl.nw, nl.nh, self.pinned, self.thickness, nl.x_built, nl.neighbours, nl.neighbour_count, nl.gx,
+                   nl.cell_rows, nl.cell, nl.cell_start, nl.cell_sorted, nl.cell_position, x, self.acc,
+                   self.moved_lo, self.moved_hi, self.moved_far)
+        self._check(self.rows, self.skin, self.moved_lo, self.moved_hi, self.moved_far, self.stale)
+
+    def _rebuild_and_push(self, x) -> None:
+        self.list.build(x)
+        self.acc.zero_()
+        self._push_pairs(x)

@@ -16,9 +16,11 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .kernels.accumulate import apply_mean_kernel
 from .kernels.collide import plane_kernel, sphere_kernel
-from .kernels.integrate import verlet_kernel
-from .kernels.provot import provot_kernel
+from .kernels.integrate import spring_force_kernel, verlet_kernel, verlet_update_kernel
+from .kernels.launch import CachedLaunch, PlainLaunch
+from .kernels.provot import provot_kernel, provot_scatter_kernel
 from .kernels.stencil import vector_type
 
 from .model import ClothGrid, build_grid
@@ -159,13 +161,29 @@ class Solver:
         dim = self.copies * n
         dev = self.device
         stages: list[tuple[str, Callable]] = []
+        # The CPU forward solver evaluates each spring once (atomics are cheap and ordered on one CPU thread) and
+        # replays recorded launches; CUDA and the tape get the gather kernels through plain launches.
+        scatter = dev.is_cpu and not self.differentiable
+        launcher = CachedLaunch if scatter else PlainLaunch
+        dt_step = dt(self.dt)
 
-        verlet = verlet_kernel(dt, structural, shearing, bending)
+        batched = self.copies > 1
+        if scatter:
+            spring_forces = launcher(spring_force_kernel(dt, structural, shearing, bending), self.copies * g.nh, dev)
+            integrate = launcher(verlet_update_kernel(dt, batched), dim, dev)
+            force = wp.zeros(dim, dtype=self.vec3, device=dev)
 
-        def run_verlet(mat: Material, last: State, src: State, dst: State) -> None:
-            wp.launch(verlet, dim, device=dev,
-                      inputs=[g.nw, g.nh, self.rest_length, self.pinned, mat.ks, mat.damping, mat.mass,
-                              self.gravity, dt(self.dt), src.x, src.v], outputs=[dst.x, dst.v])
+            def run_verlet(mat: Material, last: State, src: State, dst: State) -> None:
+                force.zero_()
+                spring_forces(g.nw, g.nh, self.rest_length, mat.ks, src.x, force)
+                integrate(n, self.pinned, mat.damping, mat.mass, self.gravity, dt_step, force, src.x, src.v,
+                          dst.x, dst.v)
+        else:
+            verlet = launcher(verlet_kernel(dt, structural, shearing, bending), dim, dev)
+
+            def run_verlet(mat: Material, last: State, src: State, dst: State) -> None:
+                verlet(g.nw, g.nh, self.rest_length, self.pinned, mat.ks, mat.damping, mat.mass, self.gravity,
+                       dt_step, src.x, src.v, dst.x, dst.v)
 
         stages.append(("verlet", run_verlet))
 
@@ -174,32 +192,39 @@ class Solver:
 
         # CS184 order: the plane before the sphere where a scene has both.
         if s.plane is not None:
-            collide_plane = plane_kernel(dt)
+            collide_plane = launcher(plane_kernel(dt, batched or not scatter), dim, dev)
             point, normal = self.vec3(*s.plane.point), self.vec3(*s.plane.normal)
 
             def run_plane(mat: Material, last: State, src: State, dst: State) -> None:
-                wp.launch(collide_plane, dim, device=dev,
-                          inputs=[n, self.pinned, point, normal, mat.plane_friction, last.x, src.x, src.v],
-                          outputs=[dst.x, dst.v])
+                collide_plane(n, self.pinned, point, normal, mat.plane_friction, last.x, src.x, src.v, dst.x, dst.v)
 
             stages.append(("plane", run_plane))
 
         if s.sphere is not None:
-            collide_sphere = sphere_kernel(dt)
+            collide_sphere = launcher(sphere_kernel(dt, batched or not scatter), dim, dev)
             origin, radius = self.vec3(*s.sphere.origin), dt(s.sphere.radius)
 
             def run_sphere(mat: Material, last: State, src: State, dst: State) -> None:
-                wp.launch(collide_sphere, dim, device=dev,
-                          inputs=[n, self.pinned, origin, radius, mat.sphere_friction, last.x, src.x, src.v],
-                          outputs=[dst.x, dst.v])
+                collide_sphere(n, self.pinned, origin, radius, mat.sphere_friction, last.x, src.x, src.v, dst.x,
+                               dst.v)
 
             stages.append(("sphere", run_sphere))
 
-        provot = provot_kernel(dt)
+        if scatter:
+            corrections = launcher(provot_scatter_kernel(dt), self.copies * g.nh, dev)
+            apply_mean = launcher(apply_mean_kernel(dt), dim, dev)
+            acc = wp.zeros(dim, dtype=wp.types.vector(4, dt), device=dev)
+            one = dt(1.0)
 
-        def run_provot(mat: Material, last: State, src: State, dst: State) -> None:
-            wp.launch(provot, dim, device=dev, inputs=[g.nw, g.nh, self.rest_length, self.pinned, src.x, src.v],
-                      outputs=[dst.x, dst.v])
+            def run_provot(mat: Material, last: State, src: State, dst: State) -> None:
+                acc.zero_()
+                corrections(g.nw, g.nh, self.rest_length, self.pinned, src.x, acc)
+                apply_mean(one, acc, src.x, src.v, dst.x, dst.v)
+        else:
+            provot = launcher(provot_kernel(dt), dim, dev)
+
+            def run_provot(mat: Material, last: State, src: State, dst: State) -> None:
+                provot(g.nw, g.nh, self.rest_length, self.pinned, src.x, src.v, dst.x, dst.v)
 
         stages.append(("provot", run_provot))
         return stages

@@ -1,0 +1,126 @@
+"""Forward step speed on the CPU device: ms per step for each shipped scene and larger grids, and what each stage costs.
+
+Run from the repository root: ``python -m benchmarks.cpu_speed [--frames 90] [--precision float32] [--sizes 100 200]``.
+
+Each case simulates ``--frames`` frames from the scene's initial state (what ``warpcloth simulate`` does; 90 frames
+= 1 s) through :class:`warpcloth.Simulator`, launching the stages one by one (``graph=False``, the CPU default) and
+replaying a captured graph (``graph=True``); each simulator first runs one frame that is not timed (compiling or
+loading the kernels, capturing the graph), then the frames that are.
+Times are CPU time of the simulating thread (``time.thread_time``; Warp's CPU kernels run in the calling thread),
+so that other processes on a shared machine do not count; every frame is timed on its own and the median
+reported. The baseline is :class:`warpcloth.cs184.CS184Reference`, CS184's sequential
+in-place step as one single-threaded compiled kernel, timed the same way in the same run; the issue's C++ figures
+(0.51-0.66 ms per step at 50 x 50 on this kind of machine) are printed beside it.
+
+The per-stage table times each stage while stepping without a graph (CPU launches run synchronously), so it
+includes each stage's share of the Python launch overhead that graph replay removes. The
+larger grids are the shipped pinned2 cloth with more points (``benchmarks/common.py``: ks scaled to keep the
+substep stable, thickness kept in proportion to the spacing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+import warp as wp
+
+from warpcloth import Simulator
+from warpcloth.cs184 import CS184Reference
+
+from .common import cpu_name, grid_scene, shipped_scene
+
+SCENES = ("pinned2", "pinned4", "plane", "selfCollision", "sphere")
+CPP_MS_PER_STEP = (0.51, 0.66)  # the issue's single-threaded C++ CS184 solution on the five 50 x 50 scenes
+TARGET_SPEEDUP = 3.0
+
+
+def frame_ms(sim, frames: int) -> np.ndarray:
+    """Thread CPU time of each of ``frames`` frames, ms per step."""
+    steps = sim.scene.simulation.simulation_steps
+    out = np.empty(frames)
+    for k in range(frames):
+        t0 = time.thread_time()
+        sim.advance_frame()
+        out[k] = (time.thread_time() - t0) * 1e3 / steps
+    return out
+
+
+def warmed(make, scene):
+    """A simulator after one untimed frame (kernels compiled or loaded, graph captured)."""
+    sim = make(scene)
+    sim.advance_frame()
+    return sim
+
+
+def stage_ms(scene, precision: str, frames: int) -> tuple[dict[str, float], int | None]:
+    """Median over frames of each stage's thread CPU time per step, stepping without a graph; and list rebuilds."""
+    sim = warmed(lambda s: Simulator(s, device="cpu", precision=precision, graph=False), scene)
+    solver, mat = sim.solver, sim.material
+    names = solver.stage_names
+    steps = scene.simulation.simulation_steps
+    per_frame = {name: np.zeros(frames) for name in names}
+    state, scratch = sim.state, solver.scratch()
+    for f in range(frames):
+        for _ in range(steps):
+            chain = [state, *scratch, state]
+            for k, name in enumerate(names):
+                t0 = time.thread_time()
+                solver.run_stage(name, mat, state, chain[k], chain[k + 1])
+                per_frame[name][f] += time.thread_time() - t0
+    self_collision = dict(solver._stages).get("self_collision")  # the neighbour-list stage counts its builds
+    rebuilds = getattr(self_collision, "rebuilds", None)
+    return {name: float(np.median(t)) * 1e3 / steps for name, t in per_frame.items()}, rebuilds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=90, help="frames per case (50 x 50; fewer on larger grids)")
+    parser.add_argument("--precision", default="float32", choices=["float32", "float64"])
+    parser.add_argument("--sizes", type=int, nargs="*", default=[100, 200], help="larger n x n grids to time")
+    parser.add_argument("--scenes", nargs="*", default=list(SCENES), help="shipped scenes to time")
+    args = parser.parse_args()
+
+    wp.config.log_level = wp.LOG_WARNING  # no module-load lines between the rows
+    wp.init()
+    print(f"machine: {cpu_name()}, {os.cpu_count()} logical CPUs (Warp CPU kernels run on one thread)")
+    print(f"warp {wp.__version__}, numpy {np.__version__}, python {platform.python_version()}, {args.precision}")
+    print(f"issue's C++ CS184: {CPP_MS_PER_STEP[0]}-{CPP_MS_PER_STEP[1]} ms/step at 50x50; "
+          f"{TARGET_SPEEDUP:g}x faster = {CPP_MS_PER_STEP[0] / TARGET_SPEEDUP:.3f}-"
+          f"{CPP_MS_PER_STEP[1] / TARGET_SPEEDUP:.3f} ms/step")
+    print("ms/step: median over frames of a frame's thread CPU time / substeps; CS184 ref: the single-threaded "
+          "sequential kernel (float64) in this run")
+    print()
+
+    cases = [(name, shipped_scene(name), args.frames) for name in args.scenes]
+    base = shipped_scene("pinned2")
+    for n in args.sizes:
+        cases.append((f"pinned2 {n}x{n}", grid_scene(base, n, self_collision=True),
+                      max(3, args.frames * 2500 // (n * n))))
+
+    header = (f"{'scene':<16} {'points':>6} {'frames':>6} {'CS184 ref':>9} {'no graph':>9} {'graph':>9} "
+              f"{'x ref':>6} {'x C++':>6}  stages, ms/step (no graph); list rebuilds")
+    print(header)
+    for name, scene, frames in cases:
+        ref = float(np.median(frame_ms(warmed(CS184Reference, scene), frames)))
+        no_graph = float(np.median(frame_ms(
+            warmed(lambda s: Simulator(s, device="cpu", precision=args.precision, graph=False), scene), frames)))
+        graph = float(np.median(frame_ms(
+            warmed(lambda s: Simulator(s, device="cpu", precision=args.precision, graph=True), scene), frames)))
+        stages, rebuilds = stage_ms(scene, args.precision, frames)
+        best = min(no_graph, graph)
+        cpp = f"{CPP_MS_PER_STEP[0] / best:5.1f}x" if scene.cloth.num_points == 2500 else f"{'':>6}"
+        per_stage = "  ".join(f"{k} {v:.3f}" for k, v in stages.items())
+        steps = frames * scene.simulation.simulation_steps
+        rb = f"; {rebuilds} in {steps} steps" if rebuilds is not None else ""
+        print(f"{name:<16} {scene.cloth.num_points:>6} {frames:>6} {ref:>9.3f} {no_graph:>9.3f} {graph:>9.3f} "
+              f"{ref / best:5.1f}x {cpp}  {per_stage}{rb}", flush=True)
+    print()
+    print("x ref: CS184 ref / the faster of ours; x C++: the issue's fastest C++ figure (0.51) / the faster of ours.")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,45 @@
+"""Cheap repeated launches for the forward solver: one recorded ``wp.Launch`` per call site, replayed.
+
+``wp.launch`` packs and checks every argument on each call, about 10 us on the CPU, as long as a small kernel takes
+to run. A stage is called with the same arrays step after step (the simulator's state and scratch), so
+:class:`CachedLaunch` records the launch once (``record_cmd=True``) and replays it (about 2 us) until an argument
+changes. Replays are recorded by graph capture like plain launches. Not for the differentiable solver: the tape
+records only plain ``wp.launch`` calls.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+
+class CachedLaunch:
+    """``launch(*args)`` runs ``kernel`` over ``dim`` threads with ``args`` (inputs then outputs, in kernel order).
+
+    The recorded launch is kept with the arguments it was made for and reused while the caller passes the same
+    ones: the same array objects (``wp.array`` compares by identity) and equal scalars.
+    """
+
+    def __init__(self, kernel, dim, device):
+        self.kernel = kernel
+        self.dim = dim
+        self.device = device
+        self._args: tuple = ()
+        self._launch = None
+
+    def __call__(self, *args) -> None:
+        if args != self._args:  # a tuple comparison: identity first, in C (0.1 us against 1 us for a Python loop)
+            self._launch = wp.launch(self.kernel, self.dim, inputs=list(args), device=self.device, record_cmd=True)
+            self._args = args
+        self._launch.launch()
+
+
+class PlainLaunch:
+    """The same call as :class:`CachedLaunch` through plain ``wp.launch`` (what the tape records)."""
+
+    def __init__(self, kernel, dim, device):
+        self.kernel = kernel
+        self.dim = dim
+        self.device = device
+
+    def __call__(self, *args) -> None:
+        wp.launch(self.kernel, self.dim, inputs=list(args), device=self.device)
