@@ -48,8 +48,11 @@ def _add_simulate(sub) -> None:
     p.add_argument("--out", required=True, help="output stage: .usda (text), .usd or .usdc (binary crate)")
     p.add_argument("--frames", type=int, default=90, help="frames to simulate (default 90 = 1 s at 90 fps)")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:0 (default cpu)")
-    p.add_argument("--substeps", type=int, default=None,
-                   help="substeps per frame (default: the scene's simulation_steps, 30 for CS184 scenes)")
+    p.add_argument("--substeps", default=None,
+                   help="substeps per frame (default: the scene's simulation_steps, 30 for CS184 scenes), or 'auto': "
+                        "the smallest stable count that keeps the position error under --tolerance")
+    p.add_argument("--tolerance", type=float, default=1e-2,
+                   help="position error (scene units) that --substeps auto must stay under (default 0.01)")
     p.add_argument("--precision", choices=("float32", "float64"), default="float32")
     p.set_defaults(run=_run_simulate)
 
@@ -68,10 +71,29 @@ def _run_simulate(args) -> int:
     if not os.path.isdir(out_dir):
         return _bad_input(f"--out {args.out}: the folder {out_dir} does not exist")
     scene = load_scene(args.scene)
-    if args.substeps is not None:
-        if args.substeps < 1:
-            return _bad_input(f"--substeps must be >= 1, got {args.substeps}")
-        scene = scene.with_simulation(simulation_steps=args.substeps)
+    if args.substeps == "auto":
+        from .accuracy import choose_substeps
+
+        if not args.tolerance > 0:
+            return _bad_input(f"--tolerance must be > 0, got {args.tolerance}")
+        # The error estimate holds for a material that is the same at every substep count.
+        scene = scene.with_simulation(damping_mode="per_second")
+        horizon = min(1.0, max(args.frames, 1) / scene.simulation.frames_per_sec)
+        try:
+            steps = choose_substeps(scene, args.tolerance, precision=args.precision, horizon=horizon,
+                                    device=args.device)
+        except ValueError as e:
+            return _bad_input(f"--substeps auto: {e}")
+        print(f"--substeps auto: {steps} substeps per frame keep the error under {args.tolerance:g}", file=sys.stderr)
+        scene = scene.with_simulation(simulation_steps=steps)
+    elif args.substeps is not None:
+        try:
+            steps = int(args.substeps)
+        except ValueError:
+            return _bad_input(f"--substeps must be an integer >= 1 or 'auto', got {args.substeps!r}")
+        if steps < 1:
+            return _bad_input(f"--substeps must be >= 1, got {steps}")
+        scene = scene.with_simulation(simulation_steps=steps)
     for warning in scene_warnings(scene):
         print(f"warpcloth: warning: {warning}", file=sys.stderr)
     sim = Simulator(scene, device=args.device, precision=args.precision)
@@ -96,7 +118,19 @@ def _bad_input(message: str) -> int:
 _FEATURE_COMMANDS: tuple[tuple[str, str], ...] = (
     (".render.cli", "add_render_command"),
     (".render.cli", "add_study_command"),
+    (".cli", "add_bench_command"),
 )
+
+
+def add_bench_command(sub) -> None:
+    """``warpcloth bench accuracy``: benchmarks that write reports (speed benchmarks live in benchmarks/)."""
+    from .accuracy_cli import add_bench_arguments
+
+    bench = sub.add_parser("bench", help="benchmarks: bench accuracy (error against wall time)",
+                           description="Benchmarks that write reports.")
+    kinds = bench.add_subparsers(dest="bench", metavar="BENCHMARK", parser_class=_Parser)
+    kinds.required = True
+    add_bench_arguments(kinds)
 
 
 def _optional_commands(sub) -> None:

@@ -6,10 +6,12 @@ import math
 
 import numpy as np
 
-from .model import BENDING_KS_SCALE
+from .model import BENDING_KS_SCALE, SPRING_DIRECTIONS
 from .scene import Scene
 
-__all__ = ["DivergenceError", "PrecisionError", "stable_timestep", "scene_warnings", "check_precision"]
+__all__ = [
+    "DivergenceError", "PrecisionError", "check_precision", "scene_warnings", "stable_timestep", "stiffness_factor",
+]
 
 
 class DivergenceError(RuntimeError):
@@ -27,16 +29,54 @@ class PrecisionError(ValueError):
 def stable_timestep(scene: Scene) -> float:
     """Predicted largest stable substep (s) of the explicit Verlet scheme, from ks and the mass per point.
 
-    Verlet on ``m x'' = -k x`` is stable for ``dt < 2 / omega``. The stiffest mode of the grid is bounded
-    (Gershgorin) by ``omega^2 <= 2 * sum(k_spring) / m`` over the springs of one interior mass: 4 structural,
-    4 shearing and 4 bending at 0.2 * ks, counting only the enabled types. Returns ``inf`` for a cloth with no
-    enabled spring or ks = 0.
+    Verlet on ``m x'' = -k x`` is stable for ``dt < 2 / omega``. The stiffest mode of the cloth at rest is bounded by
+    the stiffest plane wave of the infinite grid with the same spacing and enabled springs: ``omega^2 = c * ks / m``
+    with ``c = max_q lambda_max(sum_springs 2 s (1 - cos(q . r)) n n^T)`` over wave vectors q, for the springs of
+    one mass (offset r, unit direction n, scale s = 1, or 0.2 for bending). Adding springs only stiffens a
+    system, so a finite or pinned grid is never stiffer than the infinite one. For CS184's square grid with all
+    springs, ``c = 8`` (the wave of period two cells along one axis: structural 4 ks, shearing 4 ks, bending 0).
+    Measured on pinned2 for ks 1e2 to 1e6 (benchmarks/stability.py, docs/stability.md), runs stay stable up to 1.00
+    to 1.11 times this limit and blow up just beyond; the earlier Gershgorin bound over one mass's springs was 1.48x
+    too small. Tension in a stretched cloth adds a little stiffness that the limit at rest leaves out, so callers
+    keep a margin (``warpcloth.accuracy.choose_substeps`` uses 90%). Returns ``inf`` for a cloth with no spring or
+    ks = 0.
     """
     c = scene.cloth
-    total = 4.0 * c.ks * (c.enable_structural + c.enable_shearing + BENDING_KS_SCALE * c.enable_bending)
-    if total <= 0.0:
+    factor = stiffness_factor(scene)
+    if factor <= 0.0 or c.ks <= 0.0:
         return math.inf
-    return 2.0 / math.sqrt(2.0 * total / c.mass_per_point)
+    return 2.0 / math.sqrt(factor * c.ks / c.mass_per_point)
+
+
+def stiffness_factor(scene: Scene) -> float:
+    """``c`` in ``omega_max^2 = c * ks / m``: the stiffest plane wave of the grid's enabled springs (see above)."""
+    c = scene.cloth
+    sx = c.width / (c.num_width_points - 1) if c.num_width_points > 1 else 1.0
+    sy = c.height / (c.num_height_points - 1) if c.num_height_points > 1 else 1.0
+    kinds = (c.enable_structural, c.enable_shearing, c.enable_bending)
+    springs = []
+    for dx, dy, kind in SPRING_DIRECTIONS:
+        # A direction exists only where the grid is wide and tall enough for its far end.
+        if kinds[kind] and abs(dx) < c.num_width_points and abs(dy) < c.num_height_points:
+            springs.append((dx, dy, BENDING_KS_SCALE if kind == 2 else 1.0))
+    if not springs:
+        return 0.0
+    q = np.linspace(0.0, math.pi, 129)
+    qx, qy = np.meshgrid(q, np.concatenate([-q[:0:-1], q]))  # qy over [-pi, pi]: shear springs break the symmetry
+    dxx = np.zeros_like(qx)
+    dxy = np.zeros_like(qx)
+    dyy = np.zeros_like(qx)
+    for dx, dy, scale in springs:
+        nx, ny = dx * sx, dy * sy
+        norm = math.hypot(nx, ny)
+        nx, ny = nx / norm, ny / norm
+        w = 2.0 * scale * (1.0 - np.cos(qx * dx + qy * dy))
+        dxx += w * nx * nx
+        dxy += w * nx * ny
+        dyy += w * ny * ny
+    # Largest eigenvalue of the symmetric 2 x 2 matrix [[dxx, dxy], [dxy, dyy]] at every q.
+    lam = 0.5 * (dxx + dyy) + np.sqrt(0.25 * (dxx - dyy) ** 2 + dxy * dxy)
+    return float(lam.max())
 
 
 def grid_spacing(scene: Scene) -> float:
