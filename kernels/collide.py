@@ -13,7 +13,20 @@ import warp as wp
 
 from .stencil import vector_type
 
-SURFACE_OFFSET = 1e-4  # CS184 leaves a mass this far off the plane, on the side it came from
+SURFACE_OFFSET = 1e-4  # CS184 leaves a mass this far off the plane, on the side it came from, at its 1/2700 s step
+
+
+def surface_offset(dt: float) -> float:
+    """The plane offset for a substep of ``dt`` seconds: CS184's 1e-4 at its own substep, scaled with dt.
+
+    CS184 moves a crossing mass to 1e-4 above the plane, which Verlet turns into a normal velocity of
+    ``(1 - friction) * 1e-4 / dt``: fixed in distance, the offset kicks harder at more substeps (a resting cloth
+    hops 5 cm at 240 substeps and 0.9 m at 960). Scaled with dt, the kick is the same at every substep count and
+    equal to CS184's at its default, so runs at different substeps model the same contact.
+    """
+    from warpcloth.scene import REFERENCE_DT
+
+    return SURFACE_OFFSET * dt / REFERENCE_DT
 
 
 @functools.cache
@@ -69,6 +82,7 @@ def plane_kernel(dtype, batched: bool = True):
         pinned: wp.array(dtype=wp.int32),
         point: vec3,
         normal: vec3,
+        offset: dtype,
         friction: wp.array(dtype=dtype),
         # State in:
         x_last: wp.array(dtype=vec3),
@@ -88,7 +102,7 @@ def plane_kernel(dtype, batched: bool = True):
         prev = wp.dot(last - point, normal)
         # A crossing (or arriving on the plane from one side) is a sign change of the signed distance.
         if pinned[tid - copy * n] == 0 and cur != dtype(0.0) and cur * prev <= dtype(0.0):
-            side = dtype(SURFACE_OFFSET)
+            side = offset
             if prev < dtype(0.0):
                 side = -side
             target = p - normal * (cur - side)

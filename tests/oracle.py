@@ -154,7 +154,9 @@ def collide_plane(scene, x, x_last) -> np.ndarray:
     prev = (x_last - point) @ n
     # A crossing: the signed distance changed sign (or the mass came from exactly on the plane).
     hit = ~_pinned_mask(scene) & (cur != 0) & (cur * prev <= 0)
-    side = np.where(prev >= 0, SURFACE_OFFSET, -SURFACE_OFFSET)
+    # CS184's 1e-4 holds at its own substep of 1/2700 s; warpcloth scales it with dt (see kernels/collide.py).
+    offset = SURFACE_OFFSET * scene.simulation.dt * 2700.0
+    side = np.where(prev >= 0, offset, -offset)
     target = x - cur[:, None] * n + side[:, None] * n  # projected onto the plane, nudged back to `prev`'s side
     out = x.copy()
     out[hit] = x_last[hit] + (1.0 - pl.friction) * (target[hit] - x_last[hit])

@@ -215,22 +215,23 @@ def test_faster_drop_onto_the_sphere_does_not_pass_through():
     assert _masses_crossing_sphere(sc, seconds=0.6)["count"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="known bug, reported: the plane's fixed 1e-4 offset becomes an upward "
-                                       "velocity (1 - friction) * 1e-4 / dt, so contact bounces more at more substeps")
-def test_mass_landing_on_the_plane_does_not_bounce():
-    # Expected (not met): a single mass dropped 1 cm onto the plane (friction 0.5, no damping) stays on it; the
-    # contact is inelastic. Measured: it hops 0.9 mm at 30 substeps, 5.3 cm at 240 and 0.89 m at 960, as the
-    # kick (1 - f) * 1e-4 / dt predicts (0.135, 1.08 and 4.3 m/s).
+@pytest.mark.parametrize("substeps", [30, 240])
+def test_mass_landing_on_the_plane_hops_the_same_at_any_substep_count(substeps):
+    # CS184 puts a crossing mass 1e-4 above the plane, which Verlet turns into an upward speed of
+    # (1 - friction) * 1e-4 / dt. With a fixed offset that hop grew from 0.9 mm at 30 substeps to 5.3 cm at 240
+    # and 0.89 m at 960; warpcloth scales the offset with dt (CS184's exactly at 30), so the kick stays at
+    # 0.5 * 1e-4 * 2700 = 0.135 m/s: a hop of 0.135^2 / (2 g) = 0.93 mm at every substep count.
     sc = edit(small("plane", n=1, damping=0.0), plane={"point": [0.0, 0.99, 0.0]},
-              simulation={"simulation_steps": 240})
+              simulation={"simulation_steps": substeps})
     sim = Simulator(sc, precision="float64", graph=False)
     heights = []
-    for _ in range(int(0.3 * 90 * 240)):
+    for _ in range(int(0.3 * 90 * substeps)):
         sim.step()
         heights.append(sim.positions[0, 1] - 0.99)
     heights = np.array(heights)
+    assert heights.min() > 0.0  # never below the plane
     landed = int(np.argmax(heights < 1e-3))
-    assert heights[landed:].max() < 1e-3
+    assert heights[landed:].max() < 1.2e-3
 
 
 def _masses_crossing_sphere(sc, seconds):

@@ -437,7 +437,7 @@ def test_neighbour_list_is_kept_while_valid_and_rebuilt_when_stale():
 def test_gather_kernels_and_hash_grid_stage(case):
     # CUDA and the differentiable solver use the gather kernels and (CUDA) a hash grid built every step; the CPU
     # forward solver does not. Launch them here on the CPU, in float64, against the oracle.
-    from warpcloth.kernels.collide import plane_kernel, sphere_kernel
+    from warpcloth.kernels.collide import plane_kernel, sphere_kernel, surface_offset
     from warpcloth.kernels.integrate import verlet_kernel
     from warpcloth.kernels.provot import provot_kernel
     from warpcloth.self_collision import _hash_grid_stage
@@ -460,7 +460,8 @@ def test_gather_kernels_and_hash_grid_stage(case):
     if scene.plane is not None:
         launches["plane"] = lambda src, dst, last: wp.launch(
             plane_kernel(f64), n, inputs=[n, solver.pinned, solver.vec3(*scene.plane.point),
-                                          solver.vec3(*scene.plane.normal), mat.plane_friction, last.x, src.x, src.v],
+                                          solver.vec3(*scene.plane.normal), f64(surface_offset(scene.simulation.dt)),
+                                          mat.plane_friction, last.x, src.x, src.v],
             outputs=[dst.x, dst.v], device="cpu")
     if scene.sphere is not None:
         launches["sphere"] = lambda src, dst, last: wp.launch(

@@ -17,7 +17,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.accumulate import apply_mean_kernel
-from .kernels.collide import plane_kernel, sphere_kernel
+from .kernels.collide import plane_kernel, sphere_kernel, surface_offset
 from .kernels.integrate import spring_force_kernel, verlet_kernel, verlet_update_kernel
 from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot import provot_kernel, provot_scatter_kernel
@@ -194,9 +194,10 @@ class Solver:
         if s.plane is not None:
             collide_plane = launcher(plane_kernel(dt, batched or not scatter), dim, dev)
             point, normal = self.vec3(*s.plane.point), self.vec3(*s.plane.normal)
+            offset = dt(surface_offset(self.dt))
 
             def run_plane(mat: Material, last: State, src: State, dst: State) -> None:
-                collide_plane(n, self.pinned, point, normal, mat.plane_friction, last.x, src.x, src.v, dst.x, dst.v)
+                collide_plane(n, self.pinned, point, normal, offset, mat.plane_friction, last.x, src.x, src.v, dst.x, dst.v)
 
             stages.append(("plane", run_plane))
 
