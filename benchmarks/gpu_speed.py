@@ -53,11 +53,11 @@ def frames_for(points: int) -> int:
     return max(2, min(60, int(3e7 / (points * points * 30))))
 
 
-def our_grids(sizes, device, bandwidth):
+def our_grids(sizes, device, bandwidth, modes=(False, True)):
     rows = []
     base = shipped_scene("plane")
     for points in sizes:
-        for self_collision in (False, True):
+        for self_collision in modes:
             scene = grid_scene(base, points, self_collision)
             sim = Simulator(scene, device=device, graph=True)
             per_step = time_simulator(sim, frames_for(points))
@@ -118,6 +118,8 @@ def main(argv=None) -> int:
     parser.add_argument("--newton-sizes", default="256,512")
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
+    parser.add_argument("--self-collision-only", action="store_true", help="time only the self-collision grids")
+    parser.add_argument("--no-peers", action="store_true", help="skip the batches and Newton")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -127,8 +129,10 @@ def main(argv=None) -> int:
     bandwidth = copy_bandwidth(device)
     print(f"copy bandwidth: {bandwidth:.0f} GB/s (read + write)", flush=True)
     results = {"gpu": gpu_name(), "warp": wp.__version__, "copy_bandwidth_gbs": bandwidth,
-               "grids": our_grids(sizes, device, bandwidth), "batches": batches(device),
-               "newton": newton_rows([int(s) for s in args.newton_sizes.split(",") if s], device)}
+               "grids": our_grids(sizes, device, bandwidth, (True,) if args.self_collision_only else (False, True))}
+    if not args.no_peers:
+        results["batches"] = batches(device)
+        results["newton"] = newton_rows([int(s) for s in args.newton_sizes.split(",") if s], device)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(results, f, indent=2)
