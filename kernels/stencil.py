@@ -2,7 +2,9 @@
 
 Mass ``i = y * nw + x`` anchors the spring of direction ``d`` that goes to ``(x + dx, y + dy)`` and is the far end of
 the spring of the same direction anchored at ``(x - dx, y - dy)``. Gathering both gives every spring incident to a
-mass without atomics: each spring is evaluated twice (once per end), which costs arithmetic but no write conflicts.
+mass without atomics: each spring is evaluated twice (once per end), which costs arithmetic but no write conflicts
+(CUDA, differentiable solver). The CPU forward solver scatters instead: each mass evaluates the springs it anchors,
+once, and adds the result to both ends; all six directions point to lower indices (dy < 0, or dy = 0 and dx < 0).
 """
 
 
