@@ -84,19 +84,17 @@ FLOAT32_NOTE = (
 # tests/test_hard_cases.py; see the per-scene tables).
 SCENE_NOTES = {
     "plane": (
-        "After landing (at about 0.75 s: the damping limits the fall to 1.8 m/s) the errors do not converge, "
-        "because the plane rule does not: a mass that crosses the plane is put 1e-4 above it, and its step "
-        "displacement becomes (1 - friction) (target - last), "
-        "so a mass resting less than 1e-4 above the plane is kicked upward at up to (1 - f) 1e-4 / dt: 0.135 m/s "
-        "at 30 substeps (a 1 mm hop, CS184's jitter on the plane), 1.1 m/s at 240 (5 cm), 4.3 m/s at 960 (0.9 m). "
-        "The reference bounces highest, so every error after landing is its bounce (rms = max: the flat cloth "
-        "moves as one). This is CS184's rule, reproduced faithfully, and reported as a bug of the model; until "
-        "it changes, plane contact is most plausible at few substeps. Before landing the errors fall at first "
-        "order."
+        "The flat cloth falls as one and lands at about 0.75 s (the damping limits the fall to 1.8 m/s). CS184 "
+        "puts a crossing mass 1e-4 above the plane, which Verlet turns into an upward speed of (1 - friction) "
+        "1e-4 / dt; with that offset fixed in distance the contact bounced harder at more substeps (0.9 m at 960) "
+        "and nothing converged after landing. warpcloth scales the offset with dt (CS184's 1e-4 exactly at 30 "
+        "substeps), so every run models the same contact and the errors after landing stay at the reference's "
+        "own spread (a sub-millimetre hop that is the same at every substep count). Before landing the errors "
+        "fall at first order."
     ),
     "selfCollision": (
-        "Chaotic from the first contact: the cloth's bottom edge starts on the plane (and gets the plane's "
-        "upward kick, see plane), and the falling cloth buckles and folds one way or another. Pointwise errors "
+        "Chaotic from the first contact: the cloth's bottom edge starts on the plane, and the falling cloth "
+        "buckles and folds one way or another. Pointwise errors "
         "are at the reference's spread at every time; so is the shape error late in the fall."
     ),
     "sphere": (
