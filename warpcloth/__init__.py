@@ -1,5 +1,6 @@
 """warpcloth: a differentiable CS184 mass-spring cloth simulator on NVIDIA Warp."""
 
+from .diff import FitResult, fit, loss_and_grad
 from .scene import Cloth, Plane, Scene, SceneError, SimulationSettings, Sphere, load_scene, parse_scene
 from .simulator import Simulator
 from .stability import DivergenceError, PrecisionError, scene_warnings, stable_timestep
@@ -15,6 +16,7 @@ def write_usd(path, scene, trajectory, **kwargs):
 __all__ = [
     "Cloth",
     "DivergenceError",
+    "FitResult",
     "Plane",
     "PrecisionError",
     "Scene",
@@ -22,7 +24,9 @@ __all__ = [
     "SimulationSettings",
     "Simulator",
     "Sphere",
+    "fit",
     "load_scene",
+    "loss_and_grad",
     "parse_scene",
     "scene_warnings",
     "stable_timestep",

@@ -118,6 +118,7 @@ def _bad_input(message: str) -> int:
 _FEATURE_COMMANDS: tuple[tuple[str, str], ...] = (
     (".render.cli", "add_render_command"),
     (".render.cli", "add_study_command"),
+    (".diff.cli", "add_fit_command"),
     (".cli", "add_bench_command"),
 )
 

@@ -1,0 +1,174 @@
+"""``warpcloth fit``: fit scene parameters to a target motion from the command line.
+
+    warpcloth fit SCENE --target TARGET.usda --params ks,damping [--frames F] [--out fitted.json] [--report r.json]
+
+Prints one line per accepted step, then the fitted values; writes the fitted scene (a valid scene JSON with the
+recovered values) and a JSON report. A target written by warpcloth keeps the scene that produced it, and then the
+report also gives the relative error of every fitted value against it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+
+__all__ = ["add_fit_arguments", "add_fit_command", "run_fit"]
+
+
+def add_fit_command(subparsers) -> None:
+    """Adds the ``fit`` subcommand to ``subparsers`` (the object ``add_subparsers`` returns)."""
+    p = subparsers.add_parser("fit", help="fit material parameters of a scene to a target motion",
+                              description="Fit ks, damping, density or friction of a scene so that its simulation "
+                                          "matches a target motion (a USD stage, e.g. one written by "
+                                          "'warpcloth simulate').")
+    add_fit_arguments(p)
+
+
+def add_fit_arguments(parser) -> None:
+    """Adds the arguments of ``warpcloth fit`` to ``parser`` and makes :func:`run_fit` its command."""
+    parser.add_argument("scene", help="scene JSON file (CS184 format): the starting point of the fit")
+    parser.add_argument("--target", required=True,
+                        help="target motion: a USD stage (.usda/.usd/.usdc) with one point-based mesh of the scene's "
+                             "point count, or a .npy array (F+1, N, 3)")
+    parser.add_argument("--params", default="ks,damping",
+                        help="comma-separated parameters to fit among ks, damping, density, friction, "
+                             "sphere_friction, plane_friction (default ks,damping)")
+    parser.add_argument("--frames", type=int, default=None, help="horizon in frames (default: the target's last)")
+    parser.add_argument("--initial", default=None,
+                        help="starting values overriding the scene's, e.g. ks=2500,damping=0.4")
+    parser.add_argument("--out", default=None, help="write the fitted scene JSON here")
+    parser.add_argument("--report", default=None, help="write a JSON report (values, loss, history) here")
+    parser.add_argument("--device", default="cpu", help="Warp device (default cpu)")
+    parser.add_argument("--precision", choices=("float32", "float64"), default="float32")
+    parser.add_argument("--max-iterations", type=int, default=50, help="iterations of the last stage (default 50)")
+    parser.add_argument("--time-limit", type=float, default=None, help="seconds after which no new step starts")
+    parser.add_argument("--no-curriculum", action="store_true", help="fit the full horizon from the start")
+    parser.add_argument("--truncate", default="auto",
+                        help="substeps each loss term is differentiated back through: auto (default: one frame "
+                             "for scenes with a plane), none (exact gradient), or a number")
+    parser.add_argument("--checkpoint", default="auto",
+                        help="substeps per taped segment: auto (default), sqrt, none, or a number")
+    parser.set_defaults(run=run_fit)
+
+
+def run_fit(args) -> int:
+    """Runs ``warpcloth fit``; returns the exit code (0 done, 2 bad input, 3 diverged)."""
+    import numpy as np
+
+    from ..cli import EXIT_BAD_INPUT, EXIT_OK
+    from ..scene import load_scene
+    from .fit import fit
+    from .loss import load_target
+    from .params import resolve_parameters
+
+    def bad(message: str) -> int:
+        print(f"warpcloth: error: {message}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+    scene = load_scene(args.scene)
+    for path, what in ((args.out, "--out"), (args.report, "--report")):
+        if path is not None and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            return bad(f"{what} {path}: the folder {os.path.dirname(os.path.abspath(path))} does not exist")
+    try:
+        params = resolve_parameters(scene, args.params)
+        initial = _parse_initial(args.initial)
+        checkpoint = _parse_checkpoint(args.checkpoint, "--checkpoint")
+        truncate = _parse_checkpoint(args.truncate, "--truncate")
+        if truncate == "sqrt":
+            raise ValueError("--truncate must be auto, none or a number of substeps")
+        if args.frames is not None and args.frames < 1:
+            raise ValueError(f"--frames must be >= 1, got {args.frames}")
+        truth_scene = None
+        if args.target.lower().endswith(".npy"):
+            target = load_target(np.load(args.target), scene.cloth.num_points)
+        else:
+            from ..usd import read_trajectory
+
+            trajectory = read_trajectory(args.target, num_points=scene.cloth.num_points)
+            target = load_target(trajectory, scene.cloth.num_points)
+            truth_scene = trajectory.scene  # what a stage written by warpcloth was simulated from
+    except (ValueError, OSError) as e:
+        return bad(str(e))
+
+    def show(info) -> None:
+        values = "  ".join(f"{n} {v:.6g}" for n, v in info["params"].items())
+        print(f"stage {info['stage']}/{info['stages']} ({info['frames']} frames)  step {info['iteration']:3d}  "
+              f"loss {info['loss']:.4e}  {values}  [{info['elapsed_s']:.1f} s]", flush=True)
+
+    try:
+        result = fit(scene, target, [p.name for p in params], frames=args.frames, device=args.device,
+                     precision=args.precision, initial=initial, max_iterations=args.max_iterations,
+                     time_limit=args.time_limit, curriculum=None if args.no_curriculum else "auto",
+                     checkpoint=checkpoint, truncate=truncate, progress=show)
+    except ValueError as e:
+        return bad(str(e))
+
+    report = {"scene": os.path.abspath(args.scene), "target": os.path.abspath(args.target),
+              "device": args.device, "precision": args.precision, **result.to_dict()}
+    print(f"{result.stop_reason} after {result.evaluations} rollouts in {result.wall_time:.1f} s; "
+          f"loss {result.loss:.4e} over {result.frames} frames")
+    if truth_scene is not None:
+        truth = {p.name: p.value(truth_scene) for p in params}
+        report["target_scene_values"] = truth
+        report["relative_error"] = {n: result.params[n] / truth[n] - 1.0 if truth[n] else None for n in truth}
+    for p in params:
+        line = f"  {p.name} = {result.params[p.name]:.6g} {p.unit}".rstrip()
+        line += f"  (started at {result.initial[p.name]:.6g}"
+        if truth_scene is not None:
+            line += f"; the target's scene has {truth[p.name]:.6g}"
+        print(line + ")")
+    if args.out is not None:
+        _write_json(args.out, result.scene.to_dict())
+        print(f"wrote {args.out}")
+    if args.report is not None:
+        _write_json(args.report, report)
+        print(f"wrote {args.report}")
+    return EXIT_OK
+
+
+def _parse_initial(text: str | None) -> dict[str, float]:
+    if not text:
+        return {}
+    out = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--initial expects name=value pairs separated by commas, got {item!r}")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise ValueError(f"--initial {name.strip()}: {value!r} is not a number") from None
+    return out
+
+
+def _parse_checkpoint(text: str, option: str):
+    if text in ("auto", "sqrt"):
+        return text
+    if text == "none":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"{option} must be auto, none or a number of substeps, got {text!r}") from None
+    if value < 1:
+        raise ValueError(f"{option} must be >= 1 substeps, got {value}")
+    return value
+
+
+def _write_json(path: str, data) -> None:
+    # Write beside the destination and rename over it, so a failure never leaves a half-written file.
+    fd, tmp = tempfile.mkstemp(suffix=".json", prefix=".tmp-", dir=os.path.dirname(os.path.abspath(path)))
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; give it a normal file's permissions
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise

@@ -1,0 +1,328 @@
+"""Taped rollouts of a scene: the loss against a target and its gradient w.r.t. the material, with checkpointing.
+
+A rollout of ``T`` substeps is cut into segments of ``K`` substeps. A forward pass without the tape stores the
+state at the start of every segment (a checkpoint); then, from the last segment to the first, each segment is
+replayed from its checkpoint on a tape (every stage writing its own arrays, so the tape holds every intermediate),
+the adjoint of its end state is seeded with what the later segments sent back, and the tape runs backward. Memory
+is ``T / K`` checkpoints plus one taped segment of ``K`` substeps; ``K = ceil(sqrt(T))`` makes both ``sqrt(T)``.
+The price is one extra forward pass. A rollout that fits the memory budget in one segment skips it.
+
+Truncated backpropagation (``truncate``) uses the same segments but sends no adjoint from one to the one before,
+so it needs no checkpoints: the segments run in order, each taped, differentiated and released before the next.
+
+Everything here is in the solver's terms: material fields (``ks``, ``damping`` as a fraction per substep, ``mass``
+per point, frictions), one value per copy. warpcloth/diff/grad.py maps scene parameters onto them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from ..kernels.diff_loss import squared_distance_kernel
+from ..scene import Scene
+from ..solver import Solver, State
+from ..stability import DivergenceError, check_precision
+from .loss import Target
+from .self_collision_pairs import pair_stage_of
+
+__all__ = ["MATERIAL_FIELDS", "Evaluation", "Rollout"]
+
+MATERIAL_FIELDS = ("ks", "damping", "mass", "sphere_friction", "plane_friction")
+DEFAULT_MEMORY_BUDGET = 2 * 1024**3  # bytes a taped rollout may use before "auto" checkpoints it
+
+
+class _PairsOverflow(Exception):
+    pass
+
+
+@dataclass
+class Evaluation:
+    """Loss and gradient of one rollout (one entry per copy).
+
+    Attributes:
+        loss: (copies,) mean squared distance to the target, scene units squared.
+        grad: material field -> (copies,) d loss / d field (empty without gradient).
+        steps: substeps simulated.
+        segment: substeps per taped segment (``steps`` when not checkpointed).
+        forward_s: seconds of the checkpoint pass (0 when not checkpointed).
+        taped_s: seconds replaying segments on the tape.
+        backward_s: seconds in the backward passes.
+    """
+
+    loss: np.ndarray
+    grad: dict[str, np.ndarray] = field(default_factory=dict)
+    steps: int = 0
+    segment: int = 0
+    forward_s: float = 0.0
+    taped_s: float = 0.0
+    backward_s: float = 0.0
+
+
+class Rollout:
+    """Loss and gradient of rollouts of one scene, reusing its taped buffers from call to call.
+
+    Args:
+        scene: the scene; its topology, colliders and settings are fixed, the material is given per call.
+        device: Warp device name.
+        precision: ``"float32"`` or ``"float64"``.
+        copies: cloths simulated together, each with its own material (one loss and gradient each).
+        checkpoint: substeps per taped segment; ``"auto"`` tapes the whole rollout when it fits
+            ``memory_budget`` and uses ``ceil(sqrt(steps))`` otherwise; ``"sqrt"`` always uses the latter;
+            ``None`` or ``0`` never checkpoints.
+        memory_budget: bytes of taped state ``"auto"`` allows before checkpointing.
+        truncate: if given, differentiate each loss term through at most this many substeps back (truncated
+            backpropagation: segments of ``truncate`` substeps that send no adjoint to the segment before). The
+            gradient is then an approximation, but a bounded one where the exact derivative of a long rollout
+            grows without bound (repeated contact with the plane, see warpcloth/diff/check.py).
+
+    Raises:
+        PrecisionError: float32 cannot represent the scene's motion at its substep count.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        device: str = "cpu",
+        precision: str = "float32",
+        copies: int = 1,
+        checkpoint: int | str | None = "auto",
+        memory_budget: int = DEFAULT_MEMORY_BUDGET,
+        truncate: int | None = None,
+    ):
+        wp.init()
+        if truncate is not None and truncate < 1:
+            raise ValueError(f"truncate must be >= 1 substeps or None, got {truncate}")
+        self.truncate = truncate
+        if not (checkpoint in (None, "auto", "sqrt") or (isinstance(checkpoint, int) and checkpoint >= 0)):
+            raise ValueError(f"checkpoint must be 'auto', 'sqrt', None or a number of substeps, got {checkpoint!r}")
+        self.scene = scene
+        self.solver = Solver(scene, device=device, precision=precision, copies=copies, differentiable=True)
+        check_precision(scene, precision, self.solver.grid.rest_positions)
+        self.device = self.solver.device
+        self.copies = copies
+        self.checkpoint = checkpoint
+        self.memory_budget = memory_budget
+        self.pairs = pair_stage_of(self.solver)
+        self.material = self.solver.material(requires_grad=True)
+        self._initial = self.solver.initial_state()
+        self._loss_kernel = squared_distance_kernel(self.solver.dtype)
+        with wp.ScopedDevice(self.device):
+            self._segment_loss = wp.zeros(copies, dtype=wp.float64, requires_grad=True)
+            self._seed = wp.ones(copies, dtype=wp.float64)
+        self._tape = wp.Tape()
+        self._chain: list[State] = []  # taped states of one segment, with gradients
+        self._scratch: list[list[State]] = []  # the intermediates of each taped substep
+        self._checkpoints: list[State] = []
+        self._adjoint = self.solver.new_state()  # adjoint of a segment's start, sent to the segment before it
+        self._state = self.solver.new_state()  # the forward pass steps this one in place
+        self._state_scratch = self.solver.scratch()
+        self._target_cache: tuple[Target | None, dict[int, wp.array]] = (None, {})
+
+    # --- memory -----------------------------------------------------------------------------------------------
+
+    def bytes_per_step(self) -> int:
+        """Device bytes one taped substep holds: every stage's output (x, v and their gradients) and pair lists."""
+        dim = self.copies * self.solver.num_points
+        state = 2 * dim * 3 * np.dtype(np.float32 if self.solver.precision == "float32" else np.float64).itemsize
+        total = len(self.solver.stage_names) * 2 * state
+        if self.pairs is not None:
+            total += dim * (self.pairs.max_pairs + 1) * 4
+        return total
+
+    def memory_estimate(self, steps: int) -> int:
+        """Device bytes a rollout of ``steps`` substeps with gradient holds: one taped segment and the checkpoints."""
+        seg = self.segment_length(steps)
+        checkpoints = math.ceil(steps / seg) if seg < steps else 0
+        state = 2 * self.copies * self.solver.num_points * 3 * (4 if self.solver.precision == "float32" else 8)
+        return seg * self.bytes_per_step() + checkpoints * state
+
+    def segment_length(self, steps: int) -> int:
+        """Substeps per taped segment for a rollout of ``steps`` substeps."""
+        if steps <= 0:
+            return max(steps, 1)
+        if self.truncate is not None:
+            return min(self.truncate, steps)
+        c = self.checkpoint
+        if c is None or c == 0:
+            return steps
+        if c == "sqrt" or (c == "auto" and steps * self.bytes_per_step() > self.memory_budget):
+            return math.ceil(math.sqrt(steps))
+        if c == "auto":
+            return steps
+        return min(int(c), steps)
+
+    # --- evaluation -------------------------------------------------------------------------------------------
+
+    def set_material(self, values: dict[str, float | np.ndarray]) -> None:
+        """Sets material fields (a value or one per copy); fields left out keep their values."""
+        for name, value in values.items():
+            if name not in MATERIAL_FIELDS:
+                raise KeyError(f"unknown material field {name!r} (expected one of {MATERIAL_FIELDS})")
+            array = np.broadcast_to(np.asarray(value, dtype=np.float64), (self.copies,))
+            getattr(self.material, name).assign(array)
+
+    def evaluate(self, values: dict[str, float | np.ndarray], target: Target, frames: int,
+                 grad: bool = True) -> Evaluation:
+        """Loss over ``frames`` frames against ``target`` and, with ``grad``, its gradient w.r.t. every field.
+
+        Raises:
+            DivergenceError: the rollout became non-finite.
+        """
+        if frames < 1:
+            raise ValueError(f"frames must be >= 1, got {frames}")
+        if not target.frames(frames):
+            raise ValueError(f"{target.source}: no target frame in 1..{frames}")
+        self.set_material(values)
+        for _ in range(8):
+            try:
+                return self._evaluate(target, frames, grad)
+            except _PairsOverflow:
+                self._tape.reset()
+                self.pairs.grow()  # more neighbours than listed: longer lists, and run again
+        raise RuntimeError("self-collision pair lists kept overflowing")
+
+    def trajectory(self, values: dict[str, float | np.ndarray], frames: int) -> np.ndarray:
+        """Positions after each of ``frames`` frames, without the tape.
+
+        Returns:
+            (frames + 1, copies * N, 3) float64 (frame 0 the initial state).
+        """
+        self.set_material(values)
+        steps = self.scene.simulation.simulation_steps
+        out = np.empty((frames + 1, self.copies * self.solver.num_points, 3))
+        self._copy(self._state, self._initial)
+        out[0] = self._state.x.numpy()
+        for f in range(1, frames + 1):
+            for _ in range(steps):
+                self.solver.step(self.material, self._state, self._state, self._state_scratch)
+            out[f] = self._state.x.numpy()
+        return out
+
+    def _evaluate(self, target: Target, frames: int, grad: bool) -> Evaluation:
+        solver, tape = self.solver, self._tape
+        steps_per_frame = self.scene.simulation.simulation_steps
+        total = frames * steps_per_frame
+        counted = target.frames(frames)
+        loss_at = {f * steps_per_frame: self._target_array(target, f) for f in counted}
+        weight = 1.0 / (len(counted) * solver.num_points)
+        seg = self.segment_length(total)
+        starts = list(range(0, total, seg))
+        self._ensure_chain(min(seg, total))
+        out = Evaluation(loss=np.zeros(self.copies), steps=total, segment=seg)
+        if self.pairs is not None:
+            self.pairs.reset_count()
+        if not grad:
+            return self._forward_loss(out, loss_at, weight)
+        out.grad = {name: np.zeros(self.copies) for name in MATERIAL_FIELDS}
+
+        truncated = self.truncate is not None
+        if len(starts) > 1 and not truncated:  # checkpoint pass
+            t = time.perf_counter()
+            while len(self._checkpoints) < len(starts):
+                self._checkpoints.append(solver.new_state())
+            state = self._state
+            self._copy(state, self._initial)
+            for k, start in enumerate(starts):
+                self._copy(self._checkpoints[k], state)
+                if k + 1 < len(starts):
+                    for _ in range(seg):
+                        solver.step(self.material, state, state, self._state_scratch)
+            self._check(state, starts[-1])
+            out.forward_s = time.perf_counter() - t
+
+        # Truncated segments send no adjoint back, so they run in order, each from the end of the one before.
+        for k in range(len(starts)) if truncated else reversed(range(len(starts))):
+            start, stop = starts[k], min(total, starts[k] + seg)
+            length = stop - start
+            chain = self._chain
+            t = time.perf_counter()
+            if k == 0 or len(starts) == 1:
+                self._copy(chain[0], self._initial)
+            else:
+                self._copy(chain[0], self._state if truncated else self._checkpoints[k])
+            self._segment_loss.zero_()
+            with tape:
+                for i in range(length):
+                    solver.step(self.material, chain[i], chain[i + 1], self._scratch[i])
+                    frame_target = loss_at.get(start + i + 1)
+                    if frame_target is not None:
+                        wp.launch(self._loss_kernel, len(chain[i + 1].x), device=self.device,
+                                  inputs=[weight, frame_target, chain[i + 1].x], outputs=[self._segment_loss])
+            if self.pairs is not None and self.pairs.overflowed:
+                raise _PairsOverflow()
+            if len(starts) == 1 or truncated:
+                self._check(chain[length], stop)
+            if truncated:
+                self._copy(self._state, chain[length])
+            out.loss += self._segment_loss.numpy()
+            out.taped_s += time.perf_counter() - t
+            t = time.perf_counter()
+            if k + 1 < len(starts) and not truncated:  # what the later segments send back
+                chain[length].x.grad.assign(self._adjoint.x)
+                chain[length].v.grad.assign(self._adjoint.v)
+            tape.backward(grads={self._segment_loss: self._seed})
+            if k > 0 and not truncated:
+                wp.copy(self._adjoint.x, chain[0].x.grad)
+                wp.copy(self._adjoint.v, chain[0].v.grad)
+            for name in MATERIAL_FIELDS:
+                out.grad[name] += getattr(self.material, name).grad.numpy()
+            out.backward_s += time.perf_counter() - t
+            tape.reset()
+        if not np.isfinite(out.loss).all():
+            raise DivergenceError(f"{self.scene.source}: the loss is not finite", frames)
+        return out
+
+    def _forward_loss(self, out: Evaluation, loss_at: dict[int, wp.array], weight: float) -> Evaluation:
+        # No gradient wanted: one pass in place, without the tape.
+        t = time.perf_counter()
+        state = self._state
+        self._copy(state, self._initial)
+        self._segment_loss.zero_()
+        for step in range(1, out.steps + 1):
+            self.solver.step(self.material, state, state, self._state_scratch)
+            frame_target = loss_at.get(step)
+            if frame_target is not None:
+                wp.launch(self._loss_kernel, len(state.x), device=self.device,
+                          inputs=[weight, frame_target, state.x], outputs=[self._segment_loss])
+        self._check(state, out.steps)
+        out.loss = self._segment_loss.numpy().copy()
+        out.segment = 0
+        out.forward_s = time.perf_counter() - t
+        return out
+
+    # --- helpers ----------------------------------------------------------------------------------------------
+
+    def _ensure_chain(self, length: int) -> None:
+        while len(self._chain) < length + 1:
+            self._chain.append(self.solver.new_state(requires_grad=True))
+        while len(self._scratch) < length:
+            self._scratch.append(self.solver.scratch(requires_grad=True))
+
+    def _target_array(self, target: Target, frame: int) -> wp.array:
+        cached, arrays = self._target_cache
+        if cached is not target:
+            arrays = {}
+            self._target_cache = (target, arrays)
+        if frame not in arrays:
+            arrays[frame] = wp.array(target.positions[frame], dtype=self.solver.vec3, device=self.device)
+        return arrays[frame]
+
+    def _check(self, state: State, step: int) -> None:
+        if self.pairs is not None and self.pairs.overflowed:
+            raise _PairsOverflow()
+        if not np.isfinite(state.x.numpy()).all():
+            frame = step // self.scene.simulation.simulation_steps
+            raise DivergenceError(
+                f"{self.scene.source}: the rollout diverged (non-finite positions) by frame {frame} (substep "
+                f"{step}); the material may be beyond the explicit stability limit (see warpcloth.stable_timestep)",
+                frame)
+
+    @staticmethod
+    def _copy(dst: State, src: State) -> None:
+        wp.copy(dst.x, src.x)
+        wp.copy(dst.v, src.v)
