@@ -2,23 +2,12 @@
 
 from __future__ import annotations
 
-import platform
 import subprocess
 
 from warpcloth import load_scene
+from warpcloth.machine import cpu_name  # noqa: F401  (the benchmark scripts import it from here)
 from warpcloth.scene import Scene
 from importlib.resources import files
-
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def gpu_name() -> str:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import platform
 import sys
 import time
 
@@ -25,6 +24,7 @@ import numpy as np
 import warp as wp
 
 from warpcloth import Simulator, load_scene, stable_timestep
+from warpcloth.machine import cpu_name as _cpu_name
 from warpcloth.model import build_grid
 
 SUBSTEPS = 10
@@ -79,17 +79,6 @@ def largest_stable_dt(scene, seconds: float, resolution: float, precision: str) 
         else:
             hi = mid
     return lo, hi, runs
-
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def main() -> int:

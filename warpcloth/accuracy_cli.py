@@ -10,6 +10,8 @@ import os
 import sys
 import time
 
+from .machine import cpu_name as _cpu_name
+
 __all__ = ["add_bench_arguments", "run_bench"]
 
 CS184_SCENES = ("pinned2", "pinned4", "plane", "sphere", "selfCollision")
@@ -172,16 +174,3 @@ def _command_line(args) -> list[str]:
         out += ["--jobs", str(args.jobs)]
     out += ["--out", args.out]
     return out
-
-
-def _cpu_name() -> str:
-    import platform
-
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()

@@ -1,0 +1,17 @@
+"""The name of the machine a benchmark ran on, for its report."""
+
+from __future__ import annotations
+
+import platform
+
+
+def cpu_name() -> str:
+    """The CPU model from /proc/cpuinfo, or what ``platform`` knows elsewhere."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
