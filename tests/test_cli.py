@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,10 +14,18 @@ from warpcloth.cli import main
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 
+def entry_point() -> str:
+    # The console script installed beside this interpreter (``python -m`` from the repository root would import the
+    # source folder warpcloth/, which lacks the kernels that install as warpcloth.kernels).
+    script = Path(sys.executable).with_name("warpcloth")
+    found = str(script) if script.exists() else shutil.which("warpcloth")
+    assert found, "the warpcloth console script is not installed"
+    return found
+
+
 def run_cli(*args, cwd=None):
     # A real process: checks the installed entry point's behaviour, stderr and exit code, with no traceback.
-    proc = subprocess.run([sys.executable, "-m", "warpcloth.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, timeout=300)
+    proc = subprocess.run([entry_point(), *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300)
     assert "Traceback" not in proc.stderr, proc.stderr
     return proc
 
