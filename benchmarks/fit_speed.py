@@ -70,7 +70,7 @@ def main() -> None:
     args = ap.parse_args()
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines
     wp.init()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"{os.cpu_count()} logical CPUs, load average {load:.2f} at start; warp {wp.__version__}, cpu, float32")

@@ -21,10 +21,11 @@ import warpcloth
 from warpcloth.diff import Objective, scene_with
 from warpcloth.diff.check import finite_difference_check
 
-# Horizons (frames) chosen where each scene's non-smooth stages are active (measured): pinned2/pinned4 springs
-# beyond 110% (Provot) from frame 10 and a few self-collision pairs from frame 30; sphere contact from frame ~48;
-# plane contact from frame ~66; selfCollision on the plane from frame 0 and self-contact pairs from frame 5.
-HORIZONS = {"pinned2": 30, "pinned4": 30, "sphere": 55, "plane": 70, "selfCollision": 20}
+# Horizons (frames), measured: pinned2/pinned4 have springs beyond 110% (Provot) from frame 10 and a few
+# self-collision pairs from frame 30; the sphere is reached at frame ~48 and the plane at frame 66 (landing; the
+# masses bounce after it); selfCollision stands on the plane from frame 0 and has self-contact pairs from frame 5.
+# Each scene at a horizon where its stages are active but the motion is still smooth, and at a longer one.
+HORIZONS = {"pinned2": (10, 30), "pinned4": (12, 30), "sphere": (55,), "plane": (66, 70), "selfCollision": (2, 20)}
 
 
 def scene_params(scene) -> list[str]:
@@ -40,17 +41,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default=",".join(HORIZONS))
     ap.add_argument("--steps", default="1e-3,1e-4,1e-5,1e-6,1e-7", help="relative FD steps")
-    ap.add_argument("--frames", type=int, default=None, help="override every scene's horizon")
+    ap.add_argument("--frames", type=int, default=None, help="one horizon for every scene instead of the table's")
     ap.add_argument("--json", default=None, help="also write the rows here")
     args = ap.parse_args()
     wp.config.verify_autograd_array_access = True
+    wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines
     wp.init()
     print(f"machine: {platform.processor() or platform.machine()}, {platform.system()}, warp {wp.__version__}")
     steps = [float(s) for s in args.steps.split(",")]
     rows = []
-    for name in args.scenes.split(","):
+    runs = [(name, f) for name in args.scenes.split(",") for f in ([args.frames] if args.frames else HORIZONS[name])]
+    for name, frames in runs:
         scene = warpcloth.load_scene(files("warpcloth.scenes") / f"{name}.json")
-        frames = args.frames or HORIZONS[name]
         params = scene_params(scene)
         c = scene.cloth
         truth = {"ks": 0.8 * c.ks, "damping": 1.5 * c.damping, "density": 1.2 * c.density}

@@ -63,7 +63,7 @@ def child(name: str, frames: int, checkpoint: str, device: str) -> dict:
     from warpcloth.diff import Objective
     from warpcloth.model import grid_positions
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines
     scene = _load(name)
     x0 = grid_positions(scene)
     target = {f: x0 for f in range(1, frames + 1)}  # the rest shape at every frame: any target will do
@@ -139,7 +139,7 @@ def main() -> None:
 
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines
     wp.init()
     print(f"machine: {machine()}; warp {wp.__version__}, device {args.device}, float32")
     report = {"machine": machine(), "device": args.device, "speed": [], "memory": []}
