@@ -14,6 +14,9 @@ import functools
 
 import warp as wp
 
+from warpcloth.model import BENDING_KS_SCALE
+
+from .provot import MAX_STRETCH
 from .stencil import vector_type
 
 SURFACE_OFFSET = 1e-4
@@ -73,7 +76,7 @@ def cs184_step_kernel(dtype, structural: bool, shearing: bool, bending: bool, ha
                 on = wp.static(enabled[1])
             else:
                 on = wp.static(enabled[2])
-                k = ks * dtype(0.2)
+                k = ks * dtype(BENDING_KS_SCALE)
             if on:
                 a = spring_a[s]
                 b = spring_b[s]
@@ -148,7 +151,7 @@ def cs184_step_kernel(dtype, structural: bool, shearing: bool, bending: bool, ha
             b = spring_b[s]
             d = position[b] - position[a]
             length = wp.length(d)
-            limit = dtype(1.1) * rest_length[s]
+            limit = dtype(MAX_STRETCH) * rest_length[s]
             if length > limit:
                 u = d / length
                 excess = length - limit

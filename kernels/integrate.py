@@ -22,7 +22,7 @@ import warp as wp
 
 from .stencil import DIRECTION_OFFSETS, in_grid, vector_type
 
-BENDING_KS_SCALE = 0.2
+from warpcloth.model import BENDING_KS_SCALE
 
 
 def _enabled_directions(structural: bool, shearing: bool, bending: bool) -> tuple[int, ...]:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 __all__ = ["Cloth", "Plane", "Scene", "SceneError", "SimulationSettings", "Sphere", "load_scene", "parse_scene"]
@@ -342,7 +342,3 @@ def _pins(value: Any, nw: int, nh: int, source: str) -> tuple[tuple[int, int], .
         pins.append((x, y))
     return tuple(pins)
 
-
-def replace_settings(scene: Scene, **changes: Any) -> Scene:
-    """Same as :meth:`Scene.with_simulation` but without re-validation, for internal use with checked values."""
-    return replace(scene, simulation=replace(scene.simulation, **changes))

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .render.meshes import PLANE_HALF_SIZE, grid_triangles, vertex_normals
+from .render.meshes import grid_triangles, grid_uvs, plane_quad, vertex_normals
 from .scene import Scene, SceneError, parse_scene
 
 __all__ = ["UsdTrajectory", "read_trajectory", "write_usd"]
@@ -74,7 +74,7 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
         mesh.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(*CLOTH_COLOR)]))
         st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
                                                      UsdGeom.Tokens.vertex)
-        st.Set(Vt.Vec2fArray.FromNumpy(_uvs(c.num_width_points, c.num_height_points).astype(np.float32)))
+        st.Set(Vt.Vec2fArray.FromNumpy(grid_uvs(c.num_width_points, c.num_height_points).astype(np.float32)))
         mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
         points_attr, normals_attr, extent_attr = mesh.CreatePointsAttr(), mesh.CreateNormalsAttr(), mesh.CreateExtentAttr()
         for k, frame in enumerate(traj):
@@ -90,7 +90,8 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
             sphere.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(-r, -r, -r), Gf.Vec3f(r, r, r)]))
             sphere.AddTranslateOp().Set(Gf.Vec3d(*scene.sphere.origin))
         if scene.plane is not None:
-            quad = _plane_quad(scene)
+            # The square the renderer draws, its corners in counter-clockwise order about the normal.
+            quad = plane_quad(scene.plane.point, scene.plane.normal).positions[[0, 1, 3, 2]]
             plane = UsdGeom.Mesh.Define(stage, "/World/Plane")
             plane.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(quad.astype(np.float32)))
             plane.CreateFaceVertexCountsAttr(Vt.IntArray([4]))
@@ -111,25 +112,6 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
-
-
-def _uvs(nw: int, nh: int) -> np.ndarray:
-    u = np.arange(nw) / max(nw - 1, 1)
-    v = np.arange(nh) / max(nh - 1, 1)
-    uu, vv = np.meshgrid(u, v)
-    return np.stack([uu.ravel(), vv.ravel()], axis=1)
-
-
-def _plane_quad(scene: Scene) -> np.ndarray:
-    """Four corners of a square on the plane, counter-clockwise about its normal."""
-    n = np.asarray(scene.plane.normal)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-    t = np.cross(n, helper)
-    t /= np.linalg.norm(t)
-    b = np.cross(n, t)
-    p = np.asarray(scene.plane.point)
-    h = PLANE_HALF_SIZE
-    return np.array([p - h * t - h * b, p + h * t - h * b, p + h * t + h * b, p - h * t + h * b])
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,8 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from ..model import BENDING_KS_SCALE
 from ..scene import REFERENCE_DT, Scene, parse_scene
+from ..stability import stiffness_factor
 
 __all__ = ["PARAMETER_NAMES", "Parameter", "resolve_parameters", "material_values", "scene_with"]
 
@@ -64,14 +64,14 @@ class Parameter:
     def bounds(self, scene: Scene) -> tuple[float, float]:
         """Default search interval: physical limits, and for ks and density the explicit stability limit."""
         c, dt = scene.cloth, scene.simulation.dt
-        springs = 4.0 * (c.enable_structural + c.enable_shearing + BENDING_KS_SCALE * c.enable_bending)
+        # stable_timestep(scene) >= dt  <=>  omega^2 = stiffness * ks / m <= 4 / dt^2; see warpcloth.stability
+        stiffness = stiffness_factor(scene)
         if self.key == "ks":
-            # stable_timestep(scene) >= dt  <=>  ks <= 2 m / (springs * dt^2); see warpcloth.stability
-            upper = 2.0 * c.mass_per_point / (springs * dt * dt) if springs > 0 else 1e9
+            upper = 4.0 * c.mass_per_point / (stiffness * dt * dt) if stiffness > 0 else 1e9
             return 1e-2, upper
         if self.key == "density":
             area_per_point = c.width * c.height / (c.num_width_points * c.num_height_points)
-            lower = springs * c.ks * dt * dt / (2.0 * area_per_point)
+            lower = stiffness * c.ks * dt * dt / (4.0 * area_per_point)
             return max(lower, 1e-6), 1e6
         if self.key == "damping":
             return 1e-4, 50.0

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..model import SPRING_DIRECTIONS, SPRING_KINDS
 
-__all__ = ["Mesh", "cloth_mesh", "grid_triangles", "plane_quad", "spring_pairs", "uv_sphere", "vertex_normals"]
+__all__ = ["Mesh", "cloth_mesh", "grid_triangles", "grid_uvs", "plane_quad", "spring_pairs", "uv_sphere", "vertex_normals"]
 
 # CS184 draws the sphere slightly smaller than it collides, so the cloth resting on it never dips into it on screen.
 SPHERE_DRAW_SCALE = 0.92
@@ -62,6 +62,12 @@ def grid_triangles(nw: int, nh: int) -> np.ndarray:
     return np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)]).astype(np.int32)
 
 
+def grid_uvs(nw: int, nh: int) -> np.ndarray:
+    """(nw * nh, 2) texture coordinates ``(x / (nw - 1), y / (nh - 1))`` as CS184; 0 along a single row or column."""
+    u, v = np.meshgrid(np.arange(nw) / max(nw - 1, 1), np.arange(nh) / max(nh - 1, 1))
+    return np.stack([u.ravel(), v.ravel()], axis=1)
+
+
 def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Area-weighted vertex normals: the sum of the unnormalised face normals around each vertex, normalised.
 
@@ -100,11 +106,10 @@ def cloth_mesh(positions: np.ndarray, nw: int, nh: int) -> Mesh:
     # Derivatives by finite differences on the grid: u runs along x (columns), v along y (rows).
     dp_du = np.gradient(grid, axis=1) * (nw - 1)
     dp_dv = np.gradient(grid, axis=0) * (nh - 1)
-    u, v = np.meshgrid(np.arange(nw) / (nw - 1), np.arange(nh) / (nh - 1))
     return Mesh(
         positions=p.astype(np.float32),
         normals=vertex_normals(p, triangles).astype(np.float32),
-        uvs=np.stack([u.ravel(), v.ravel()], 1).astype(np.float32),
+        uvs=grid_uvs(nw, nh).astype(np.float32),
         dp_du=dp_du.reshape(-1, 3).astype(np.float32),
         dp_dv=dp_dv.reshape(-1, 3).astype(np.float32),
         triangles=triangles,
