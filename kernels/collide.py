@@ -30,9 +30,59 @@ def surface_offset(dt: float) -> float:
 
 
 @functools.cache
+def sphere_contact_func(dtype):
+    """``contact(p, v, last, origin, radius, keep) -> (x, v)``: CS184's sphere response of one free mass.
+
+    ``p``/``v``: position and displacement after the stages before; ``last``: position before the step; ``keep``:
+    ``1 - friction``. Returns them unchanged outside the sphere. Shared by the stage kernel below and the fused
+    GPU step (kernels/grid_step.py), so both resolve contact the same way.
+    """
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def sphere_contact(p: vec3, v: vec3, last: vec3, origin: vec3, radius: dtype, keep: dtype):
+        offset = p - origin
+        dist = wp.length(offset)
+        if dist < radius and dist > dtype(0.0):
+            target = origin + offset * (radius / dist)
+            moved = (target - last) * keep
+            return last + moved, moved
+        return p, v
+
+    return sphere_contact
+
+
+@functools.cache
+def plane_contact_func(dtype):
+    """``contact(p, v, last, point, normal, offset, keep) -> (x, v)``: CS184's plane response of one free mass.
+
+    Arguments as for :func:`sphere_contact_func`; ``offset``: how far off the plane a crossing mass is left, on the
+    side it came from (see :func:`surface_offset`).
+    """
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def plane_contact(p: vec3, v: vec3, last: vec3, point: vec3, normal: vec3, offset: dtype, keep: dtype):
+        cur = wp.dot(p - point, normal)
+        prev = wp.dot(last - point, normal)
+        # A crossing (or arriving on the plane from one side) is a sign change of the signed distance.
+        if cur != dtype(0.0) and cur * prev <= dtype(0.0):
+            side = offset
+            if prev < dtype(0.0):
+                side = -side
+            target = p - normal * (cur - side)
+            moved = (target - last) * keep
+            return last + moved, moved
+        return p, v
+
+    return plane_contact
+
+
+@functools.cache
 def sphere_kernel(dtype, batched: bool = True):
     """``batched``: several copies, whose friction is looked up per mass (a division a mass; CPU copies=1 skip it)."""
     vec3 = vector_type(dtype)
+    contact = sphere_contact_func(dtype)
 
     @wp.kernel(module="unique")
     def collide_sphere(
@@ -55,17 +105,11 @@ def sphere_kernel(dtype, batched: bool = True):
         if wp.static(batched):
             copy = tid // n
         p = x_in[tid]
-        offset = p - origin
-        dist = wp.length(offset)
-        if pinned[tid - copy * n] == 0 and dist < radius and dist > dtype(0.0):
-            target = origin + offset * (radius / dist)
-            last = x_last[tid]
-            v = (target - last) * (dtype(1.0) - friction[copy])
-            x_out[tid] = last + v
-            v_out[tid] = v
-        else:
-            x_out[tid] = p
-            v_out[tid] = v_in[tid]
+        v = v_in[tid]
+        if pinned[tid - copy * n] == 0:
+            p, v = contact(p, v, x_last[tid], origin, radius, dtype(1.0) - friction[copy])
+        x_out[tid] = p
+        v_out[tid] = v
 
     return collide_sphere
 
@@ -74,6 +118,7 @@ def sphere_kernel(dtype, batched: bool = True):
 def plane_kernel(dtype, batched: bool = True):
     """``batched``: as for :func:`sphere_kernel`."""
     vec3 = vector_type(dtype)
+    contact = plane_contact_func(dtype)
 
     @wp.kernel(module="unique")
     def collide_plane(
@@ -97,20 +142,10 @@ def plane_kernel(dtype, batched: bool = True):
         if wp.static(batched):
             copy = tid // n
         p = x_in[tid]
-        last = x_last[tid]
-        cur = wp.dot(p - point, normal)
-        prev = wp.dot(last - point, normal)
-        # A crossing (or arriving on the plane from one side) is a sign change of the signed distance.
-        if pinned[tid - copy * n] == 0 and cur != dtype(0.0) and cur * prev <= dtype(0.0):
-            side = offset
-            if prev < dtype(0.0):
-                side = -side
-            target = p - normal * (cur - side)
-            v = (target - last) * (dtype(1.0) - friction[copy])
-            x_out[tid] = last + v
-            v_out[tid] = v
-        else:
-            x_out[tid] = p
-            v_out[tid] = v_in[tid]
+        v = v_in[tid]
+        if pinned[tid - copy * n] == 0:
+            p, v = contact(p, v, x_last[tid], point, normal, offset, dtype(1.0) - friction[copy])
+        x_out[tid] = p
+        v_out[tid] = v
 
     return collide_plane
