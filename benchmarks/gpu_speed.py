@@ -53,20 +53,29 @@ def frames_for(points: int) -> int:
     return max(2, min(60, int(3e7 / (points * points * 30))))
 
 
-def our_grids(sizes, device, bandwidth, modes=(False, True)):
+def our_grids(sizes, device, bandwidth, modes=(False, True), cloths=("plane",)):
+    """Each grid size with and without self-collision; without it, also one kernel per stage (the in-run baseline).
+
+    ``cloths``: shipped scenes whose cloth to scale; ``plane`` is a flat cloth (uniform rest lengths, no pins),
+    ``selfCollision`` a vertical one (rest lengths read per spring, see kernels/grid_step.py).
+    """
     rows = []
-    base = shipped_scene("plane")
-    for points in sizes:
-        for self_collision in modes:
-            scene = grid_scene(base, points, self_collision)
-            sim = Simulator(scene, device=device, graph=True)
-            per_step = time_simulator(sim, frames_for(points))
-            floor = points * points * FLOOR_BYTES_PER_MASS / (bandwidth * 1e9)
-            rows.append({"grid": points, "self_collision": self_collision, "stages": sim.solver.stage_names,
-                         "ms_per_step": per_step * 1e3, "floor_ms": floor * 1e3, "x_floor": per_step / floor,
-                         "sim_s_per_wall_s": scene.simulation.dt / per_step})
-            print(f"  warpcloth {points}x{points} self_collision={self_collision}: {per_step * 1e3:.4f} ms/step, "
-                  f"{per_step / floor:.1f}x the bandwidth floor", flush=True)
+    for cloth in cloths:
+        base = shipped_scene(cloth)
+        for points in sizes:
+            for self_collision in modes:
+                scene = grid_scene(base, points, self_collision)
+                for grid_passes in ((True, False) if not self_collision else (True,)):
+                    sim = Simulator(scene, device=device, graph=True, grid_passes=grid_passes)
+                    per_step = time_simulator(sim, frames_for(points))
+                    floor = points * points * FLOOR_BYTES_PER_MASS / (bandwidth * 1e9)
+                    rows.append({"cloth": cloth, "grid": points, "self_collision": self_collision,
+                                 "grid_passes": grid_passes, "stages": sim.solver.stage_names,
+                                 "ms_per_step": per_step * 1e3, "floor_ms": floor * 1e3, "x_floor": per_step / floor,
+                                 "sim_s_per_wall_s": scene.simulation.dt / per_step})
+                    print(f"  warpcloth {cloth} {points}x{points} self_collision={self_collision} "
+                          f"{' | '.join(sim.solver.stage_names)}: {per_step * 1e3:.4f} ms/step, "
+                          f"{per_step / floor:.1f}x the bandwidth floor", flush=True)
     return rows
 
 
@@ -120,6 +129,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     parser.add_argument("--self-collision-only", action="store_true", help="time only the self-collision grids")
     parser.add_argument("--no-peers", action="store_true", help="skip the batches and Newton")
+    parser.add_argument("--cloths", default="plane", help="shipped scenes whose cloth to scale, e.g. plane,selfCollision")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -129,7 +139,8 @@ def main(argv=None) -> int:
     bandwidth = copy_bandwidth(device)
     print(f"copy bandwidth: {bandwidth:.0f} GB/s (read + write)", flush=True)
     results = {"gpu": gpu_name(), "warp": wp.__version__, "copy_bandwidth_gbs": bandwidth,
-               "grids": our_grids(sizes, device, bandwidth, (True,) if args.self_collision_only else (False, True))}
+               "grids": our_grids(sizes, device, bandwidth, (True,) if args.self_collision_only else (False, True),
+                                  tuple(args.cloths.split(",")))}
     if not args.no_peers:
         results["batches"] = batches(device)
         results["newton"] = newton_rows([int(s) for s in args.newton_sizes.split(",") if s], device)

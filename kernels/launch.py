@@ -34,12 +34,16 @@ class CachedLaunch:
 
 
 class PlainLaunch:
-    """The same call as :class:`CachedLaunch` through plain ``wp.launch`` (what the tape records)."""
+    """The same call as :class:`CachedLaunch` through plain ``wp.launch`` (what the tape records).
 
-    def __init__(self, kernel, dim, device):
+    ``block_dim``: threads per CUDA block (Warp's default 256); the GPU pass benchmark varies it.
+    """
+
+    def __init__(self, kernel, dim, device, block_dim: int = 256):
         self.kernel = kernel
         self.dim = dim
         self.device = device
+        self.block_dim = block_dim
 
     def __call__(self, *args) -> None:
-        wp.launch(self.kernel, self.dim, inputs=list(args), device=self.device)
+        wp.launch(self.kernel, self.dim, inputs=list(args), device=self.device, block_dim=self.block_dim)

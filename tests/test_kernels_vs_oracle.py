@@ -306,9 +306,10 @@ def oracle_rollout(case: str, steps: int, copies: int = 1) -> np.ndarray:
     return np.concatenate(out, axis=1)
 
 
-def warp_rollout(case: str, steps: int, precision: str, copies: int = 1) -> np.ndarray:
+def warp_rollout(case: str, steps: int, precision: str, copies: int = 1, grid_passes: bool | None = None
+                 ) -> np.ndarray:
     scene = variant(case)
-    solver = Solver(scene, device="cpu", precision=precision, copies=copies)
+    solver = Solver(scene, device="cpu", precision=precision, copies=copies, grid_passes=grid_passes)
     mat = material_for(solver, copy_scenes(scene, copies)) if copies > 1 else solver.material()
     x, x_last = perturbed_start(scene)
     state = state_of(solver, np.tile(x, (copies, 1)), np.tile(x - x_last, (copies, 1)))
@@ -334,6 +335,38 @@ def test_rollout_float64(case, steps):
     got = warp_rollout(case, steps, "float64")
     want = oracle_rollout(case, steps)
     np.testing.assert_allclose(got, want, rtol=0, atol=F64_ATOL)
+
+
+# The two-pass step CUDA uses (kernels/grid_step.py), run on the CPU: without self-collision the colliders join the
+# Verlet pass; a horizontal cloth takes the uniform rest lengths, a vertical one (selfCollision) reads them; pins or
+# none; a batch of copies with different materials.
+GRID_PASS_CASES = [
+    ("sphere+plane:small12:no-self-collision", 40, 1),
+    ("sphere+plane:small12", 20, 1),
+    ("pinned4:small16:no-self-collision", 40, 1),
+    ("selfCollision:small14:no-self-collision", 40, 1),
+    ("plane:small12:no-self-collision", 40, 1),
+    ("sphere+plane:small12:no-self-collision", 20, 3),
+]
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("case,steps,copies", GRID_PASS_CASES)
+def test_grid_passes_rollout(case, steps, copies, precision):
+    steps = steps if precision == "float64" else min(steps, 10)  # float32: see F32_ROLLOUT_ATOL
+    got = warp_rollout(case, steps, precision, copies=copies, grid_passes=True)
+    want = oracle_rollout(case, steps, copies=copies)
+    np.testing.assert_allclose(got, want, rtol=0, atol=F64_ATOL if precision == "float64" else F32_ROLLOUT_ATOL)
+
+
+def test_grid_passes_fuse_only_what_the_scene_allows():
+    names = {case: Solver(variant(case), device="cpu", grid_passes=True).stage_names
+             for case in ("sphere+plane:small12:no-self-collision", "sphere+plane:small12", "pinned2:no-self-collision")}
+    assert names == {
+        "sphere+plane:small12:no-self-collision": ["verlet+plane+sphere", "provot"],
+        "sphere+plane:small12": ["verlet", "self_collision", "plane", "sphere", "provot"],
+        "pinned2:no-self-collision": ["verlet", "provot"],
+    }
 
 
 def test_rollout_float64_batched():
@@ -487,3 +520,17 @@ def test_neighbour_list_first_build_for_a_tiny_cloth():
     want = oracle.self_collision(scene, x)
     assert not np.array_equal(want, x)
     np.testing.assert_allclose(dst.x.numpy(), want, rtol=0, atol=F64_ATOL)
+
+
+def test_grid_passes_take_rest_lengths_as_numbers_only_where_they_are_uniform():
+    from warpcloth.grid_passes import GridPasses
+
+    flat = Solver(variant("pinned2"), device="cpu", grid_passes=True)
+    vertical = Solver(variant("selfCollision"), device="cpu", grid_passes=True)
+    per_direction = [GridPasses(s, True, True, True, False) for s in (flat, vertical)]
+    assert per_direction[0].uniform_rest and not per_direction[1].uniform_rest
+    spacing = 1.0 / 49.0
+    np.testing.assert_allclose(np.array(per_direction[0].rest_uniform),
+                               spacing * np.array([1, 1, np.sqrt(2), np.sqrt(2), 2, 2]), rtol=1e-6)
+    with pytest.raises(ValueError, match="forward-only"):
+        Solver(variant("pinned2"), device="cpu", differentiable=True, grid_passes=True)

@@ -27,6 +27,7 @@ class Simulator:
             ``{"ks": [500, 5000, 50000]}``; keys among ``ks``, ``density``, ``damping`` (percent, as in the scene),
             ``sphere_friction``, ``plane_friction``; each a list of K values (a key left out keeps the scene's).
             Positions and rollouts then have a leading copy axis.
+        grid_passes: step in two fused passes (see :class:`~warpcloth.solver.Solver`); ``None``: on CUDA.
 
     Raises:
         PrecisionError: float32 cannot represent the scene's motion at its substep count.
@@ -39,11 +40,13 @@ class Simulator:
         precision: str = "float32",
         graph: bool | None = None,
         variants: dict[str, Sequence[float]] | None = None,
+        grid_passes: bool | None = None,
     ):
         wp.init()
         self.scene = scene
         self.copies = _count_variants(variants)
-        self.solver = Solver(scene, device=device, precision=precision, copies=self.copies or 1)
+        self.solver = Solver(scene, device=device, precision=precision, copies=self.copies or 1,
+                             grid_passes=grid_passes)
         check_precision(scene, precision, self.solver.grid.rest_positions)
         self.device = self.solver.device
         self.material = self.solver.material(**_material_values(scene, variants or {}))

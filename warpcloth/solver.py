@@ -25,6 +25,7 @@ from .kernels.stencil import vector_type
 
 from .model import ClothGrid, build_grid
 from .scene import Scene
+from .grid_passes import GridPasses
 from .self_collision import make_self_collision_stage
 
 __all__ = ["Material", "State", "Solver", "PRECISIONS"]
@@ -74,10 +75,18 @@ class Solver:
         copies: number of cloth copies simulated together.
         differentiable: build stages whose launches the tape can differentiate (the self-collision neighbour
             search then runs outside the differentiated path, over listed candidate pairs).
+        grid_passes: step in two fused gather passes (kernels/grid_step.py) instead of one kernel per stage.
+            ``None`` (the default): on CUDA when not differentiable, where it moves less than half the bytes.
     """
 
     def __init__(
-        self, scene: Scene, device: str = "cpu", precision: str = "float32", copies: int = 1, differentiable: bool = False
+        self,
+        scene: Scene,
+        device: str = "cpu",
+        precision: str = "float32",
+        copies: int = 1,
+        differentiable: bool = False,
+        grid_passes: bool | None = None,
     ):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
@@ -90,6 +99,9 @@ class Solver:
         self.vec3 = vector_type(self.dtype)
         self.copies = copies
         self.differentiable = differentiable
+        self.grid_passes = (self.device.is_cuda and not differentiable) if grid_passes is None else grid_passes
+        if self.grid_passes and differentiable:
+            raise ValueError("grid_passes=True is a forward-only solver; the differentiable one runs stage by stage")
         self.grid: ClothGrid = build_grid(scene)
         self.num_points = self.grid.num_points
         c = scene.cloth
@@ -163,12 +175,17 @@ class Solver:
         stages: list[tuple[str, Callable]] = []
         # The CPU forward solver evaluates each spring once (atomics are cheap and ordered on one CPU thread) and
         # replays recorded launches; CUDA and the tape get the gather kernels through plain launches.
-        scatter = dev.is_cpu and not self.differentiable
+        scatter = dev.is_cpu and not self.differentiable and not self.grid_passes
         launcher = CachedLaunch if scatter else PlainLaunch
         dt_step = dt(self.dt)
 
         batched = self.copies > 1
-        if scatter:
+        # Two fused passes: the colliders join the Verlet pass unless the self-collision comes between them.
+        collide_in_verlet = self.grid_passes and not s.self_collision_active
+        if self.grid_passes:
+            grid = GridPasses(self, structural, shearing, bending, collide_in_verlet)
+            stages.append((grid.verlet_name, grid.run_verlet))
+        elif scatter:
             spring_forces = launcher(spring_force_kernel(dt, structural, shearing, bending), self.copies * g.nh, dev)
             integrate = launcher(verlet_update_kernel(dt, batched), dim, dev)
             force = wp.zeros(dim, dtype=self.vec3, device=dev)
@@ -185,13 +202,14 @@ class Solver:
                 verlet(g.nw, g.nh, self.rest_length, self.pinned, mat.ks, mat.damping, mat.mass, self.gravity,
                        dt_step, src.x, src.v, dst.x, dst.v)
 
-        stages.append(("verlet", run_verlet))
+        if not self.grid_passes:
+            stages.append(("verlet", run_verlet))
 
         if s.self_collision_active:
             stages.append(("self_collision", make_self_collision_stage(self, differentiable=self.differentiable)))
 
         # CS184 order: the plane before the sphere where a scene has both.
-        if s.plane is not None:
+        if s.plane is not None and not collide_in_verlet:
             collide_plane = launcher(plane_kernel(dt, batched or not scatter), dim, dev)
             point, normal = self.vec3(*s.plane.point), self.vec3(*s.plane.normal)
             offset = dt(surface_offset(self.dt))
@@ -201,7 +219,7 @@ class Solver:
 
             stages.append(("plane", run_plane))
 
-        if s.sphere is not None:
+        if s.sphere is not None and not collide_in_verlet:
             collide_sphere = launcher(sphere_kernel(dt, batched or not scatter), dim, dev)
             origin, radius = self.vec3(*s.sphere.origin), dt(s.sphere.radius)
 
@@ -211,7 +229,9 @@ class Solver:
 
             stages.append(("sphere", run_sphere))
 
-        if scatter:
+        if self.grid_passes:
+            run_provot = grid.run_provot
+        elif scatter:
             corrections = launcher(provot_scatter_kernel(dt), self.copies * g.nh, dev)
             apply_mean = launcher(apply_mean_kernel(dt), dim, dev)
             acc = wp.zeros(dim, dtype=wp.types.vector(4, dt), device=dev)

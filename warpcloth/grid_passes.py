@@ -1,0 +1,76 @@
+"""The solver's two-pass form of a step (kernels/grid_step.py): what the scene lets it specialise, and its launches.
+
+The CUDA forward solver uses it by default (``Solver(grid_passes=None)``); the CPU can run it too (tests compare it
+with the stage-by-stage step), though there the scatter kernels are faster.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .kernels.collide import surface_offset
+from .kernels.integrate import _enabled_directions
+from .kernels.grid_step import grid_provot_kernel, grid_verlet_kernel, vec6
+from .kernels.launch import PlainLaunch
+
+# Rest lengths of one direction that differ by less than this fraction of their mean are taken as equal: a flat
+# grid's differ only by the rounding of its positions (~1e-16), a vertical CS184 cloth's by ~1e-3 (its z offsets).
+UNIFORM_REST_TOLERANCE = 1e-12
+
+
+def uniform_rest_lengths(rest_length: np.ndarray, has_spring: np.ndarray) -> np.ndarray | None:
+    """The six per-direction rest lengths if every spring of each direction has the same one, else ``None``."""
+    per_direction = np.zeros(6)
+    for d in range(6):
+        lengths = rest_length[d, has_spring[d]]
+        if lengths.size == 0:
+            continue
+        mean = float(lengths.mean())
+        if np.abs(lengths - mean).max() > UNIFORM_REST_TOLERANCE * mean:
+            return None
+        per_direction[d] = mean
+    return per_direction
+
+
+class GridPasses:
+    """The Verlet pass (named ``verlet``, ``verlet+plane``, ... after what it fuses) and the Provot pass of a solver.
+
+    Args:
+        solver: the :class:`~warpcloth.solver.Solver` whose grid, pins and colliders to use.
+        structural, shearing, bending: the enabled spring types.
+        collide: resolve the plane and the sphere in the Verlet pass (when no self-collision comes between).
+    """
+
+    def __init__(self, solver, structural: bool, shearing: bool, bending: bool, collide: bool):
+        g, s, dtype, dev = solver.grid, solver.scene, solver.dtype, solver.device
+        self.solver = solver
+        uniform = uniform_rest_lengths(g.rest_length, g.has_spring)
+        self.uniform_rest = uniform is not None
+        self.rest_uniform = vec6(dtype)(*(uniform if uniform is not None else np.zeros(6)))
+        self.has_pins = bool(g.pinned.any())
+        self.plane = collide and s.plane is not None
+        self.sphere = collide and s.sphere is not None
+        self.verlet_name = "+".join(["verlet"] + (["plane"] if self.plane else []) + (["sphere"] if self.sphere else []))
+        dim = solver.copies * g.num_points
+        directions = _enabled_directions(structural, shearing, bending)
+        self._verlet = PlainLaunch(
+            grid_verlet_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere), dim, dev)
+        self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins), dim, dev)
+        vec3 = solver.vec3
+        zero = vec3(0.0, 0.0, 0.0)
+        self._plane_args = ((vec3(*s.plane.point), vec3(*s.plane.normal), dtype(surface_offset(solver.dt)))
+                            if s.plane is not None else (zero, zero, dtype(0.0)))
+        self._sphere_args = ((vec3(*s.sphere.origin), dtype(s.sphere.radius)) if s.sphere is not None
+                             else (zero, dtype(0.0)))
+        self._dt = dtype(solver.dt)
+
+    def run_verlet(self, mat, last, src, dst) -> None:
+        sv, g = self.solver, self.solver.grid
+        self._verlet(g.nw, g.nh, sv.rest_length, self.rest_uniform, sv.pinned, mat.ks, mat.damping, mat.mass,
+                     sv.gravity, self._dt, *self._plane_args, mat.plane_friction, *self._sphere_args,
+                     mat.sphere_friction, src.x, src.v, dst.x, dst.v)
+
+    def run_provot(self, mat, last, src, dst) -> None:
+        sv, g = self.solver, self.solver.grid
+        self._provot(g.nw, g.nh, sv.rest_length, self.rest_uniform, sv.pinned, src.x, src.v, dst.x, dst.v)
