@@ -1,4 +1,4 @@
-"""The step of a regular cloth grid in two gather passes over the masses (CUDA forward solver).
+"""The gather kernels of a regular cloth grid: a step in two passes over the masses (CUDA, differentiable solver).
 
 A step must see every mass's new position before Provot can compare spring lengths, so it takes at least two
 passes: ``grid_verlet_kernel`` (gravity, springs, Verlet and, where the scene has them and no self-collision comes
@@ -15,8 +15,10 @@ needs:
 
 The springs are gathered per mass: each mass evaluates the (up to twelve) springs it touches, so every spring is
 evaluated twice, once per end, without atomics (deterministic). Provot moves each free mass by the mean of its
-springs' corrections (see kernels/provot.py for why the mean). Written for batches: thread ``tid`` is mass
-``tid % N`` of copy ``tid // N``, with material values per copy.
+springs' corrections (see kernels/provot.py for why the mean). The differentiable solver runs the same kernels
+stage by stage (colliders in their own launches, see warpcloth/solver.py), so that each stage's gradient can be
+checked alone. Written for batches: thread ``tid`` is mass ``tid % N`` of copy ``tid // N``, with material values
+per copy.
 """
 
 

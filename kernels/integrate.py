@@ -1,12 +1,11 @@
-"""Spring forces, gravity and the CS184 Verlet step.
+"""Spring forces, gravity and the CS184 Verlet step: the CPU forward solver's kernels, and what all forms share.
 
-Two forms of the same step. ``verlet_kernel`` gathers: each mass evaluates the (up to twelve) springs it touches and
-integrates, in one kernel without atomics, so every spring is evaluated twice (once per end); it is deterministic on
-the GPU and is what CUDA and the differentiable solver use. The CPU forward solver evaluates each spring once:
-``spring_force_kernel`` adds its Hooke force to both ends with atomics (on the CPU the threads of a launch run one
-after the other, so the sums are deterministic there too), then ``verlet_update_kernel`` integrates. That halves the
-square roots and divisions, which dominate this stage on one CPU core (measured 70 us against 120 us per step at
-50 x 50).
+The CPU forward solver evaluates each spring once: ``spring_force_kernel`` adds its Hooke force to both ends with
+atomics (on the CPU the threads of a launch run one after the other, so the sums are deterministic there too), then
+``verlet_update_kernel`` integrates. CUDA and the differentiable solver gather instead (kernels/grid_step.py): each
+mass evaluates the (up to twelve) springs it touches, so every spring is evaluated twice, without atomics. Once per
+spring halves the square roots and divisions, which dominate this stage on one CPU core (measured 70 us against
+120 us per step at 50 x 50).
 
 The state carries the per-step displacement ``v = x - x_last`` instead of ``x_last``. CS184 writes
 ``x_new = x + (1 - d) * (x - x_last) + a * dt^2``; in float32 with positions near 1 both the difference
@@ -25,7 +24,7 @@ from .stencil import DIRECTION_OFFSETS, in_grid, vector_type
 from warpcloth.model import BENDING_KS_SCALE
 
 
-def _enabled_directions(structural: bool, shearing: bool, bending: bool) -> tuple[int, ...]:
+def enabled_directions(structural: bool, shearing: bool, bending: bool) -> tuple[int, ...]:
     kinds = (structural, structural, shearing, shearing, bending, bending)
     return tuple(d for d in range(6) if kinds[d])
 
@@ -50,64 +49,6 @@ def hooke_func(dtype):
 
 
 @functools.cache
-def verlet_kernel(dtype, structural: bool, shearing: bool, bending: bool):
-    """Kernel computing gravity + enabled spring forces and one Verlet step, over ``K * N`` masses (K copies)."""
-    vec3 = vector_type(dtype)
-    enabled = _enabled_directions(structural, shearing, bending)
-    scales = KS_SCALES
-    hooke = hooke_func(dtype)
-
-    @wp.kernel(module="unique")
-    def verlet(
-        # Model:
-        nw: int,
-        nh: int,
-        rest_length: wp.array2d(dtype=dtype),
-        pinned: wp.array(dtype=wp.int32),
-        ks: wp.array(dtype=dtype),
-        damping: wp.array(dtype=dtype),
-        mass: wp.array(dtype=dtype),
-        gravity: vec3,
-        dt: dtype,
-        # State in:
-        x_in: wp.array(dtype=vec3),
-        v_in: wp.array(dtype=vec3),
-        # Out:
-        x_out: wp.array(dtype=vec3),
-        v_out: wp.array(dtype=vec3),
-    ):
-        tid = wp.tid()
-        n = nw * nh
-        copy = tid // n
-        i = tid - copy * n
-        if pinned[i] != 0:
-            x_out[tid] = x_in[tid]
-            v_out[tid] = vec3(dtype(0.0))
-            return
-        px = i % nw
-        py = i // nw
-        xi = x_in[tid]
-        m = mass[copy]
-        k = ks[copy]
-        f = gravity * m
-        for s in range(wp.static(len(enabled))):
-            d = wp.static(enabled[s])
-            dx = wp.static(DIRECTION_OFFSETS[enabled[s]][0])
-            dy = wp.static(DIRECTION_OFFSETS[enabled[s]][1])
-            kd = k * dtype(wp.static(scales[enabled[s]]))
-            if in_grid(px + dx, py + dy, nw, nh):  # i anchors the spring towards (px+dx, py+dy)
-                f += hooke(xi, x_in[tid + dy * nw + dx], rest_length[d, i], kd)
-            if in_grid(px - dx, py - dy, nw, nh):  # i is the far end of the spring anchored at (px-dx, py-dy)
-                f += hooke(xi, x_in[tid - dy * nw - dx], rest_length[d, i - dy * nw - dx], kd)
-        # Sum the small terms first: they are far below the scale of x.
-        v_new = (dtype(1.0) - damping[copy]) * v_in[tid] + f * (dt * dt / m)
-        x_out[tid] = xi + v_new
-        v_out[tid] = v_new
-
-    return verlet
-
-
-@functools.cache
 def spring_force_kernel(dtype, structural: bool, shearing: bool, bending: bool):
     """Kernel adding the Hooke force of every enabled spring to both of its ends; one thread per grid row.
 
@@ -116,7 +57,7 @@ def spring_force_kernel(dtype, structural: bool, shearing: bool, bending: bool):
     thread walks its row, which spares the divisions that recover (x, y) from a mass index (CPU forward solver).
     """
     vec3 = vector_type(dtype)
-    enabled = _enabled_directions(structural, shearing, bending)
+    enabled = enabled_directions(structural, shearing, bending)
     hooke = hooke_func(dtype)
 
     @wp.kernel(module="unique")

@@ -6,10 +6,10 @@ The mean, not the sum: a mass pulled by several over-stretched springs at once w
 pinned2 the summed form diverges. One pass of the mean form does not clamp every spring exactly to 1.1 * rest; the
 tests measure how far it stays. All springs are constrained, enabled or not, as in CS184.
 
-Two forms, as for the spring forces (see kernels/integrate.py): ``provot_kernel`` gathers per mass (CUDA and the
-differentiable solver); the CPU forward solver visits each spring once with ``provot_scatter_kernel``, adds its
-corrections and counts to both ends, and applies the means with kernels/accumulate.py (47 us against 100 us per
-step at 50 x 50 on one CPU core).
+Two forms, as for the spring forces (see kernels/integrate.py): ``grid_provot_kernel`` (kernels/grid_step.py)
+gathers per mass (CUDA and the differentiable solver); the CPU forward solver visits each spring once with
+``provot_scatter_kernel``, adds its corrections and counts to both ends, and applies the means with
+kernels/accumulate.py (47 us against 100 us per step at 50 x 50 on one CPU core).
 """
 
 
@@ -35,75 +35,11 @@ def share_func(dtype):
 
 
 @functools.cache
-def provot_kernel(dtype):
-    vec3 = vector_type(dtype)
-
-    @wp.func
-    def correction(xi: vec3, xj: vec3, rest: dtype, share: dtype):
-        # Moves i towards j by its share of the excess length beyond MAX_STRETCH * rest; zero if not over-stretched.
-        d = xj - xi
-        length = wp.length(d)
-        limit = dtype(MAX_STRETCH) * rest
-        if length > limit:
-            return d * (share * (length - limit) / length)
-        return vec3(dtype(0.0))
-
-    share_of = share_func(dtype)
-
-    @wp.kernel(module="unique")
-    def provot(
-        # Model:
-        nw: int,
-        nh: int,
-        rest_length: wp.array2d(dtype=dtype),
-        pinned: wp.array(dtype=wp.int32),
-        # State in:
-        x_in: wp.array(dtype=vec3),
-        v_in: wp.array(dtype=vec3),
-        # Out:
-        x_out: wp.array(dtype=vec3),
-        v_out: wp.array(dtype=vec3),
-    ):
-        tid = wp.tid()
-        n = nw * nh
-        i = tid - (tid // n) * n
-        xi = x_in[tid]
-        total = vec3(dtype(0.0))
-        count = int(0)
-        if pinned[i] == 0:
-            px = i % nw
-            py = i // nw
-            for d in range(wp.static(len(DIRECTION_OFFSETS))):
-                dx = wp.static(DIRECTION_OFFSETS[d][0])
-                dy = wp.static(DIRECTION_OFFSETS[d][1])
-                for sign in range(2):
-                    s = 1 - 2 * sign  # +1: i anchors the spring; -1: i is its far end
-                    if in_grid(px + s * dx, py + s * dy, nw, nh):
-                        j = i + s * (dy * nw + dx)
-                        anchor = i
-                        if s < 0:
-                            anchor = j
-                        c = correction(xi, x_in[tid + j - i], rest_length[d, anchor], share_of(pinned[j]))
-                        if wp.length_sq(c) > dtype(0.0):
-                            total += c
-                            count += 1
-        if count > 0:
-            delta = total / dtype(count)
-            x_out[tid] = xi + delta
-            v_out[tid] = v_in[tid] + delta
-        else:
-            x_out[tid] = xi
-            v_out[tid] = v_in[tid]
-
-    return provot
-
-
-@functools.cache
 def provot_scatter_kernel(dtype):
     """Kernel adding each over-stretched spring's corrections to its free ends; one thread per grid row.
 
     Launched over ``K * nh`` rows (K copies). ``acc_out`` (xyz: summed correction, w: count) must start at zero;
-    kernels/accumulate.py turns it into the mean. Each correction is computed as in :func:`provot_kernel`, bit for
+    kernels/accumulate.py turns it into the mean. Each correction is computed as in :func:`~kernels.grid_step.grid_provot_kernel`, bit for
     bit; only the order of the sums differs.
     """
     vec3 = vector_type(dtype)

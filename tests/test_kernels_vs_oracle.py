@@ -468,43 +468,23 @@ def test_neighbour_list_is_kept_while_valid_and_rebuilt_when_stale():
 
 @pytest.mark.parametrize("case", ["sphere+plane", "pinned2:small20:pins", "selfCollision"])
 def test_gather_kernels_and_hash_grid_stage(case):
-    # CUDA and the differentiable solver use the gather kernels and (CUDA) a hash grid built every step; the CPU
-    # forward solver does not. Launch them here on the CPU, in float64, against the oracle.
-    from warpcloth.kernels.collide import plane_kernel, sphere_kernel, surface_offset
-    from warpcloth.kernels.integrate import verlet_kernel
-    from warpcloth.kernels.provot import provot_kernel
+    # CUDA and the differentiable solver use the gather kernels (kernels/grid_step.py) and (CUDA) a hash grid built
+    # every step; the CPU forward solver does not. Run them here on the CPU, stage by stage (the differentiable
+    # solver's stages, the hash grid for the self-collision), in float64, against the oracle.
     from warpcloth.self_collision import _hash_grid_stage
 
-    scene = variant(case)
-    solver = Solver(scene, device="cpu", precision="float64")
-    g, f64, n = solver.grid, wp.float64, solver.num_points
+    solver = Solver(variant(case), device="cpu", precision="float64", differentiable=True)
     mat = solver.material()
-    c = scene.cloth
-    launches = {
-        "verlet": lambda src, dst, last: wp.launch(
-            verlet_kernel(f64, c.enable_structural, c.enable_shearing, c.enable_bending), n,
-            inputs=[g.nw, g.nh, solver.rest_length, solver.pinned, mat.ks, mat.damping, mat.mass, solver.gravity,
-                    f64(solver.dt), src.x, src.v], outputs=[dst.x, dst.v], device="cpu"),
-        "self_collision": lambda src, dst, last: _hash_grid_stage(solver)(mat, last, src, dst),
-        "provot": lambda src, dst, last: wp.launch(
-            provot_kernel(f64), n, inputs=[g.nw, g.nh, solver.rest_length, solver.pinned, src.x, src.v],
-            outputs=[dst.x, dst.v], device="cpu"),
-    }
-    if scene.plane is not None:
-        launches["plane"] = lambda src, dst, last: wp.launch(
-            plane_kernel(f64), n, inputs=[n, solver.pinned, solver.vec3(*scene.plane.point),
-                                          solver.vec3(*scene.plane.normal), f64(surface_offset(scene.simulation.dt)),
-                                          mat.plane_friction, last.x, src.x, src.v],
-            outputs=[dst.x, dst.v], device="cpu")
-    if scene.sphere is not None:
-        launches["sphere"] = lambda src, dst, last: wp.launch(
-            sphere_kernel(f64), n, inputs=[n, solver.pinned, solver.vec3(*scene.sphere.origin),
-                                           f64(scene.sphere.radius), mat.sphere_friction, last.x, src.x, src.v],
-            outputs=[dst.x, dst.v], device="cpu")
-    for stage, launch in launches.items():
+    hash_grid = _hash_grid_stage(solver)
+    assert solver.stage_names[0] == "verlet" and solver.stage_names[-1] == "provot"
+    for stage in solver.stage_names:
         last, x, v, want, _ = stage_case(case, stage)
         dst = solver.new_state()
-        launch(state_of(solver, x, v), dst, state_of(solver, last, np.zeros_like(last)))
+        src, before = state_of(solver, x, v), state_of(solver, last, np.zeros_like(last))
+        if stage == "self_collision":
+            hash_grid(mat, before, src, dst)
+        else:
+            solver.run_stage(stage, mat, before, src, dst)
         np.testing.assert_allclose(dst.x.numpy(), want, rtol=0, atol=F64_ATOL, err_msg=stage)
 
 

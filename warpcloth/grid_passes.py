@@ -10,7 +10,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.collide import surface_offset
-from .kernels.integrate import _enabled_directions
+from .kernels.integrate import enabled_directions
 from .kernels.grid_step import grid_provot_kernel, grid_verlet_kernel, vec6
 from .kernels.launch import PlainLaunch
 
@@ -53,7 +53,7 @@ class GridPasses:
         self.sphere = collide and s.sphere is not None
         self.verlet_name = "+".join(["verlet"] + (["plane"] if self.plane else []) + (["sphere"] if self.sphere else []))
         dim = solver.copies * g.num_points
-        directions = _enabled_directions(structural, shearing, bending)
+        directions = enabled_directions(structural, shearing, bending)
         self._verlet = PlainLaunch(
             grid_verlet_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere), dim, dev)
         self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins), dim, dev)

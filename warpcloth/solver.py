@@ -18,9 +18,9 @@ import warp as wp
 
 from .kernels.accumulate import apply_mean_kernel
 from .kernels.collide import plane_kernel, sphere_kernel, surface_offset
-from .kernels.integrate import spring_force_kernel, verlet_kernel, verlet_update_kernel
+from .kernels.integrate import spring_force_kernel, verlet_update_kernel
 from .kernels.launch import CachedLaunch, PlainLaunch
-from .kernels.provot import provot_kernel, provot_scatter_kernel
+from .kernels.provot import provot_scatter_kernel
 from .kernels.stencil import vector_type
 
 from .model import ClothGrid, build_grid
@@ -174,7 +174,8 @@ class Solver:
         dev = self.device
         stages: list[tuple[str, Callable]] = []
         # The CPU forward solver evaluates each spring once (atomics are cheap and ordered on one CPU thread) and
-        # replays recorded launches; CUDA and the tape get the gather kernels through plain launches.
+        # replays recorded launches; CUDA and the tape get the gather kernels (kernels/grid_step.py) through plain
+        # launches.
         scatter = dev.is_cpu and not self.differentiable and not self.grid_passes
         launcher = CachedLaunch if scatter else PlainLaunch
         dt_step = dt(self.dt)
@@ -182,10 +183,10 @@ class Solver:
         batched = self.copies > 1
         # Two fused passes: the colliders join the Verlet pass unless the self-collision comes between them.
         collide_in_verlet = self.grid_passes and not s.self_collision_active
-        if self.grid_passes:
+        if not scatter:
             grid = GridPasses(self, structural, shearing, bending, collide_in_verlet)
             stages.append((grid.verlet_name, grid.run_verlet))
-        elif scatter:
+        else:
             spring_forces = launcher(spring_force_kernel(dt, structural, shearing, bending), self.copies * g.nh, dev)
             integrate = launcher(verlet_update_kernel(dt, batched), dim, dev)
             force = wp.zeros(dim, dtype=self.vec3, device=dev)
@@ -195,14 +196,7 @@ class Solver:
                 spring_forces(g.nw, g.nh, self.rest_length, mat.ks, src.x, force)
                 integrate(n, self.pinned, mat.damping, mat.mass, self.gravity, dt_step, force, src.x, src.v,
                           dst.x, dst.v)
-        else:
-            verlet = launcher(verlet_kernel(dt, structural, shearing, bending), dim, dev)
 
-            def run_verlet(mat: Material, last: State, src: State, dst: State) -> None:
-                verlet(g.nw, g.nh, self.rest_length, self.pinned, mat.ks, mat.damping, mat.mass, self.gravity,
-                       dt_step, src.x, src.v, dst.x, dst.v)
-
-        if not self.grid_passes:
             stages.append(("verlet", run_verlet))
 
         if s.self_collision_active:
@@ -229,9 +223,9 @@ class Solver:
 
             stages.append(("sphere", run_sphere))
 
-        if self.grid_passes:
+        if not scatter:
             run_provot = grid.run_provot
-        elif scatter:
+        else:
             corrections = launcher(provot_scatter_kernel(dt), self.copies * g.nh, dev)
             apply_mean = launcher(apply_mean_kernel(dt), dim, dev)
             acc = wp.zeros(dim, dtype=wp.types.vector(4, dt), device=dev)
@@ -241,11 +235,6 @@ class Solver:
                 acc.zero_()
                 corrections(g.nw, g.nh, self.rest_length, self.pinned, src.x, acc)
                 apply_mean(one, acc, src.x, src.v, dst.x, dst.v)
-        else:
-            provot = launcher(provot_kernel(dt), dim, dev)
-
-            def run_provot(mat: Material, last: State, src: State, dst: State) -> None:
-                provot(g.nw, g.nh, self.rest_length, self.pinned, src.x, src.v, dst.x, dst.v)
 
         stages.append(("provot", run_provot))
         return stages
