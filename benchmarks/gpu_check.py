@@ -1,10 +1,14 @@
 """The same scenes on cuda:0 and on the CPU: trajectories must agree (float64: to rounding, up to chaotic growth).
 
-Run on a CUDA machine: ``python -m benchmarks.gpu_check``. Prints the largest position difference per scene and
+Run on a CUDA machine: ``python -m benchmarks.gpu_check [layout.json]`` (the layout file from
+``benchmarks.gpu_passes --best``; default: the shipped one). Prints the largest position difference per scene and
 precision after each of a few frame counts, with and without CUDA graph capture.
 """
 
 from __future__ import annotations
+
+import json
+import sys
 
 import numpy as np
 import warp as wp
@@ -16,10 +20,18 @@ from .common import gpu_name, shipped_scene
 SCENES = ("pinned2", "pinned4", "plane", "selfCollision", "sphere")
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    argv = sys.argv if argv is None else argv
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
-    print(f"device: {gpu_name()}, warp {wp.__version__}")
+    from warpcloth import grid_passes
+
+    if len(argv) > 1:  # a layout file from benchmarks.gpu_passes --best
+        with open(argv[1]) as f:
+            layout = json.load(f)
+        grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH = int(layout["tile_rows"]), bool(layout["fast_math"])
+    print(f"device: {gpu_name()}, warp {wp.__version__}; two passes: tile_rows {grid_passes.CUDA_TILE_ROWS}, "
+          f"fast_math {grid_passes.CUDA_FAST_MATH}")
     worst = 0.0
     for name in SCENES:
         scene = shipped_scene(name)

@@ -1,15 +1,16 @@
-"""GPU: what each pass of a step costs, against the copy bandwidth, at a few CUDA block sizes.
+"""GPU: what each pass of a step costs, against the copy bandwidth, per thread layout and with or without fast math.
 
-Run on a CUDA machine: ``python -m benchmarks.gpu_passes [--sizes 1024,2048] [--cloth plane]``. For each grid and
-each stage of the step (two fused passes by default, see kernels/grid_step.py; ``--staged`` also times one kernel
-per stage) it replays 200 launches of that stage alone in a CUDA graph and prints the time per launch, the bytes
-the stage must move (read x and v, write x and v: 48 per mass) and the bandwidth that makes, next to the device's
-copy bandwidth measured in the same run.
+Run on a CUDA machine: ``python -m benchmarks.gpu_passes [--sizes 1024,2048] [--cloths plane,selfCollision]``. For
+each grid, layout (row-major or tiles, see kernels/grid_step.py) and fast-math setting it replays 200 launches of
+each pass alone in a CUDA graph and prints the time per launch, the bytes the pass must move (read x and v, write x
+and v: 48 per mass) and the bandwidth that makes, next to the device's copy bandwidth measured in the same run;
+``--staged`` also times one kernel per stage.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import warp as wp
@@ -20,13 +21,8 @@ from .gpu_speed import FLOOR_BYTES_PER_MASS, copy_bandwidth
 REPEATS = 200
 
 
-def stage_times(solver, block_dim: int) -> dict[str, float]:
+def stage_times(solver) -> dict[str, float]:
     """Seconds per launch of each stage alone, replayed from a graph of ``REPEATS`` launches."""
-    for _, run in solver._stages:
-        launch = getattr(run, "__self__", None)
-        for attr in ("_verlet", "_provot"):  # the two passes' launches
-            if launch is not None and hasattr(launch, attr):
-                getattr(launch, attr).block_dim = block_dim
     mat, state = solver.material(), solver.initial_state()
     out = solver.new_state()
     times = {}
@@ -48,27 +44,45 @@ def stage_times(solver, block_dim: int) -> dict[str, float]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1024,2048")
-    parser.add_argument("--cloth", default="plane")
-    parser.add_argument("--block-dims", default="128,256,512")
+    parser.add_argument("--cloths", default="plane")
+    parser.add_argument("--tile-rows", default="0,4,8", help="layouts to time (0: row-major)")
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")
     parser.add_argument("--device", default="cuda:0")
+    parser.add_argument("--best", default=None, help="write the fastest layout at the first size as JSON here")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
+    from warpcloth import grid_passes
     from warpcloth.solver import Solver
 
     bandwidth = copy_bandwidth(args.device)
     print(f"device: {gpu_name()} ({args.device}), warp {wp.__version__}; copy bandwidth {bandwidth:.0f} GB/s")
-    for points in (int(s) for s in args.sizes.split(",")):
-        scene = grid_scene(shipped_scene(args.cloth), points, self_collision=False)
-        nbytes = points * points * FLOOR_BYTES_PER_MASS
-        for grid_passes in (True, False) if args.staged else (True,):
-            for block_dim in (int(b) for b in args.block_dims.split(",")) if grid_passes else (256,):
-                solver = Solver(scene, device=args.device, grid_passes=grid_passes)
-                times = stage_times(solver, block_dim)
+    sums = {}
+    for cloth in args.cloths.split(","):
+        for points in (int(s) for s in args.sizes.split(",")):
+            scene = grid_scene(shipped_scene(cloth), points, self_collision=False)
+            nbytes = points * points * FLOOR_BYTES_PER_MASS
+            configs = [(True, rows, fast) for rows in (int(r) for r in args.tile_rows.split(","))
+                       for fast in (False, True)]
+            if args.staged:
+                configs.append((False, 0, False))
+            for two_passes, rows, fast in configs:
+                grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH = rows, fast
+                times = stage_times(Solver(scene, device=args.device, grid_passes=two_passes))
+                total = sum(times.values())
+                if cloth == args.cloths.split(",")[0] and two_passes:
+                    sums.setdefault(points, {})[(rows, fast)] = total
                 cells = "  ".join(f"{k} {t * 1e3:.4f} ms ({nbytes / t / 1e9:.0f} GB/s)" for k, t in times.items())
-                print(f"  {args.cloth} {points}x{points} {'two passes' if grid_passes else 'staged'} "
-                      f"block {block_dim}: {cells}; sum {sum(times.values()) * 1e3:.4f} ms", flush=True)
+                label = f"two passes, tile_rows {rows}, fast_math {fast}" if two_passes else "staged"
+                print(f"  {cloth} {points}x{points} {label}: {cells}; sum {total * 1e3:.4f} ms "
+                      f"({total / (nbytes / (bandwidth * 1e9)):.2f}x the floor)", flush=True)
+    grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH = 0, False
+    if args.best and sums:
+        first = sums[min(sums)]
+        rows, fast = min(first, key=first.get)
+        with open(args.best, "w") as f:
+            json.dump({"tile_rows": rows, "fast_math": fast, "sum_ms": first[(rows, fast)] * 1e3}, f)
+        print(f"fastest at {min(sums)}x{min(sums)}: tile_rows {rows}, fast_math {fast}")
     return 0
 
 

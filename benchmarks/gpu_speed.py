@@ -130,15 +130,25 @@ def main(argv=None) -> int:
     parser.add_argument("--self-collision-only", action="store_true", help="time only the self-collision grids")
     parser.add_argument("--no-peers", action="store_true", help="skip the batches and Newton")
     parser.add_argument("--cloths", default="plane", help="shipped scenes whose cloth to scale, e.g. plane,selfCollision")
+    parser.add_argument("--layout", default=None,
+                        help="JSON file from benchmarks.gpu_passes --best: the two passes' layout and fast-math setting")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     sizes = [int(s) for s in args.sizes.split(",") if s]
+    from warpcloth import grid_passes
+
+    if args.layout:
+        with open(args.layout) as f:
+            layout = json.load(f)
+        grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH = int(layout["tile_rows"]), bool(layout["fast_math"])
+    print(f"two passes: tile_rows {grid_passes.CUDA_TILE_ROWS}, fast_math {grid_passes.CUDA_FAST_MATH}", flush=True)
     device = args.device
     print(f"device: {gpu_name()} ({device}), warp {wp.__version__}", flush=True)
     bandwidth = copy_bandwidth(device)
     print(f"copy bandwidth: {bandwidth:.0f} GB/s (read + write)", flush=True)
     results = {"gpu": gpu_name(), "warp": wp.__version__, "copy_bandwidth_gbs": bandwidth,
+               "tile_rows": grid_passes.CUDA_TILE_ROWS, "fast_math": grid_passes.CUDA_FAST_MATH,
                "grids": our_grids(sizes, device, bandwidth, (True,) if args.self_collision_only else (False, True),
                                   tuple(args.cloths.split(",")))}
     if not args.no_peers:

@@ -33,6 +33,49 @@ from .stencil import DIRECTION_OFFSETS, in_grid, vector_type
 
 vec6 = functools.cache(lambda dtype: wp.types.vector(6, dtype))
 
+TILE = 256  # masses of a tile in the tiled layout: one CUDA block (launched with block_dim=TILE)
+
+
+def launch_size(nw: int, nh: int, copies: int, tile_rows: int) -> tuple[int, int, int]:
+    """``(threads, tiles_x, tiles_per_copy)`` of a launch over ``copies`` grids in the layout ``tile_rows``."""
+    if tile_rows == 0:
+        return copies * nw * nh, 0, 0
+    tiles_x = -(-nw // (TILE // tile_rows))
+    tiles_per_copy = tiles_x * -(-nh // tile_rows)
+    return copies * tiles_per_copy * TILE, tiles_x, tiles_per_copy
+
+
+@functools.cache
+def mass_of_thread_func(tile_rows: int, batched: bool):
+    """``mass_of(tid, nw, nh, tiles_x, tiles_per_copy) -> (copy, px, py)``: which mass a thread updates.
+
+    ``tile_rows == 0``: row-major, thread ``tid`` is mass ``tid``. Otherwise the threads of a CUDA block cover a tile
+    of ``tile_rows`` rows of ``TILE / tile_rows`` masses, so that the rows above and below that the stencil reads
+    are mostly the block's own (from L1) instead of other blocks' (from L2); a warp still reads 32 consecutive
+    masses of one row. Threads of a tile that overhangs the grid get a px or py outside it.
+    """
+    width = TILE // tile_rows if tile_rows else 1
+
+    @wp.func
+    def mass_of(tid: int, nw: int, nh: int, tiles_x: int, tiles_per_copy: int):
+        copy = int(0)
+        if wp.static(tile_rows == 0):
+            i = tid
+            if wp.static(batched):
+                copy = tid // (nw * nh)
+                i = tid - copy * nw * nh
+            return copy, i % nw, i // nw
+        tile = tid // wp.static(TILE)
+        lane = tid - tile * wp.static(TILE)
+        if wp.static(batched):
+            copy = tile // tiles_per_copy
+            tile = tile - copy * tiles_per_copy
+        ty = tile // tiles_x
+        tx = tile - ty * tiles_x
+        return copy, tx * wp.static(width) + lane % wp.static(width), ty * wp.static(tile_rows) + lane // wp.static(width)
+
+    return mass_of
+
 
 @functools.cache
 def rest_length_func(dtype, uniform_rest: bool):
@@ -62,21 +105,28 @@ def pinned_func(has_pins: bool):
 
 @functools.cache
 def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
-                       sphere: bool):
+                       sphere: bool, batched: bool = True, tile_rows: int = 0, fast_math: bool = False):
     """Kernel: gravity and the springs of the enabled ``directions``, Verlet, then the plane and the sphere (CS184's
-    order) where ``plane``/``sphere`` are set; over ``K * N`` masses."""
+    order) where ``plane``/``sphere`` are set; over the masses of all copies, launched as :func:`launch_size` says.
+
+    ``batched``: several copies (a division per thread finds the copy); ``fast_math``: CUDA's approximate square
+    roots and divisions (a few ulp in the float32 spring forces; no effect on the CPU or in float64).
+    """
     vec3 = vector_type(dtype)
     hooke = hooke_func(dtype)
     rest = rest_length_func(dtype, uniform_rest)
     is_pinned = pinned_func(has_pins)
+    mass_of = mass_of_thread_func(tile_rows, batched)
     plane_contact = plane_contact_func(dtype)
     sphere_contact = sphere_contact_func(dtype)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", module_options={"fast_math": fast_math})
     def grid_verlet(
         # Model:
         nw: int,
         nh: int,
+        tiles_x: int,
+        tiles_per_copy: int,
         rest_length: wp.array2d(dtype=dtype),
         rest_uniform: vec6(dtype),
         pinned: wp.array(dtype=wp.int32),
@@ -100,17 +150,16 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
         x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
     ):
-        tid = wp.tid()
-        n = nw * nh
-        copy = tid // n
-        i = tid - copy * n
-        xi = x_in[tid]
-        if is_pinned(pinned, i) != 0:
-            x_out[tid] = xi
-            v_out[tid] = vec3(dtype(0.0))
+        copy, px, py = mass_of(wp.tid(), nw, nh, tiles_x, tiles_per_copy)
+        if px >= nw or py >= nh:
             return
-        px = i % nw
-        py = i // nw
+        i = py * nw + px
+        m_index = copy * nw * nh + i
+        xi = x_in[m_index]
+        if is_pinned(pinned, i) != 0:
+            x_out[m_index] = xi
+            v_out[m_index] = vec3(dtype(0.0))
+            return
         m = mass[copy]
         k = ks[copy]
         f = gravity * m
@@ -120,35 +169,43 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
             dy = wp.static(DIRECTION_OFFSETS[directions[s]][1])
             kd = k * dtype(wp.static(KS_SCALES[directions[s]]))
             if in_grid(px + dx, py + dy, nw, nh):  # i anchors the spring towards (px+dx, py+dy)
-                f += hooke(xi, x_in[tid + dy * nw + dx], rest(rest_length, rest_uniform, d, i), kd)
+                f += hooke(xi, x_in[m_index + dy * nw + dx], rest(rest_length, rest_uniform, d, i), kd)
             if in_grid(px - dx, py - dy, nw, nh):  # i is the far end of the spring anchored at (px-dx, py-dy)
-                f += hooke(xi, x_in[tid - dy * nw - dx], rest(rest_length, rest_uniform, d, i - dy * nw - dx), kd)
+                f += hooke(xi, x_in[m_index - dy * nw - dx], rest(rest_length, rest_uniform, d, i - dy * nw - dx),
+                           kd)
         # Sum the small terms first: they are far below the scale of x (kernels/integrate.py).
-        v = (dtype(1.0) - damping[copy]) * v_in[tid] + f * (dt * dt / m)
+        v = (dtype(1.0) - damping[copy]) * v_in[m_index] + f * (dt * dt / m)
         x = xi + v
         if wp.static(plane):
             x, v = plane_contact(x, v, xi, plane_point, plane_normal, plane_offset, dtype(1.0) - plane_friction[copy])
         if wp.static(sphere):
             x, v = sphere_contact(x, v, xi, sphere_origin, sphere_radius, dtype(1.0) - sphere_friction[copy])
-        x_out[tid] = x
-        v_out[tid] = v
+        x_out[m_index] = x
+        v_out[m_index] = v
 
     return grid_verlet
 
 
 @functools.cache
-def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool):
-    """Kernel: Provot's constraint on every spring (enabled or not), each free mass moved by the mean correction."""
+def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool = True, tile_rows: int = 0,
+                       fast_math: bool = False):
+    """Kernel: Provot's constraint on every spring (enabled or not), each free mass moved by the mean correction.
+
+    Arguments as for :func:`grid_verlet_kernel`.
+    """
     vec3 = vector_type(dtype)
     share_of = share_func(dtype)
     rest = rest_length_func(dtype, uniform_rest)
     is_pinned = pinned_func(has_pins)
+    mass_of = mass_of_thread_func(tile_rows, batched)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", module_options={"fast_math": fast_math})
     def grid_provot(
         # Model:
         nw: int,
         nh: int,
+        tiles_x: int,
+        tiles_per_copy: int,
         rest_length: wp.array2d(dtype=dtype),
         rest_uniform: vec6(dtype),
         pinned: wp.array(dtype=wp.int32),
@@ -159,16 +216,16 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool):
         x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
     ):
-        tid = wp.tid()
-        n = nw * nh
-        i = tid - (tid // n) * n
-        xi = x_in[tid]
-        vi = v_in[tid]
+        copy, px, py = mass_of(wp.tid(), nw, nh, tiles_x, tiles_per_copy)
+        if px >= nw or py >= nh:
+            return
+        i = py * nw + px
+        m_index = copy * nw * nh + i
+        xi = x_in[m_index]
+        vi = v_in[m_index]
         total = vec3(dtype(0.0))
         count = int(0)
         if is_pinned(pinned, i) == 0:
-            px = i % nw
-            py = i // nw
             for d in range(wp.static(len(DIRECTION_OFFSETS))):
                 dx = wp.static(DIRECTION_OFFSETS[d][0])
                 dy = wp.static(DIRECTION_OFFSETS[d][1])
@@ -179,17 +236,20 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool):
                         anchor = i
                         if s < 0:
                             anchor = j
-                        e = x_in[tid + j - i] - xi
-                        length = wp.length(e)
+                        e = x_in[m_index + j - i] - xi
                         limit = dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor)
-                        if length > limit:
-                            total += e * (share_of(is_pinned(pinned, j)) * (length - limit) / length)
-                            count += 1
+                        # Most springs are not over-stretched: rule them out without a square root (0.99: a
+                        # rounding margin, the exact test follows).
+                        if wp.dot(e, e) > dtype(0.99) * limit * limit:
+                            length = wp.length(e)
+                            if length > limit:
+                                total += e * (share_of(is_pinned(pinned, j)) * (length - limit) / length)
+                                count += 1
         if count > 0:
             delta = total / dtype(count)
             xi = xi + delta
             vi = vi + delta
-        x_out[tid] = xi
-        v_out[tid] = vi
+        x_out[m_index] = xi
+        v_out[m_index] = vi
 
     return grid_provot

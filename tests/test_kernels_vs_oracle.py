@@ -88,6 +88,10 @@ def _changed(scene: Scene, change: str) -> Scene:
         return scene.with_cloth(damping=3.0).with_simulation(simulation_steps=45)
     if change.startswith("small"):
         return _small(scene, int(change[len("small"):]))
+    if change.startswith("wide"):  # "wide70x9": a 70 x 9 grid with the shipped spacing
+        nw, nh = (int(k) for k in change[len("wide"):].split("x"))
+        return scene.with_cloth(num_width_points=nw, num_height_points=nh, width=(nw - 1) / 49.0,
+                                height=(nh - 1) / 49.0, pinned=[[0, 0], [nw - 1, 0]])
     raise ValueError(change)
 
 
@@ -514,3 +518,29 @@ def test_grid_passes_take_rest_lengths_as_numbers_only_where_they_are_uniform():
                                spacing * np.array([1, 1, np.sqrt(2), np.sqrt(2), 2, 2]), rtol=1e-6)
     with pytest.raises(ValueError, match="forward-only"):
         Solver(variant("pinned2"), device="cpu", differentiable=True, grid_passes=True)
+
+
+@pytest.mark.parametrize("tile_rows", [4, 8])
+@pytest.mark.parametrize("case,copies", [("sphere+plane:small12:no-self-collision", 3), ("pinned2:wide70x9", 1)])
+def test_grid_passes_tiled_layout_updates_every_mass_as_the_row_major_one(case, copies, tile_rows):
+    # The tiled layout only changes which thread updates which mass (tiles of 4 x 64 or 8 x 32 masses, here
+    # overhanging the grid in x and y): one step must give the row-major result bit for bit.
+    from warpcloth.grid_passes import GridPasses
+
+    scene = variant(case)
+    solver = Solver(scene, device="cpu", precision="float64", copies=copies, grid_passes=True)
+    mat = material_for(solver, copy_scenes(scene, copies)) if copies > 1 else solver.material()
+    x, x_last = perturbed_start(scene)
+    c = scene.cloth
+    results = []
+    for rows in (0, tile_rows):
+        passes = GridPasses(solver, c.enable_structural, c.enable_shearing, c.enable_bending, collide=True,
+                            tile_rows=rows)
+        start = state_of(solver, np.tile(x, (copies, 1)), np.tile(x - x_last, (copies, 1)))
+        mid, end = solver.new_state(), solver.new_state()
+        passes.run_verlet(mat, start, start, mid)
+        passes.run_provot(mat, start, mid, end)
+        results.append((mid.x.numpy().copy(), end.x.numpy().copy(), end.v.numpy().copy()))
+    assert np.isfinite(results[0][1]).all() and not np.array_equal(results[0][1], np.tile(x, (copies, 1)))
+    for got, want in zip(results[1], results[0]):
+        np.testing.assert_array_equal(got, want)

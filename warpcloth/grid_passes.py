@@ -11,12 +11,17 @@ import warp as wp
 
 from .kernels.collide import surface_offset
 from .kernels.integrate import enabled_directions
-from .kernels.grid_step import grid_provot_kernel, grid_verlet_kernel, vec6
+from .kernels.grid_step import TILE, grid_provot_kernel, grid_verlet_kernel, launch_size, vec6
 from .kernels.launch import PlainLaunch
 
 # Rest lengths of one direction that differ by less than this fraction of their mean are taken as equal: a flat
 # grid's differ only by the rounding of its positions (~1e-16), a vertical CS184 cloth's by ~1e-3 (its z offsets).
 UNIFORM_REST_TOLERANCE = 1e-12
+
+# How the forward CUDA passes are compiled and laid out (kernels/grid_step.py); the GPU pass benchmark varies them.
+# The differentiable solver and the CPU keep the exact, row-major form.
+CUDA_TILE_ROWS = 0
+CUDA_FAST_MATH = False
 
 
 def uniform_rest_lengths(rest_length: np.ndarray, has_spring: np.ndarray) -> np.ndarray | None:
@@ -40,9 +45,12 @@ class GridPasses:
         solver: the :class:`~warpcloth.solver.Solver` whose grid, pins and colliders to use.
         structural, shearing, bending: the enabled spring types.
         collide: resolve the plane and the sphere in the Verlet pass (when no self-collision comes between).
+        tile_rows, fast_math: the layout and compilation of kernels/grid_step.py; ``None``: ``CUDA_TILE_ROWS`` and
+            ``CUDA_FAST_MATH`` for the forward CUDA solver, row-major and exact otherwise.
     """
 
-    def __init__(self, solver, structural: bool, shearing: bool, bending: bool, collide: bool):
+    def __init__(self, solver, structural: bool, shearing: bool, bending: bool, collide: bool,
+                 tile_rows: int | None = None, fast_math: bool | None = None):
         g, s, dtype, dev = solver.grid, solver.scene, solver.dtype, solver.device
         self.solver = solver
         uniform = uniform_rest_lengths(g.rest_length, g.has_spring)
@@ -52,11 +60,17 @@ class GridPasses:
         self.plane = collide and s.plane is not None
         self.sphere = collide and s.sphere is not None
         self.verlet_name = "+".join(["verlet"] + (["plane"] if self.plane else []) + (["sphere"] if self.sphere else []))
-        dim = solver.copies * g.num_points
+        forward_cuda = dev.is_cuda and not solver.differentiable
+        self.tile_rows = (CUDA_TILE_ROWS if forward_cuda else 0) if tile_rows is None else tile_rows
+        self.fast_math = (CUDA_FAST_MATH and forward_cuda) if fast_math is None else fast_math
+        dim, self.tiles_x, self.tiles_per_copy = launch_size(g.nw, g.nh, solver.copies, self.tile_rows)
         directions = enabled_directions(structural, shearing, bending)
+        layout = dict(batched=solver.copies > 1, tile_rows=self.tile_rows, fast_math=self.fast_math)
         self._verlet = PlainLaunch(
-            grid_verlet_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere), dim, dev)
-        self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins), dim, dev)
+            grid_verlet_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere, **layout),
+            dim, dev, block_dim=TILE)
+        self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **layout), dim, dev,
+                                   block_dim=TILE)
         vec3 = solver.vec3
         zero = vec3(0.0, 0.0, 0.0)
         self._plane_args = ((vec3(*s.plane.point), vec3(*s.plane.normal), dtype(surface_offset(solver.dt)))
@@ -67,10 +81,10 @@ class GridPasses:
 
     def run_verlet(self, mat, last, src, dst) -> None:
         sv, g = self.solver, self.solver.grid
-        self._verlet(g.nw, g.nh, sv.rest_length, self.rest_uniform, sv.pinned, mat.ks, mat.damping, mat.mass,
+        self._verlet(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, sv.rest_length, self.rest_uniform, sv.pinned, mat.ks, mat.damping, mat.mass,
                      sv.gravity, self._dt, *self._plane_args, mat.plane_friction, *self._sphere_args,
                      mat.sphere_friction, src.x, src.v, dst.x, dst.v)
 
     def run_provot(self, mat, last, src, dst) -> None:
         sv, g = self.solver, self.solver.grid
-        self._provot(g.nw, g.nh, sv.rest_length, self.rest_uniform, sv.pinned, src.x, src.v, dst.x, dst.v)
+        self._provot(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, sv.rest_length, self.rest_uniform, sv.pinned, src.x, src.v, dst.x, dst.v)
