@@ -55,6 +55,7 @@ def main(argv=None) -> int:
     from warpcloth import grid_passes
     from warpcloth.solver import Solver
 
+    shipped_layout = grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH
     bandwidth = copy_bandwidth(args.device)
     print(f"device: {gpu_name()} ({args.device}), warp {wp.__version__}; copy bandwidth {bandwidth:.0f} GB/s")
     sums = {}
@@ -76,7 +77,7 @@ def main(argv=None) -> int:
                 label = f"two passes, tile_rows {rows}, fast_math {fast}" if two_passes else "staged"
                 print(f"  {cloth} {points}x{points} {label}: {cells}; sum {total * 1e3:.4f} ms "
                       f"({total / (nbytes / (bandwidth * 1e9)):.2f}x the floor)", flush=True)
-    grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH = 0, False
+    grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH = shipped_layout
     if args.best and sums:
         first = sums[min(sums)]
         rows, fast = min(first, key=first.get)

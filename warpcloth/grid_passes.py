@@ -18,10 +18,15 @@ from .kernels.launch import PlainLaunch
 # grid's differ only by the rounding of its positions (~1e-16), a vertical CS184 cloth's by ~1e-3 (its z offsets).
 UNIFORM_REST_TOLERANCE = 1e-12
 
-# How the forward CUDA passes are compiled and laid out (kernels/grid_step.py); the GPU pass benchmark varies them.
-# The differentiable solver and the CPU keep the exact, row-major form.
-CUDA_TILE_ROWS = 0
-CUDA_FAST_MATH = False
+# How the forward CUDA passes are laid out and compiled (kernels/grid_step.py); benchmarks/gpu_passes.py varies them.
+# Measured on an H100 (docs/gpu/h100-passes.log), ms for both passes at 1024^2 / 2048^2 on the flat cloth:
+# row-major exact 0.0853 / 0.3093, tiles of 4 rows 0.0829 / 0.3042, row-major fast math 0.0728 / 0.2671, tiles of
+# 4 rows and fast math 0.0709 / 0.2597 (8 rows: no better). Fast math (approximate float32 square roots and divisions
+# in the spring forces and Provot) changes float32 trajectories by a few ulp per step; set it False for CUDA results
+# that match the CPU's rounding (float64 is never affected). The differentiable solver and the CPU always run the
+# exact row-major form.
+CUDA_TILE_ROWS = 4
+CUDA_FAST_MATH = True
 
 
 def uniform_rest_lengths(rest_length: np.ndarray, has_spring: np.ndarray) -> np.ndarray | None:
