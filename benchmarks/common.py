@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 
 from warpcloth import load_scene
@@ -34,3 +35,28 @@ def grid_scene(base: Scene, points: int, self_collision: bool) -> Scene:
     ratio = 49.0 / (points - 1)
     return base.with_cloth(num_width_points=points, num_height_points=points, ks=c.ks * ratio * ratio,
                            thickness=c.thickness * ratio).with_simulation(self_collision=self_collision)
+
+
+LAYOUT_KEYS = ("tile_rows", "fast_math", "padded")  # warpcloth.grid_passes.CUDA_TILE_ROWS, _FAST_MATH, _PADDED_POSITIONS
+
+
+def cuda_layout() -> dict:
+    """The forward CUDA two-pass step's layout settings now in force (warpcloth/grid_passes.py)."""
+    from warpcloth import grid_passes as g
+
+    return {"tile_rows": g.CUDA_TILE_ROWS, "fast_math": g.CUDA_FAST_MATH, "padded": g.CUDA_PADDED_POSITIONS}
+
+
+def set_cuda_layout(tile_rows: int, fast_math: bool, padded: bool) -> None:
+    from warpcloth import grid_passes as g
+
+    g.CUDA_TILE_ROWS, g.CUDA_FAST_MATH, g.CUDA_PADDED_POSITIONS = int(tile_rows), bool(fast_math), bool(padded)
+
+
+def load_cuda_layout(path: str | None) -> dict:
+    """Applies a layout file written by ``benchmarks.gpu_passes --best`` (if given); returns the layout in force."""
+    if path:
+        with open(path) as f:
+            layout = json.load(f)
+        set_cuda_layout(*(layout.get(k, default) for k, default in zip(LAYOUT_KEYS, (0, False, False))))
+    return cuda_layout()

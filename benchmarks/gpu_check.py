@@ -7,7 +7,6 @@ precision after each of a few frame counts, with and without CUDA graph capture.
 
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
@@ -15,7 +14,7 @@ import warp as wp
 
 from warpcloth import Simulator
 
-from .common import gpu_name, shipped_scene
+from .common import gpu_name, load_cuda_layout, shipped_scene
 
 SCENES = ("pinned2", "pinned4", "plane", "selfCollision", "sphere")
 
@@ -24,14 +23,8 @@ def main(argv=None) -> int:
     argv = sys.argv if argv is None else argv
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
-    from warpcloth import grid_passes
-
-    if len(argv) > 1:  # a layout file from benchmarks.gpu_passes --best
-        with open(argv[1]) as f:
-            layout = json.load(f)
-        grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH = int(layout["tile_rows"]), bool(layout["fast_math"])
-    print(f"device: {gpu_name()}, warp {wp.__version__}; two passes: tile_rows {grid_passes.CUDA_TILE_ROWS}, "
-          f"fast_math {grid_passes.CUDA_FAST_MATH}")
+    layout = load_cuda_layout(argv[1] if len(argv) > 1 else None)  # a file from benchmarks.gpu_passes --best
+    print(f"device: {gpu_name()}, warp {wp.__version__}; two passes: {layout}")
     worst = 0.0
     for name in SCENES:
         scene = shipped_scene(name)

@@ -1,7 +1,8 @@
 """GPU: what each pass of a step costs, against the copy bandwidth, per thread layout and with or without fast math.
 
 Run on a CUDA machine: ``python -m benchmarks.gpu_passes [--sizes 1024,2048] [--cloths plane,selfCollision]``. For
-each grid, layout (row-major or tiles, see kernels/grid_step.py) and fast-math setting it replays 200 launches of
+each grid and layout (row-major or tiles, fast math or not, positions padded to vec4 or not: kernels/grid_step.py,
+warpcloth/grid_passes.py) it replays 200 launches of
 each pass alone in a CUDA graph and prints the time per launch, the bytes the pass must move (read x and v, write x
 and v: 48 per mass) and the bandwidth that makes, next to the device's copy bandwidth measured in the same run;
 ``--staged`` also times one kernel per stage.
@@ -15,7 +16,7 @@ import time
 
 import warp as wp
 
-from .common import gpu_name, grid_scene, shipped_scene
+from .common import LAYOUT_KEYS, cuda_layout, gpu_name, grid_scene, set_cuda_layout, shipped_scene
 from .gpu_speed import FLOOR_BYTES_PER_MASS, copy_bandwidth
 
 REPEATS = 200
@@ -45,45 +46,44 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1024,2048")
     parser.add_argument("--cloths", default="plane")
-    parser.add_argument("--tile-rows", default="0,4,8", help="layouts to time (0: row-major)")
+    parser.add_argument("--layouts", default="0,false,false;4,true,false;0,true,true;4,true,true;8,true,true",
+                        help="';'-separated tile_rows,fast_math,padded layouts to time (tile_rows 0: row-major)")
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--best", default=None, help="write the fastest layout at the first size as JSON here")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
-    from warpcloth import grid_passes
     from warpcloth.solver import Solver
 
-    shipped_layout = grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH
+    shipped_layout = cuda_layout()
     bandwidth = copy_bandwidth(args.device)
     print(f"device: {gpu_name()} ({args.device}), warp {wp.__version__}; copy bandwidth {bandwidth:.0f} GB/s")
+    layouts = [tuple(json.loads(f"[{c}]")) for c in args.layouts.split(";")]
     sums = {}
     for cloth in args.cloths.split(","):
         for points in (int(s) for s in args.sizes.split(",")):
             scene = grid_scene(shipped_scene(cloth), points, self_collision=False)
             nbytes = points * points * FLOOR_BYTES_PER_MASS
-            configs = [(True, rows, fast) for rows in (int(r) for r in args.tile_rows.split(","))
-                       for fast in (False, True)]
-            if args.staged:
-                configs.append((False, 0, False))
-            for two_passes, rows, fast in configs:
-                grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH = rows, fast
+            configs = [(True, layout) for layout in layouts] + ([(False, (0, False, False))] if args.staged else [])
+            for two_passes, layout in configs:
+                set_cuda_layout(*layout)
                 times = stage_times(Solver(scene, device=args.device, grid_passes=two_passes))
                 total = sum(times.values())
                 if cloth == args.cloths.split(",")[0] and two_passes:
-                    sums.setdefault(points, {})[(rows, fast)] = total
+                    sums.setdefault(points, {})[layout] = total
                 cells = "  ".join(f"{k} {t * 1e3:.4f} ms ({nbytes / t / 1e9:.0f} GB/s)" for k, t in times.items())
-                label = f"two passes, tile_rows {rows}, fast_math {fast}" if two_passes else "staged"
+                label = (f"two passes, tile_rows {layout[0]}, fast_math {layout[1]}, padded {layout[2]}" if two_passes
+                         else "staged")
                 print(f"  {cloth} {points}x{points} {label}: {cells}; sum {total * 1e3:.4f} ms "
                       f"({total / (nbytes / (bandwidth * 1e9)):.2f}x the floor)", flush=True)
-    grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH = shipped_layout
+    set_cuda_layout(**shipped_layout)
     if args.best and sums:
         first = sums[min(sums)]
-        rows, fast = min(first, key=first.get)
+        best = min(first, key=first.get)
         with open(args.best, "w") as f:
-            json.dump({"tile_rows": rows, "fast_math": fast, "sum_ms": first[(rows, fast)] * 1e3}, f)
-        print(f"fastest at {min(sums)}x{min(sums)}: tile_rows {rows}, fast_math {fast}")
+            json.dump({**dict(zip(LAYOUT_KEYS, best)), "sum_ms": first[best] * 1e3}, f)
+        print(f"fastest at {min(sums)}x{min(sums)}: {dict(zip(LAYOUT_KEYS, best))}")
     return 0
 
 

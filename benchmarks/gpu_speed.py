@@ -17,7 +17,7 @@ import warp as wp
 
 from warpcloth import Simulator
 
-from .common import gpu_name, grid_scene, shipped_scene
+from .common import gpu_name, grid_scene, load_cuda_layout, shipped_scene
 
 FLOOR_BYTES_PER_MASS = 48  # float32 x and v, read once and written once
 
@@ -136,19 +136,14 @@ def main(argv=None) -> int:
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     sizes = [int(s) for s in args.sizes.split(",") if s]
-    from warpcloth import grid_passes
-
-    if args.layout:
-        with open(args.layout) as f:
-            layout = json.load(f)
-        grid_passes.CUDA_TILE_ROWS, grid_passes.CUDA_FAST_MATH = int(layout["tile_rows"]), bool(layout["fast_math"])
-    print(f"two passes: tile_rows {grid_passes.CUDA_TILE_ROWS}, fast_math {grid_passes.CUDA_FAST_MATH}", flush=True)
+    layout = load_cuda_layout(args.layout)
+    print(f"two passes: {layout}", flush=True)
     device = args.device
     print(f"device: {gpu_name()} ({device}), warp {wp.__version__}", flush=True)
     bandwidth = copy_bandwidth(device)
     print(f"copy bandwidth: {bandwidth:.0f} GB/s (read + write)", flush=True)
     results = {"gpu": gpu_name(), "warp": wp.__version__, "copy_bandwidth_gbs": bandwidth,
-               "tile_rows": grid_passes.CUDA_TILE_ROWS, "fast_math": grid_passes.CUDA_FAST_MATH,
+               "layout": layout,
                "grids": our_grids(sizes, device, bandwidth, (True,) if args.self_collision_only else (False, True),
                                   tuple(args.cloths.split(",")))}
     if not args.no_peers:
