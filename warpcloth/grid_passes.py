@@ -28,7 +28,8 @@ UNIFORM_REST_TOLERANCE = 1e-12
 CUDA_TILE_ROWS = 4
 CUDA_FAST_MATH = True
 # Positions as 16-byte vec4 in the forward CUDA two-pass step (kernels/grid_step.py position_funcs); only where no
-# stage between the passes reads vec3 positions (no self-collision).
+# stage between the passes reads vec3 positions (no self-collision). Off: not measured on a GPU yet
+# (benchmarks/gpu_passes.py times it).
 CUDA_PADDED_POSITIONS = False
 
 
