@@ -4,8 +4,8 @@ The CPU forward solver evaluates each spring once: ``spring_force_kernel`` adds 
 atomics (on the CPU the threads of a launch run one after the other, so the sums are deterministic there too), then
 ``verlet_update_kernel`` integrates. CUDA and the differentiable solver gather instead (kernels/grid_step.py): each
 mass evaluates the (up to twelve) springs it touches, so every spring is evaluated twice, without atomics. Once per
-spring halves the square roots and divisions, which dominate this stage on one CPU core (measured 70 us against
-120 us per step at 50 x 50).
+spring halves the square roots and divisions (measured 70 us against 120 us per step at 50 x 50 on one CPU core;
+52 us now, see ``spring_force_kernel``).
 
 The state carries the per-step displacement ``v = x - x_last`` instead of ``x_last``. CS184 writes
 ``x_new = x + (1 - d) * (x - x_last) + a * dt^2``; in float32 with positions near 1 both the difference
@@ -19,7 +19,7 @@ import functools
 
 import warp as wp
 
-from .stencil import DIRECTION_OFFSETS, in_grid, vector_type
+from .stencil import vector_type
 
 from warpcloth.model import BENDING_KS_SCALE
 
@@ -49,15 +49,28 @@ def hooke_func(dtype):
 
 
 @functools.cache
-def spring_force_kernel(dtype, structural: bool, shearing: bool, bending: bool):
-    """Kernel adding the Hooke force of every enabled spring to both of its ends; one thread per grid row.
+def rest_lengths_type(dtype):
+    """The six rest lengths a mass anchors (one per direction, 0 where it anchors none): the CPU kernels read them
+    as one vector per mass, the rows of ``ClothGrid.rest_length`` transposed."""
+    return wp.types.vector(6, dtype)
 
-    Launched over ``K * nh`` rows (K copies); ``force_out`` must start at zero. Each mass handles the springs it
-    anchors, which all point to lower indices (see kernels/stencil.py), so a launch visits every spring once. A
-    thread walks its row, which spares the divisions that recover (x, y) from a mass index (CPU forward solver).
+
+@functools.cache
+def spring_force_kernel(dtype, structural: bool, shearing: bool, bending: bool):
+    """Kernel adding the Hooke force of every enabled spring to both of its ends; one thread per grid row, in order.
+
+    Launched over ``K * nh`` rows (K copies). Each mass handles the springs it anchors, which all point to lower
+    indices (see kernels/stencil.py), so a launch visits every spring once. A thread walks its row, which spares the
+    divisions that recover (x, y) from a mass index (CPU forward solver), and carries along the row what the next
+    masses need again: the positions of (x - 1, y), (x - 2, y), (x - 1, y - 1) and (x, y - 1), each loaded once, and
+    the forces on (x - 1, y) and (x - 2, y) so far. A mass's springs from its own row are all in once the thread is
+    two masses past it; the rows after it, whose threads come later (the CPU runs a launch's threads one after the
+    other), only add to it. So it is stored then, not added, and ``force_out`` needs no clearing. 43 us against 54 us
+    per step for one load of each neighbour and one clearing pass (50 x 50, one CPU core). Integrating in the same
+    pass (two rows behind) was no faster, nor was taking the six square roots and divisions of a mass as vectors.
     """
     vec3 = vector_type(dtype)
-    enabled = enabled_directions(structural, shearing, bending)
+    on = tuple(d in enabled_directions(structural, shearing, bending) for d in range(6))
     hooke = hooke_func(dtype)
 
     @wp.kernel(module="unique")
@@ -65,32 +78,77 @@ def spring_force_kernel(dtype, structural: bool, shearing: bool, bending: bool):
         # Model:
         nw: int,
         nh: int,
-        rest_length: wp.array2d(dtype=dtype),
+        rest_length: wp.array(dtype=rest_lengths_type(dtype)),
         ks: wp.array(dtype=dtype),
         # State in:
         x_in: wp.array(dtype=vec3),
-        # Out (accumulated):
+        # Out:
         force_out: wp.array(dtype=vec3),
     ):
         row = wp.tid()
         copy = row // nh
         py = row - copy * nh
+        first = copy * nw * nh
+        base = row * nw
         k = ks[copy]
+        k_bend = k * dtype(wp.static(KS_SCALES[4]))
+        x_left = vec3(dtype(0.0))  # (x - 1, y)
+        x_left2 = vec3(dtype(0.0))  # (x - 2, y)
+        up_left = vec3(dtype(0.0))  # (x - 1, y - 1)
+        up = vec3(dtype(0.0))  # (x, y - 1)
+        if py >= 1:
+            up = x_in[base - nw]
+        f_left = vec3(dtype(0.0))
+        f_left2 = vec3(dtype(0.0))
         for px in range(nw):
-            tid = row * nw + px
-            i = tid - copy * nw * nh
+            tid = base + px
             xi = x_in[tid]
+            rest = rest_length[tid - first]
+            up_right = vec3(dtype(0.0))  # (x + 1, y - 1)
+            if py >= 1 and px + 1 < nw:
+                up_right = x_in[tid - nw + 1]
             fi = vec3(dtype(0.0))
-            for s in range(wp.static(len(enabled))):
-                d = wp.static(enabled[s])
-                dx = wp.static(DIRECTION_OFFSETS[enabled[s]][0])
-                dy = wp.static(DIRECTION_OFFSETS[enabled[s]][1])
-                if in_grid(px + dx, py + dy, nw, nh):
-                    j = tid + dy * nw + dx
-                    f = hooke(xi, x_in[j], rest_length[d, i], k * dtype(wp.static(KS_SCALES[enabled[s]])))
+            if wp.static(on[0]):
+                if px >= 1:
+                    f = hooke(xi, x_left, rest[0], k)
                     fi += f
-                    wp.atomic_sub(force_out, j, f)
-            wp.atomic_add(force_out, tid, fi)
+                    f_left -= f
+            if wp.static(on[4]):
+                if px >= 2:
+                    f = hooke(xi, x_left2, rest[4], k_bend)
+                    fi += f
+                    f_left2 -= f
+            if py >= 1:
+                if wp.static(on[1]):
+                    f = hooke(xi, up, rest[1], k)
+                    fi += f
+                    wp.atomic_sub(force_out, tid - nw, f)
+                if wp.static(on[2]):
+                    if px >= 1:
+                        f = hooke(xi, up_left, rest[2], k)
+                        fi += f
+                        wp.atomic_sub(force_out, tid - nw - 1, f)
+                if wp.static(on[3]):
+                    if px + 1 < nw:
+                        f = hooke(xi, up_right, rest[3], k)
+                        fi += f
+                        wp.atomic_sub(force_out, tid - nw + 1, f)
+            if wp.static(on[5]):
+                if py >= 2:
+                    f = hooke(xi, x_in[tid - 2 * nw], rest[5], k_bend)
+                    fi += f
+                    wp.atomic_sub(force_out, tid - 2 * nw, f)
+            if px >= 2:
+                force_out[tid - 2] = f_left2
+            f_left2 = f_left
+            f_left = fi
+            x_left2 = x_left
+            x_left = xi
+            up_left = up
+            up = up_right
+        if nw >= 2:
+            force_out[base + nw - 2] = f_left2
+        force_out[base + nw - 1] = f_left
 
     return spring_forces
 
@@ -135,3 +193,4 @@ def verlet_update_kernel(dtype, batched: bool):
         v_out[tid] = v_new
 
     return verlet_update
+

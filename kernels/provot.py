@@ -9,7 +9,8 @@ tests measure how far it stays. All springs are constrained, enabled or not, as 
 Two forms, as for the spring forces (see kernels/integrate.py): ``grid_provot_kernel`` (kernels/grid_step.py)
 gathers per mass (CUDA and the differentiable solver); the CPU forward solver visits each spring once with
 ``provot_scatter_kernel``, adds its corrections and counts to both ends, and applies the means with
-kernels/accumulate.py (47 us against 100 us per step at 50 x 50 on one CPU core).
+kernels/accumulate.py (47 us against 100 us per step at 50 x 50 on one CPU core when it was first written; 32 us
+now).
 """
 
 
@@ -17,7 +18,8 @@ import functools
 
 import warp as wp
 
-from .stencil import DIRECTION_OFFSETS, in_grid, vector_type
+from .integrate import rest_lengths_type
+from .stencil import vector_type
 
 MAX_STRETCH = 1.1
 
@@ -36,55 +38,91 @@ def share_func(dtype):
 
 @functools.cache
 def provot_scatter_kernel(dtype):
-    """Kernel adding each over-stretched spring's corrections to its free ends; one thread per grid row.
+    """Kernel adding each over-stretched spring's corrections to its free ends; one thread per grid row, in order.
 
-    Launched over ``K * nh`` rows (K copies). ``acc_out`` (xyz: summed correction, w: count) must start at zero;
-    kernels/accumulate.py turns it into the mean. Each correction is computed as in :func:`~kernels.grid_step.grid_provot_kernel`, bit for
-    bit; only the order of the sums differs.
+    Launched over ``K * nh`` rows (K copies); ``acc_out`` gets, per mass, xyz: summed correction, w: count, which
+    kernels/accumulate.py turns into the mean. Each correction is computed as in
+    :func:`~kernels.grid_step.grid_provot_kernel`, bit for bit; only the order of the sums differs. As in
+    :func:`~kernels.integrate.spring_force_kernel`, a thread carries along its row the positions the next masses
+    read again, and reads each mass's six rest lengths as one vector. Nothing has been added to a mass when the
+    thread reaches it (its springs are anchored at it or at later masses, and the CPU runs a launch's threads one
+    after the other), so its own corrections are stored, not added, and ``acc_out`` needs no clearing (28 us
+    against 36 us per step at 50 x 50 on one CPU core).
     """
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)
     share_of = share_func(dtype)
+
+    @wp.func
+    def correct(acc_out: wp.array(dtype=vec4), xi: vec3, xj: vec3, rest: dtype, pinned_i: int, pinned_j: int,
+                j: int, mine: vec4):
+        # The spring (i, j): i's share of the correction goes to ``mine`` (returned), j's to acc_out[j].
+        d = xj - xi
+        limit = dtype(MAX_STRETCH) * rest
+        # Most springs are not over-stretched: rule them out without a square root (0.99: rounding margin).
+        if wp.dot(d, d) > dtype(0.99) * limit * limit:
+            length = wp.length(d)
+            if length > limit:
+                excess = (length - limit) / length
+                if pinned_i == 0:
+                    c = d * (share_of(pinned_j) * excess)
+                    mine += vec4(c[0], c[1], c[2], dtype(1.0))
+                if pinned_j == 0:
+                    c = -d * (share_of(pinned_i) * excess)
+                    wp.atomic_add(acc_out, j, vec4(c[0], c[1], c[2], dtype(1.0)))
+        return mine
 
     @wp.kernel(module="unique")
     def provot_scatter(
         # Model:
         nw: int,
         nh: int,
-        rest_length: wp.array2d(dtype=dtype),
+        rest_length: wp.array(dtype=rest_lengths_type(dtype)),
         pinned: wp.array(dtype=wp.int32),
         # State in:
         x_in: wp.array(dtype=vec3),
-        # Out (accumulated):
+        # Out:
         acc_out: wp.array(dtype=vec4),
     ):
         row = wp.tid()
         copy = row // nh
         py = row - copy * nh
+        first = copy * nw * nh
+        base = row * nw
+        # Directions in the order of DIRECTION_OFFSETS: (x - 1, y), (x, y - 1), (x - 1, y - 1), (x + 1, y - 1),
+        # (x - 2, y), (x, y - 2).
+        x_left = vec3(dtype(0.0))  # (x - 1, y)
+        x_left2 = vec3(dtype(0.0))  # (x - 2, y)
+        up_left = vec3(dtype(0.0))  # (x - 1, y - 1)
+        up = vec3(dtype(0.0))  # (x, y - 1)
+        if py >= 1:
+            up = x_in[base - nw]
         for px in range(nw):
-            tid = row * nw + px
-            i = tid - copy * nw * nh
+            tid = base + px
+            i = tid - first
             xi = x_in[tid]
-            pinned_i = pinned[i]
-            for s in range(wp.static(len(DIRECTION_OFFSETS))):
-                dx = wp.static(DIRECTION_OFFSETS[s][0])
-                dy = wp.static(DIRECTION_OFFSETS[s][1])
-                if in_grid(px + dx, py + dy, nw, nh):  # i anchors the spring towards j
-                    j = tid + dy * nw + dx
-                    d = x_in[j] - xi
-                    limit = dtype(MAX_STRETCH) * rest_length[s, i]
-                    # Most springs are not over-stretched: rule them out without a square root (0.99: rounding
-                    # margin).
-                    if wp.dot(d, d) > dtype(0.99) * limit * limit:
-                        length = wp.length(d)
-                        if length > limit:
-                            pinned_j = pinned[i + dy * nw + dx]
-                            excess = (length - limit) / length
-                            if pinned_i == 0:
-                                c = d * (share_of(pinned_j) * excess)
-                                wp.atomic_add(acc_out, tid, vec4(c[0], c[1], c[2], dtype(1.0)))
-                            if pinned_j == 0:
-                                c = -d * (share_of(pinned_i) * excess)
-                                wp.atomic_add(acc_out, j, vec4(c[0], c[1], c[2], dtype(1.0)))
+            rest = rest_length[i]
+            p = pinned[i]
+            up_right = vec3(dtype(0.0))  # (x + 1, y - 1)
+            if py >= 1 and px + 1 < nw:
+                up_right = x_in[tid - nw + 1]
+            mine = vec4(dtype(0.0))  # nothing has reached (x, y) yet: its springs are anchored at it or after it
+            if px >= 1:
+                mine = correct(acc_out, xi, x_left, rest[0], p, pinned[i - 1], tid - 1, mine)
+            if px >= 2:
+                mine = correct(acc_out, xi, x_left2, rest[4], p, pinned[i - 2], tid - 2, mine)
+            if py >= 1:
+                mine = correct(acc_out, xi, up, rest[1], p, pinned[i - nw], tid - nw, mine)
+                if px >= 1:
+                    mine = correct(acc_out, xi, up_left, rest[2], p, pinned[i - nw - 1], tid - nw - 1, mine)
+                if px + 1 < nw:
+                    mine = correct(acc_out, xi, up_right, rest[3], p, pinned[i - nw + 1], tid - nw + 1, mine)
+            if py >= 2:
+                mine = correct(acc_out, xi, x_in[tid - 2 * nw], rest[5], p, pinned[i - 2 * nw], tid - 2 * nw, mine)
+            acc_out[tid] = mine
+            x_left2 = x_left
+            x_left = xi
+            up_left = up
+            up = up_right
 
     return provot_scatter

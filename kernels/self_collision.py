@@ -9,8 +9,9 @@ Forms of the stage:
 - ``self_collision_kernel`` queries a hash grid built every step and applies the pushes in one pass, without
   atomics (CUDA, where the build is cheap and graph capture keeps the step free of host decisions);
 - ``listed_self_collision_kernel`` (CPU forward solver) looks only at the pairs of a neighbour list that stays
-  valid over many steps (kernels/neighbour_list.py), evaluates each pair once and adds its pushes to both masses;
-  kernels/accumulate.py then applies the means. The same kernel tells whether the list has gone stale;
+  valid over many steps (kernels/neighbour_list.py), evaluates each pair once and adds its pushes to both masses,
+  and applies the means of a grid row as soon as all its pairs are done, in the same pass; ``stale_list_kernel``
+  tells beforehand whether the list still holds every pair in reach;
 - the differentiable solver lists candidate pairs off the tape and pushes over them on it
   (kernels/diff_self_collision.py).
 """
@@ -20,7 +21,7 @@ import functools
 
 import warp as wp
 
-from .neighbour_list import grid_neighbours, half_shell_range
+from .neighbour_list import row_range, stencil_pair
 from .stencil import vector_type
 
 
@@ -86,13 +87,17 @@ def to_float32_kernel(dtype):
 
 @functools.cache
 def listed_self_collision_kernel(dtype, capacity: int):
-    """Kernel adding the pushes of every pair within reach to both masses; one thread per grid row.
+    """Kernel moving every mass by the mean push of the pairs within reach; one thread per grid row, in order.
 
-    Launched over ``K * nh`` rows (K copies). ``acc_out`` (xyz: summed push, w: count) must start at zero. Each
-    mass checks its grid neighbours (x + 1, y) and (x, y + 1) and its listed pairs; a mass with more pairs than the
-    list holds looks them up in the cells of the build instead. Each row also reports how far its masses have moved
-    since the build (the largest distance, and the box of the displacements), from which
-    :func:`stale_list_kernel` tells whether the list still holds every pair in reach.
+    Launched over ``K * nh`` rows (K copies). A thread first checks the grid neighbours (x + 1, y) and (x, y + 1) of
+    each mass of its row, then the row's listed pairs (``pairs[row_start[row]:row_start[row + 1]]``, each (i, j)
+    with i in the row and j > i; (i, -1) for a mass with more pairs than the list holds, which are looked up in the
+    cells of the build instead), adding each push to both masses in ``acc`` (xyz: summed push, w: count), which
+    must start at zero. Every pair of a row's masses is then in: the others have the lower mass in an earlier row, whose thread
+    came before (the CPU runs a launch's threads one after the other). So the thread moves its row there, and
+    clears its entries of ``acc`` for the next call: one launch instead of zeroing, scattering and applying the
+    means in three. The row's pairs are one flat range rather than a list per mass, which spares a loop exit per
+    mass (measured 38 us against 45 us per step on the crumpled selfCollision cloth at 50 x 50, one CPU core).
     """
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)
@@ -109,15 +114,14 @@ def listed_self_collision_kernel(dtype, capacity: int):
         return vec3(dtype(0.0))
 
     @wp.func
-    def add_pair(acc_out: wp.array(dtype=vec4), pinned: wp.array(dtype=wp.int32), first: int, i: int, j: int,
-                 c: vec3):
-        # p_i gets c and p_j gets -c, each counted once: a pair is listed or checked once. ``first``: index of the
+    def add_pair(pinned: wp.array(dtype=wp.int32), first: int, i: int, j: int, c: vec3, acc: wp.array(dtype=vec4)):
+        # The push c on i, -c on j, each with a count of 1, to the masses that may move. ``first``: index of the
         # copy's first mass.
         if wp.length_sq(c) > dtype(0.0):
             if pinned[i - first] == 0:
-                wp.atomic_add(acc_out, i, vec4(c[0], c[1], c[2], dtype(1.0)))
+                wp.atomic_add(acc, i, vec4(c[0], c[1], c[2], dtype(1.0)))
             if pinned[j - first] == 0:
-                wp.atomic_add(acc_out, j, vec4(-c[0], -c[1], -c[2], dtype(1.0)))
+                wp.atomic_add(acc, j, vec4(-c[0], -c[1], -c[2], dtype(1.0)))
 
     @wp.kernel(module="unique")
     def listed_self_collide(
@@ -126,62 +130,80 @@ def listed_self_collision_kernel(dtype, capacity: int):
         nh: int,
         pinned: wp.array(dtype=wp.int32),
         thickness: dtype,
+        inv_substeps: dtype,
         # Neighbour list (and the cells it was built from, for masses with more neighbours than it holds):
-        x_built: wp.array(dtype=vec3),
-        neighbours: wp.array2d(dtype=int),
-        neighbour_count: wp.array(dtype=int),
+        pairs: wp.array(dtype=wp.vec2i),
+        row_start: wp.array(dtype=int),
         gx: int,
         cell_rows: int,
-        cell: wp.array(dtype=wp.vec3i),
+        cell: wp.array(dtype=wp.vec4i),
         cell_start: wp.array(dtype=int),
         cell_sorted: wp.array(dtype=int),
-        cell_position: wp.array(dtype=int),
         # State in:
         x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        # Scratch: pushes added until the pass moves a mass, cleared then.
+        acc: wp.array(dtype=vec4),
         # Out:
-        acc_out: wp.array(dtype=vec4),  # accumulated
-        moved_lo_out: wp.array(dtype=vec3),  # per row: component-wise least displacement since the build
-        moved_hi_out: wp.array(dtype=vec3),  # per row: component-wise largest displacement
-        moved_far_out: wp.array(dtype=dtype),  # per row: largest squared distance moved
+        x_out: wp.array(dtype=vec3),
+        v_out: wp.array(dtype=vec3),
     ):
         row = wp.tid()
         copy = row // nh
         py = row - copy * nh
         first = copy * nw * nh
+        base = row * nw
         reach = dtype(2.0) * thickness
-        lo = vec3(dtype(0.0))
-        hi = vec3(dtype(0.0))
-        far = dtype(0.0)
+        from_left = vec4(dtype(0.0))  # the push of (x - 1, y) on (x, y)
         for px in range(nw):
-            i = row * nw + px
+            i = base + px
             p = x_in[i]
-            moved = p - x_built[i]
-            if px == 0:
-                lo = moved
-                hi = moved
-            lo = wp.min(lo, moved)
-            hi = wp.max(hi, moved)
-            far = wp.max(far, wp.dot(moved, moved))
+            free = pinned[i - first] == 0
+            mine = acc[i] + from_left
+            from_left = vec4(dtype(0.0))
             if px + 1 < nw:
-                add_pair(acc_out, pinned, first, i, i + 1, push(p, x_in[i + 1], reach))
+                c = push(p, x_in[i + 1], reach)
+                if wp.length_sq(c) > dtype(0.0):
+                    if free:
+                        mine += vec4(c[0], c[1], c[2], dtype(1.0))
+                    if pinned[i + 1 - first] == 0:
+                        from_left = vec4(-c[0], -c[1], -c[2], dtype(1.0))
             if py + 1 < nh:
-                add_pair(acc_out, pinned, first, i, i + nw, push(p, x_in[i + nw], reach))
-            count = neighbour_count[i]
-            if count <= wp.static(capacity):
-                for k in range(count):
-                    j = neighbours[i, k]
-                    add_pair(acc_out, pinned, first, i, j, push(p, x_in[j], reach))
+                c = push(p, x_in[i + nw], reach)
+                if wp.length_sq(c) > dtype(0.0):
+                    if free:
+                        mine += vec4(c[0], c[1], c[2], dtype(1.0))
+                    if pinned[i + nw - first] == 0:
+                        wp.atomic_add(acc, i + nw, vec4(-c[0], -c[1], -c[2], dtype(1.0)))
+            acc[i] = mine
+        k = row_start[row]
+        end = row_start[row + 1]
+        while k < end:  # a while loop: range() steps either way, which costs instructions here
+            ij = pairs[k]
+            i = ij[0]
+            if ij[1] >= 0:
+                add_pair(pinned, first, i, ij[1], push(x_in[i], x_in[ij[1]], reach), acc)
+            else:  # more pairs than the list holds: all the masses after i in its 27 cells
+                p = x_in[i]
+                c3 = cell[i]
+                for r in range(9):
+                    span = row_range(cell_start, c3, r // 3 - 1, r % 3 - 1, gx, cell_rows)
+                    for m in range(span[0], span[1]):
+                        j = cell_sorted[m]
+                        if j > i and not stencil_pair(i, j, nw):
+                            add_pair(pinned, first, i, j, push(p, x_in[j], reach), acc)
+            k += 1
+        for px in range(nw):
+            i = base + px
+            a = acc[i]
+            acc[i] = vec4(dtype(0.0))
+            if a[3] > dtype(0.0):
+                delta = vec3(a[0], a[1], a[2]) * (inv_substeps / a[3])
+                x_out[i] = x_in[i] + delta
+                v_out[i] = v_in[i] + delta
             else:
-                c = cell[i]
-                for r in range(5):
-                    span = half_shell_range(cell_start, c, cell_position[i], r, copy, gx, cell_rows)
-                    for k in range(span[0], span[1]):
-                        j = cell_sorted[k]
-                        if not grid_neighbours(i, j, nw, nh):
-                            add_pair(acc_out, pinned, first, i, j, push(p, x_in[j], reach))
-        moved_lo_out[row] = lo
-        moved_hi_out[row] = hi
-        moved_far_out[row] = far
+                x_out[i] = x_in[i]
+                v_out[i] = v_in[i]
 
     return listed_self_collide
 
@@ -191,33 +213,56 @@ def stale_list_kernel(dtype):
     """One-thread kernel: 1 if the neighbour list may miss a pair within reach, else 0.
 
     A pair (i, j) not listed was at least ``reach + skin`` apart at the build; it can have come within reach only if
-    |d_i - d_j| >= skin for their displacements d. Both bounds below rule that out: every mass moved less than
-    ``skin / 2`` (|d_i - d_j| <= |d_i| + |d_j|), or the box of all displacements has a diagonal under ``skin`` (a
-    cloth that falls or slides as a whole keeps its list however far it goes).
+    |d_i - d_j| >= skin for their displacements d since then. Either bound below rules that out, and the list is
+    kept: the two largest of |d_i - c| add up to less than ``skin``, for any one vector c (|d_i - d_j| <=
+    |d_i - c| + |d_j - c|), or the box of all displacements has a diagonal under ``skin``. c is the box's centre
+    extrapolated from the last two checks (the box of this check is only known at its end), which keeps a cloth that
+    falls or slides as a whole, and a few masses that move more than the rest, from spoiling the first bound. On the
+    selfCollision scene this rebuilds 326 times in 2700 steps where twice the largest |d_i| did 372.
     """
     vec3 = vector_type(dtype)
+
+    # Minimum and maximum by comparison: wp.min and wp.max also sort out NaNs, which doubled this loop's cost. A NaN
+    # displacement is skipped here, as it is there.
+    @wp.func
+    def lower(a: vec3, b: vec3):
+        return vec3(wp.where(b[0] < a[0], b[0], a[0]), wp.where(b[1] < a[1], b[1], a[1]),
+                    wp.where(b[2] < a[2], b[2], a[2]))
+
+    @wp.func
+    def upper(a: vec3, b: vec3):
+        return vec3(wp.where(b[0] > a[0], b[0], a[0]), wp.where(b[1] > a[1], b[1], a[1]),
+                    wp.where(b[2] > a[2], b[2], a[2]))
 
     @wp.kernel(module="unique")
     def stale_list(
         # Model:
-        rows: int,
         skin: dtype,
-        # In:
-        moved_lo: wp.array(dtype=vec3),
-        moved_hi: wp.array(dtype=vec3),
-        moved_far: wp.array(dtype=dtype),
+        # State in:
+        x_built: wp.array(dtype=vec3),
+        x_in: wp.array(dtype=vec3),
+        # Carried from check to check (zeroed at each build): the box centres of the last two checks.
+        centre: wp.array(dtype=vec3),
         # Out:
         stale_out: wp.array(dtype=wp.int32),
     ):
-        lo = moved_lo[0]
-        hi = moved_hi[0]
-        far = moved_far[0]
-        for r in range(1, rows):
-            lo = wp.min(lo, moved_lo[r])
-            hi = wp.max(hi, moved_hi[r])
-            far = wp.max(far, moved_far[r])
+        c = dtype(2.0) * centre[0] - centre[1]
+        lo = x_in[0] - x_built[0]
+        hi = lo
+        largest = dtype(0.0)  # the two largest |d - c|^2
+        second = dtype(0.0)
+        for i in range(x_in.shape[0]):
+            d = x_in[i] - x_built[i]
+            lo = lower(lo, d)
+            hi = upper(hi, d)
+            e = d - c
+            q = wp.dot(e, e)
+            second = wp.where(q > second, wp.where(q < largest, q, largest), second)
+            largest = wp.where(q > largest, q, largest)
+        centre[1] = centre[0]
+        centre[0] = dtype(0.5) * (lo + hi)
         stale = 0
-        if far >= dtype(0.25) * skin * skin and wp.length_sq(hi - lo) >= skin * skin:
+        if wp.sqrt(largest) + wp.sqrt(second) >= skin and wp.length_sq(hi - lo) >= skin * skin:
             stale = 1
         stale_out[0] = stale
 

@@ -5,8 +5,9 @@
   CUDA graph replays.
 - CPU: a neighbour list with a skin (kernels/neighbour_list.py), rebuilt only when the masses have moved so much
   since the last build that it may miss a pair (see ``stale_list_kernel``). At 50 x 50 the hash grid costs about
-  0.6 ms per step on one CPU core (its build alone 0.1 ms); the list costs a few tens of microseconds, and a
-  rebuild (0.2 ms) every 10 to 30 steps.
+  0.6 ms per step on one CPU core (its build alone 0.1 ms); the list costs 45 us per step (check and pushes, on
+  the crumpled selfCollision cloth), and a rebuild (0.1 ms on a flat cloth, 0.37 ms crumpled) every 8 steps
+  there, every 15 on pinned2.
 
 All three compute the same pushes (every other mass of the copy within ``2 * thickness``); they differ only in
 which pairs they look at and in the order of the sums.
@@ -20,14 +21,13 @@ from collections.abc import Callable
 import numpy as np
 import warp as wp
 
-from .kernels.accumulate import apply_mean_kernel
 from .kernels.launch import CachedLaunch
 from .kernels.neighbour_list import (
     build_list_kernel,
     cell_count_kernel,
-    cell_fill,
+    cell_fill_kernel,
     cell_row_count,
-    lower_bound_kernels,
+    flatten_list_kernel,
 )
 from .kernels.self_collision import (
     listed_self_collision_kernel,
@@ -36,7 +36,9 @@ from .kernels.self_collision import (
     to_float32_kernel,
 )
 
-SKIN = 0.5  # of the reach: the list holds pairs within 1.5 * reach and lasts until a mass moves 0.25 * reach
+# Of the reach: the list holds pairs within 1.5 * reach and lasts until two masses may have come 0.5 * reach closer.
+# 0.4, 0.65 and 0.8 were 2-5% slower on selfCollision (more builds, or more listed pairs and candidates).
+SKIN = 0.5
 LIST_CAPACITY = 16  # listed neighbours j > i per mass; a mass with more looks them up in the cells instead
 
 
@@ -83,15 +85,17 @@ def _hash_grid_stage(solver) -> Callable:
 
 
 class NeighbourList:
-    """The pairs within ``reach + skin`` of each other at the last build, and the cells they were found in.
+    """The pairs within ``radius`` of each other at the last build, and the cells they were found in.
 
     Attributes:
         x_built: (K * N,) vec3 positions at the build.
-        neighbours: (K * N, capacity) int32: the first of the masses listed at each mass (each pair at one of its
-            masses; grid neighbours (x + 1, y) and (x, y + 1) left out), ``neighbour_count`` of them, which may
+        neighbours: (K * N, capacity) int32: the first of the masses listed at each mass (each pair at its lower
+            index; grid neighbours (x + 1, y) and (x, y + 1) left out), ``neighbour_count`` of them, which may
             exceed the capacity.
-        cell, cell_start, cell_sorted, cell_position: the build's cells (see kernels/neighbour_list.py), where a
-            mass with more neighbours than the capacity finds them.
+        pairs, row_start: the same pairs (i, j) as one flat range per grid row, ``pairs[row_start[r]:row_start[r +
+            1]]`` for the row r of their lower mass i; (i, -1) for a mass with more pairs than the capacity.
+        cell, cell_start, cell_sorted: the build's cells (see kernels/neighbour_list.py), where a mass with more
+            neighbours than the capacity finds them.
         builds: builds so far, counted on the host (launches made directly; a graph replay is not counted).
     """
 
@@ -100,15 +104,18 @@ class NeighbourList:
         grid = solver.grid
         self.masses = solver.copies * solver.num_points
         self.nw, self.nh, self.n = grid.nw, grid.nh, solver.num_points
+        # Cells a hair wider than the radius along y and z, and than half of it along x: rounding in the cell index
+        # never puts a pair farther apart than the ranges look.
+        width = 1.001 * radius
+        self.inv_width = solver.vec3(2.0 / width, 1.0 / width, 1.0 / width)
         # Dense cells along x over what the cloth can span (its diagonal, with Provot's 10% and a margin); a mass
         # beyond them shares the last cell, which costs candidates, not pairs.
         extent = float(np.linalg.norm(grid.rest_positions.max(axis=0) - grid.rest_positions.min(axis=0)))
-        self.gx = max(3, math.ceil(1.25 * extent / radius) + 1)
+        rows_across = max(3, math.ceil(1.25 * extent / radius) + 1)  # cells of full width along a line
+        self.gx = 2 * rows_across
         self.cell_rows = cell_row_count(self.gx, self.n)
         buckets = solver.copies * self.cell_rows * self.gx
         self.radius = dtype(radius)
-        # Cells a hair wider than the radius: rounding in the cell index never puts a pair two cells apart.
-        self.inv_width = dtype(1.0 / (1.001 * radius))
 
         def new(shape, t):
             return wp.zeros(shape, dtype=t, device=dev)
@@ -119,47 +126,42 @@ class NeighbourList:
         self.x_built = wp.array(spread, dtype=solver.vec3, device=dev)
         self.neighbours = new((self.masses, capacity), int)
         self.neighbour_count = new(self.masses, int)
-        self.lower_bound = new(3, dtype)
-        self.cell = new(self.masses, wp.vec3i)
+        self.pairs = new(self.masses * capacity, wp.vec2i)
+        self.row_start = new(solver.copies * grid.nh + 1, int)
+        self.cell = new(self.masses, wp.vec4i)
         self.bucket = new(self.masses, int)
-        self.count = new(buckets + 1, int)  # the last bucket stays empty: cell_start[buckets] = K * N
-        self.cell_start = new(buckets + 1, int)
-        self.cursor = new(buckets + 1, int)
+        self.count = new(buckets + 1, int)  # bucket b's masses at b + 1
+        self.cell_start = new(buckets + 1, int)  # the last entry: K * N
         self.cell_sorted = new(self.masses, int)
-        self.cell_position = new(self.masses, int)
+        self.x_sorted = new(self.masses, solver.vec3)
         self.builds = 0
 
-        seed, lower = lower_bound_kernels(dtype)
-        self._seed = CachedLaunch(seed, 1, dev)
-        self._lower = CachedLaunch(lower, self.masses, dev)
-        self._count = CachedLaunch(cell_count_kernel(dtype), self.masses, dev)
-        self._fill = CachedLaunch(cell_fill, self.masses, dev)
+        self._count = CachedLaunch(cell_count_kernel(dtype), 1, dev)
+        self._fill = CachedLaunch(cell_fill_kernel(dtype), 1, dev)
         self._list = CachedLaunch(build_list_kernel(dtype, capacity), self.masses, dev)
+        self._flatten = CachedLaunch(flatten_list_kernel(capacity), 1, dev)
 
     def build(self, x: wp.array) -> None:
         """Lists the pairs within ``radius`` of each other at positions ``x``."""
         self.builds += 1
-        # Cells counted from a lower bound of the positions, so that their indices are never negative.
-        self._seed(x, self.lower_bound)
-        self._lower(x, self.lower_bound)
         self.count.zero_()
-        self._count(self.n, self.gx, self.cell_rows, self.inv_width, self.lower_bound, x, self.cell, self.bucket,
-                    self.count)
-        wp.utils.array_scan(self.count, self.cell_start, inclusive=False)
-        self.cursor.zero_()
-        self._fill(self.bucket, self.cell_start, self.cursor, self.cell_sorted, self.cell_position)
-        self._list(self.nw, self.nh, self.gx, self.cell_rows, self.radius, self.cell, self.cell_start,
-                   self.cell_sorted, self.cell_position, x, self.neighbours, self.neighbour_count)
+        self._count(self.n, self.gx, self.cell_rows, self.inv_width, x, self.cell, self.bucket, self.count)
+        wp.utils.array_scan(self.count, self.cell_start, inclusive=False)  # native: 3x the one-thread loop's speed
+        self._fill(x, self.bucket, self.cell_start, self.cell_sorted, self.x_sorted)
+        self.neighbour_count.zero_()
+        self._list(self.nw, self.gx, self.cell_rows, self.radius, self.cell, self.cell_start, self.cell_sorted,
+                   self.x_sorted, self.neighbours, self.neighbour_count)
+        self._flatten(self.nw, self.neighbours, self.neighbour_count, self.pairs, self.row_start)
         wp.copy(self.x_built, x)
 
 
 class NeighbourListStage:
     """``run(material, last, src, dst)``: self-collision over a :class:`NeighbourList` kept across steps (CPU).
 
-    Each call adds the pushes of the listed pairs and checks that the list still holds every pair in reach; if not,
-    the list is rebuilt from ``src`` and the pushes are redone (``wp.capture_if``: a host decision when launching
-    directly, a conditional node when the step is captured as a graph). The first call always builds, also when it
-    is captured.
+    Each call first checks that the list still holds every pair in reach and, if not, rebuilds it from ``src``
+    (``wp.capture_if``: a host decision when launching directly, a conditional node when the step is captured as a
+    graph), then moves the masses by the pushes of the listed pairs. The first call always builds, also when it is
+    captured.
     """
 
     def __init__(self, solver):
@@ -169,20 +171,16 @@ class NeighbourListStage:
         skin = SKIN * reach
         # The build keeps a hair more than reach + skin, so that rounding never loses a pair the bound promises.
         self.list = NeighbourList(solver, (reach + skin) * (1.0 + 1e-5), LIST_CAPACITY)
-        rows = solver.copies * solver.grid.nh  # the pushes run one thread per grid row
-        self.rows = rows
+        self.rows = solver.copies * solver.grid.nh  # the pushes run one thread per grid row
         self.pinned = solver.pinned
         self.thickness = dtype(scene.cloth.thickness)
         self.skin = dtype(skin)
         self.inv_substeps = dtype(1.0 / scene.simulation.simulation_steps)
         self.acc = wp.zeros(self.list.masses, dtype=wp.types.vector(4, dtype), device=dev)
-        self.moved_lo = wp.zeros(rows, dtype=solver.vec3, device=dev)
-        self.moved_hi = wp.zeros(rows, dtype=solver.vec3, device=dev)
-        self.moved_far = wp.zeros(rows, dtype=dtype, device=dev)
+        self.centre = wp.zeros(2, dtype=solver.vec3, device=dev)
         self.stale = wp.zeros(1, dtype=wp.int32, device=dev)
-        self._push = CachedLaunch(listed_self_collision_kernel(dtype, LIST_CAPACITY), rows, dev)
         self._check = CachedLaunch(stale_list_kernel(dtype), 1, dev)
-        self._apply = CachedLaunch(apply_mean_kernel(dtype), self.list.masses, dev)
+        self._push = CachedLaunch(listed_self_collision_kernel(dtype, LIST_CAPACITY), self.rows, dev)
 
     @property
     def rebuilds(self) -> int:
@@ -190,19 +188,12 @@ class NeighbourListStage:
         return self.list.builds
 
     def __call__(self, mat, last, src, dst) -> None:
-        self.acc.zero_()
-        self._push_pairs(src.x)
-        wp.capture_if(self.stale, on_true=self._rebuild_and_push, x=src.x)
-        self._apply(self.inv_substeps, self.acc, src.x, src.v, dst.x, dst.v)
-
-    def _push_pairs(self, x) -> None:
         nl = self.list
-        self._push(nl.nw, nl.nh, self.pinned, self.thickness, nl.x_built, nl.neighbours, nl.neighbour_count, nl.gx,
-                   nl.cell_rows, nl.cell, nl.cell_start, nl.cell_sorted, nl.cell_position, x, self.acc,
-                   self.moved_lo, self.moved_hi, self.moved_far)
-        self._check(self.rows, self.skin, self.moved_lo, self.moved_hi, self.moved_far, self.stale)
+        self._check(self.skin, nl.x_built, src.x, self.centre, self.stale)
+        wp.capture_if(self.stale, on_true=self._rebuild, x=src.x)
+        self._push(nl.nw, nl.nh, self.pinned, self.thickness, self.inv_substeps, nl.pairs, nl.row_start, nl.gx,
+                   nl.cell_rows, nl.cell, nl.cell_start, nl.cell_sorted, src.x, src.v, self.acc, dst.x, dst.v)
 
-    def _rebuild_and_push(self, x) -> None:
+    def _rebuild(self, x) -> None:
         self.list.build(x)
-        self.acc.zero_()
-        self._push_pairs(x)
+        self.centre.zero_()  # no displacement yet

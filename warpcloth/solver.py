@@ -18,7 +18,7 @@ import warp as wp
 
 from .kernels.accumulate import apply_mean_kernel
 from .kernels.collide import plane_kernel, sphere_kernel, surface_offset
-from .kernels.integrate import spring_force_kernel, verlet_update_kernel
+from .kernels.integrate import rest_lengths_type, spring_force_kernel, verlet_update_kernel
 from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot import provot_scatter_kernel
 from .kernels.stencil import vector_type
@@ -199,11 +199,12 @@ class Solver:
         else:
             spring_forces = launcher(spring_force_kernel(dt, structural, shearing, bending), self.copies * g.nh, dev)
             integrate = launcher(verlet_update_kernel(dt, batched), dim, dev)
-            force = wp.zeros(dim, dtype=self.vec3, device=dev)
+            force = wp.empty(dim, dtype=self.vec3, device=dev)  # written whole by each launch
+            # The six rest lengths of each mass as one vector, as the row kernels read them.
+            rest_rows = wp.array(np.ascontiguousarray(g.rest_length.T), dtype=rest_lengths_type(dt), device=dev)
 
             def run_verlet(mat: Material, last: State, src: State, dst: State) -> None:
-                force.zero_()
-                spring_forces(g.nw, g.nh, self.rest_length, mat.ks, src.x, force)
+                spring_forces(g.nw, g.nh, rest_rows, mat.ks, src.x, force)
                 integrate(n, self.pinned, mat.damping, mat.mass, self.gravity, dt_step, force, src.x, src.v,
                           dst.x, dst.v)
 
@@ -238,12 +239,11 @@ class Solver:
         else:
             corrections = launcher(provot_scatter_kernel(dt), self.copies * g.nh, dev)
             apply_mean = launcher(apply_mean_kernel(dt), dim, dev)
-            acc = wp.zeros(dim, dtype=wp.types.vector(4, dt), device=dev)
+            acc = wp.empty(dim, dtype=wp.types.vector(4, dt), device=dev)  # written whole by each launch
             one = dt(1.0)
 
             def run_provot(mat: Material, last: State, src: State, dst: State) -> None:
-                acc.zero_()
-                corrections(g.nw, g.nh, self.rest_length, self.pinned, src.x, acc)
+                corrections(g.nw, g.nh, rest_rows, self.pinned, src.x, acc)
                 apply_mean(one, acc, src.x, src.v, dst.x, dst.v)
 
         stages.append(("provot", run_provot))
