@@ -71,7 +71,9 @@ def stage_ms(scene, precision: str, frames: int) -> tuple[dict[str, float], int 
                 t0 = time.thread_time()
                 solver.run_stage(name, mat, state, chain[k], chain[k + 1])
                 per_frame[name][f] += time.thread_time() - t0
-    self_collision = dict(solver._stages).get("self_collision")  # the neighbour-list stage counts its builds
+    # The neighbour-list stage ("self_collision", or "self_collision+plane" where it resolves the colliders too)
+    # counts its builds.
+    self_collision = next((run for name, run in solver._stages if name.startswith("self_collision")), None)
     rebuilds = getattr(self_collision, "rebuilds", None)
     return {name: float(np.median(t)) * 1e3 / steps for name, t in per_frame.items()}, rebuilds
 

@@ -29,7 +29,7 @@ import warp as wp
 from .collide import plane_contact_func, sphere_contact_func
 from .integrate import KS_SCALES, hooke_func
 from .provot import MAX_STRETCH, share_func
-from .stencil import DIRECTION_OFFSETS, in_grid, vector_type
+from .stencil import DIRECTION_OFFSETS, in_grid, pinned_func, vector_type
 
 vec6 = functools.cache(lambda dtype: wp.types.vector(6, dtype))
 
@@ -88,19 +88,6 @@ def rest_length_func(dtype, uniform_rest: bool):
         return rest_length[d, anchor]
 
     return rest
-
-
-@functools.cache
-def pinned_func(has_pins: bool):
-    """``is_pinned(pinned, i)``: without pins in the scene, a constant, and no read."""
-
-    @wp.func
-    def is_pinned(pinned: wp.array(dtype=wp.int32), i: int):
-        if wp.static(has_pins):
-            return pinned[i]
-        return 0
-
-    return is_pinned
 
 
 @functools.cache

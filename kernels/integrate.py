@@ -19,7 +19,7 @@ import functools
 
 import warp as wp
 
-from .stencil import vector_type
+from .stencil import pinned_func, vector_type
 
 from warpcloth.model import BENDING_KS_SCALE
 
@@ -154,12 +154,14 @@ def spring_force_kernel(dtype, structural: bool, shearing: bool, bending: bool):
 
 
 @functools.cache
-def verlet_update_kernel(dtype, batched: bool):
+def verlet_update_kernel(dtype, batched: bool, has_pins: bool = True):
     """Kernel of one Verlet step from accumulated spring forces (see :func:`spring_force_kernel`) plus gravity.
 
-    ``batched``: several copies, whose material is looked up per mass (a division a mass, 30% of this kernel).
+    ``batched``: several copies, whose material is looked up per mass (a division a mass, 30% of this kernel);
+    ``has_pins``: without pins no pin flag is read.
     """
     vec3 = vector_type(dtype)
+    is_pinned = pinned_func(has_pins)
 
     @wp.kernel(module="unique")
     def verlet_update(
@@ -182,7 +184,7 @@ def verlet_update_kernel(dtype, batched: bool):
         copy = int(0)
         if wp.static(batched):
             copy = tid // n
-        if pinned[tid - copy * n] != 0:
+        if is_pinned(pinned, tid - copy * n) != 0:
             x_out[tid] = x_in[tid]
             v_out[tid] = vec3(dtype(0.0))
             return

@@ -19,7 +19,7 @@ import functools
 import warp as wp
 
 from .integrate import rest_lengths_type
-from .stencil import vector_type
+from .stencil import pinned_func, vector_type
 
 MAX_STRETCH = 1.1
 
@@ -37,7 +37,7 @@ def share_func(dtype):
 
 
 @functools.cache
-def provot_scatter_kernel(dtype):
+def provot_scatter_kernel(dtype, has_pins: bool = True):
     """Kernel adding each over-stretched spring's corrections to its free ends; one thread per grid row, in order.
 
     Launched over ``K * nh`` rows (K copies); ``acc_out`` gets, per mass, xyz: summed correction, w: count, which
@@ -47,11 +47,12 @@ def provot_scatter_kernel(dtype):
     read again, and reads each mass's six rest lengths as one vector. Nothing has been added to a mass when the
     thread reaches it (its springs are anchored at it or at later masses, and the CPU runs a launch's threads one
     after the other), so its own corrections are stored, not added, and ``acc_out`` needs no clearing (28 us
-    against 36 us per step at 50 x 50 on one CPU core).
+    against 36 us per step at 50 x 50 on one CPU core). ``has_pins``: without pins no pin flag is read.
     """
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)
     share_of = share_func(dtype)
+    is_pinned = pinned_func(has_pins)
 
     @wp.func
     def correct(acc_out: wp.array(dtype=vec4), xi: vec3, xj: vec3, rest: dtype, pinned_i: int, pinned_j: int,
@@ -102,23 +103,23 @@ def provot_scatter_kernel(dtype):
             i = tid - first
             xi = x_in[tid]
             rest = rest_length[i]
-            p = pinned[i]
+            p = is_pinned(pinned, i)
             up_right = vec3(dtype(0.0))  # (x + 1, y - 1)
             if py >= 1 and px + 1 < nw:
                 up_right = x_in[tid - nw + 1]
             mine = vec4(dtype(0.0))  # nothing has reached (x, y) yet: its springs are anchored at it or after it
             if px >= 1:
-                mine = correct(acc_out, xi, x_left, rest[0], p, pinned[i - 1], tid - 1, mine)
+                mine = correct(acc_out, xi, x_left, rest[0], p, is_pinned(pinned, i - 1), tid - 1, mine)
             if px >= 2:
-                mine = correct(acc_out, xi, x_left2, rest[4], p, pinned[i - 2], tid - 2, mine)
+                mine = correct(acc_out, xi, x_left2, rest[4], p, is_pinned(pinned, i - 2), tid - 2, mine)
             if py >= 1:
-                mine = correct(acc_out, xi, up, rest[1], p, pinned[i - nw], tid - nw, mine)
+                mine = correct(acc_out, xi, up, rest[1], p, is_pinned(pinned, i - nw), tid - nw, mine)
                 if px >= 1:
-                    mine = correct(acc_out, xi, up_left, rest[2], p, pinned[i - nw - 1], tid - nw - 1, mine)
+                    mine = correct(acc_out, xi, up_left, rest[2], p, is_pinned(pinned, i - nw - 1), tid - nw - 1, mine)
                 if px + 1 < nw:
-                    mine = correct(acc_out, xi, up_right, rest[3], p, pinned[i - nw + 1], tid - nw + 1, mine)
+                    mine = correct(acc_out, xi, up_right, rest[3], p, is_pinned(pinned, i - nw + 1), tid - nw + 1, mine)
             if py >= 2:
-                mine = correct(acc_out, xi, x_in[tid - 2 * nw], rest[5], p, pinned[i - 2 * nw], tid - 2 * nw, mine)
+                mine = correct(acc_out, xi, x_in[tid - 2 * nw], rest[5], p, is_pinned(pinned, i - 2 * nw), tid - 2 * nw, mine)
             acc_out[tid] = mine
             x_left2 = x_left
             x_left = xi

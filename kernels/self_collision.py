@@ -21,8 +21,9 @@ import functools
 
 import warp as wp
 
+from .collide import plane_contact_func, sphere_contact_func
 from .neighbour_list import row_range, stencil_pair
-from .stencil import vector_type
+from .stencil import pinned_func, vector_type
 
 
 @functools.cache
@@ -86,7 +87,8 @@ def to_float32_kernel(dtype):
 
 
 @functools.cache
-def listed_self_collision_kernel(dtype, capacity: int):
+def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphere: bool = False,
+                                 has_pins: bool = True):
     """Kernel moving every mass by the mean push of the pairs within reach; one thread per grid row, in order.
 
     Launched over ``K * nh`` rows (K copies). A thread first checks the grid neighbours (x + 1, y) and (x, y + 1) of
@@ -98,9 +100,16 @@ def listed_self_collision_kernel(dtype, capacity: int):
     clears its entries of ``acc`` for the next call: one launch instead of zeroing, scattering and applying the
     means in three. The row's pairs are one flat range rather than a list per mass, which spares a loop exit per
     mass (measured 38 us against 45 us per step on the crumpled selfCollision cloth at 50 x 50, one CPU core).
+
+    ``plane``, ``sphere``: the colliders that follow the self-collision in CS184's step are resolved in the same
+    pass, as each row is moved (``x_last``: the positions before the step); their own launch and pass over the
+    masses cost 10-15 us per step at 50 x 50. ``has_pins``: without pins no pin flag is read.
     """
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)
+    is_pinned = pinned_func(has_pins)
+    plane_contact = plane_contact_func(dtype)
+    sphere_contact = sphere_contact_func(dtype)
 
     @wp.func
     def push(p: vec3, q: vec3, reach: dtype):
@@ -118,9 +127,9 @@ def listed_self_collision_kernel(dtype, capacity: int):
         # The push c on i, -c on j, each with a count of 1, to the masses that may move. ``first``: index of the
         # copy's first mass.
         if wp.length_sq(c) > dtype(0.0):
-            if pinned[i - first] == 0:
+            if is_pinned(pinned, i - first) == 0:
                 wp.atomic_add(acc, i, vec4(c[0], c[1], c[2], dtype(1.0)))
-            if pinned[j - first] == 0:
+            if is_pinned(pinned, j - first) == 0:
                 wp.atomic_add(acc, j, vec4(-c[0], -c[1], -c[2], dtype(1.0)))
 
     @wp.kernel(module="unique")
@@ -139,7 +148,16 @@ def listed_self_collision_kernel(dtype, capacity: int):
         cell: wp.array(dtype=wp.vec4i),
         cell_start: wp.array(dtype=int),
         cell_sorted: wp.array(dtype=int),
+        # Colliders (unused where the scene has none, or the stage does not resolve them):
+        plane_point: vec3,
+        plane_normal: vec3,
+        plane_offset: dtype,
+        plane_friction: wp.array(dtype=dtype),
+        sphere_origin: vec3,
+        sphere_radius: dtype,
+        sphere_friction: wp.array(dtype=dtype),
         # State in:
+        x_last: wp.array(dtype=vec3),
         x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
         # Scratch: pushes added until the pass moves a mass, cleared then.
@@ -158,7 +176,7 @@ def listed_self_collision_kernel(dtype, capacity: int):
         for px in range(nw):
             i = base + px
             p = x_in[i]
-            free = pinned[i - first] == 0
+            free = is_pinned(pinned, i - first) == 0
             mine = acc[i] + from_left
             from_left = vec4(dtype(0.0))
             if px + 1 < nw:
@@ -166,14 +184,14 @@ def listed_self_collision_kernel(dtype, capacity: int):
                 if wp.length_sq(c) > dtype(0.0):
                     if free:
                         mine += vec4(c[0], c[1], c[2], dtype(1.0))
-                    if pinned[i + 1 - first] == 0:
+                    if is_pinned(pinned, i + 1 - first) == 0:
                         from_left = vec4(-c[0], -c[1], -c[2], dtype(1.0))
             if py + 1 < nh:
                 c = push(p, x_in[i + nw], reach)
                 if wp.length_sq(c) > dtype(0.0):
                     if free:
                         mine += vec4(c[0], c[1], c[2], dtype(1.0))
-                    if pinned[i + nw - first] == 0:
+                    if is_pinned(pinned, i + nw - first) == 0:
                         wp.atomic_add(acc, i + nw, vec4(-c[0], -c[1], -c[2], dtype(1.0)))
             acc[i] = mine
         k = row_start[row]
@@ -197,13 +215,22 @@ def listed_self_collision_kernel(dtype, capacity: int):
             i = base + px
             a = acc[i]
             acc[i] = vec4(dtype(0.0))
+            x = x_in[i]
+            v = v_in[i]
             if a[3] > dtype(0.0):
                 delta = vec3(a[0], a[1], a[2]) * (inv_substeps / a[3])
-                x_out[i] = x_in[i] + delta
-                v_out[i] = v_in[i] + delta
-            else:
-                x_out[i] = x_in[i]
-                v_out[i] = v_in[i]
+                x = x + delta
+                v = v + delta
+            if wp.static(plane or sphere):
+                if is_pinned(pinned, i - first) == 0:
+                    if wp.static(plane):
+                        x, v = plane_contact(x, v, x_last[i], plane_point, plane_normal, plane_offset,
+                                             dtype(1.0) - plane_friction[copy])
+                    if wp.static(sphere):
+                        x, v = sphere_contact(x, v, x_last[i], sphere_origin, sphere_radius,
+                                              dtype(1.0) - sphere_friction[copy])
+            x_out[i] = x
+            v_out[i] = v
 
     return listed_self_collide
 

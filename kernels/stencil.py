@@ -24,3 +24,16 @@ def vector_type(dtype):
 @wp.func
 def in_grid(x: int, y: int, nw: int, nh: int):
     return x >= 0 and x < nw and y >= 0 and y < nh
+
+
+@functools.cache
+def pinned_func(has_pins: bool):
+    """``is_pinned(pinned, i)``: without pins in the scene, a constant 0, and no read."""
+
+    @wp.func
+    def is_pinned(pinned: wp.array(dtype=wp.int32), i: int):
+        if wp.static(has_pins):
+            return pinned[i]
+        return 0
+
+    return is_pinned

@@ -157,10 +157,12 @@ def test_divergence_names_the_frame_and_cause():
 
 
 def test_step_is_assembled_from_the_scene():
+    # On the CPU the colliders are resolved in the self-collision's pass where a scene has both (one name per
+    # launch, "+" joining what it fuses).
     assert Simulator(scene("pinned2")).solver.stage_names == ["verlet", "self_collision", "provot"]
-    assert Simulator(scene("sphere")).solver.stage_names == ["verlet", "self_collision", "sphere", "provot"]
+    assert Simulator(scene("sphere")).solver.stage_names == ["verlet", "self_collision+sphere", "provot"]
     both = warpcloth.parse_scene({**scene("sphere").to_dict(), "plane": scene("plane").to_dict()["plane"]})
-    assert Simulator(both).solver.stage_names == ["verlet", "self_collision", "plane", "sphere", "provot"]
+    assert Simulator(both).solver.stage_names == ["verlet", "self_collision+plane+sphere", "provot"]
     off = scene("plane").with_simulation(self_collision=False)
     assert Simulator(off).solver.stage_names == ["verlet", "plane", "provot"]
     assert "self_collision" not in Simulator(scene("plane").with_cloth(thickness=0.0)).solver.stage_names

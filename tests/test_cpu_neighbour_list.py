@@ -13,7 +13,7 @@ from warpcloth.solver import Solver
 
 
 def _stage(solver):
-    return dict(solver._stages)["self_collision"]
+    return next(run for name, run in solver._stages if name.startswith("self_collision"))
 
 
 def _listed(nl) -> set[tuple[int, int]]:

@@ -145,6 +145,7 @@ def probe(scene: Scene, stage: str, rng: np.random.Generator) -> tuple[np.ndarra
     # Noise of a third of the spacing stretches many springs beyond 110% and brings many pairs within reach.
     last = rest + rng.normal(scale=spacing / 3.0, size=(n, 3))
     x = last + rng.normal(scale=spacing / 10.0, size=(n, 3))
+    stage = stage.split("+")[-1]  # fused stages: the inputs their last part needs (the noise serves the others)
     if stage == "plane":
         # Masses within +-0.01 of the plane, moving by up to 0.02 along its normal: many cross it; 1% end exactly
         # on it (no collision) and 1% come from exactly on it.
@@ -180,6 +181,10 @@ def springs_of(scene: Scene):
 
 
 def oracle_stage(scene: Scene, stage: str, last: np.ndarray, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    if "+" in stage:  # stages a kernel fuses, e.g. "self_collision+plane": one after the other
+        for part in stage.split("+"):
+            x, v = oracle_stage(scene, part, last, x, v), None
+        return x
     springs = springs_of(scene)
     if stage == "verlet":
         return oracle.verlet(scene, x, x - v, oracle.spring_forces(scene, x, springs))
@@ -196,6 +201,12 @@ def oracle_stage(scene: Scene, stage: str, last: np.ndarray, x: np.ndarray, v: n
 
 def f32_reliable(scene: Scene, stage: str, last: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Masses whose ``stage`` output float32 must reproduce: none of their tests is within rounding of a threshold."""
+    if "+" in stage:  # fused stages: reliable in every part, each part's test made on its own input
+        ok = np.ones(len(x), dtype=bool)
+        for part in stage.split("+"):
+            ok &= f32_reliable(scene, part, last, x)
+            x = oracle_stage(scene, part, last, x, x - last)
+        return ok
     band = F32_THRESHOLD_BAND
     near = np.zeros(len(x), dtype=bool)
     if stage == "provot":
@@ -425,7 +436,7 @@ def test_simulator_frames_with_and_without_graph(precision):
 
 
 def _self_collision_stage(solver):
-    return dict(solver._stages)["self_collision"]
+    return next(run for name, run in solver._stages if name.startswith("self_collision"))
 
 
 def test_neighbour_list_overflow_looks_in_the_cells(monkeypatch):

@@ -9,7 +9,6 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels.collide import surface_offset
 from .kernels.integrate import enabled_directions
 from .kernels.grid_step import TILE, grid_provot_kernel, grid_verlet_kernel, launch_size, vec6
 from .kernels.launch import PlainLaunch
@@ -87,12 +86,7 @@ class GridPasses:
             dim, dev, block_dim=TILE)
         self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **layout), dim, dev,
                                    block_dim=TILE)
-        vec3 = solver.vec3
-        zero = vec3(0.0, 0.0, 0.0)
-        self._plane_args = ((vec3(*s.plane.point), vec3(*s.plane.normal), dtype(surface_offset(solver.dt)))
-                            if s.plane is not None else (zero, zero, dtype(0.0)))
-        self._sphere_args = ((vec3(*s.sphere.origin), dtype(s.sphere.radius)) if s.sphere is not None
-                             else (zero, dtype(0.0)))
+        self._plane_args, self._sphere_args = solver.collider_arguments()
         self._dt = dtype(solver.dt)
 
     def run_verlet(self, mat, last, src, dst) -> None:

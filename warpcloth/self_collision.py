@@ -42,15 +42,18 @@ SKIN = 0.5
 LIST_CAPACITY = 16  # listed neighbours j > i per mass; a mass with more looks them up in the cells instead
 
 
-def make_self_collision_stage(solver, differentiable: bool = False) -> Callable:
-    """Returns ``run(material, last, src, dst)`` for the solver's self-collision stage."""
+def make_self_collision_stage(solver, differentiable: bool = False, collide: bool = False) -> Callable:
+    """Returns ``run(material, last, src, dst)`` for the solver's self-collision stage.
+
+    ``collide``: the stage also resolves the scene's plane and sphere (the CPU neighbour-list form only).
+    """
     if differentiable:
         from .diff.self_collision_pairs import make_pair_stage  # the tape-friendly form over candidate pairs
 
         return make_pair_stage(solver)
     if solver.device.is_cuda:
         return _hash_grid_stage(solver)
-    return NeighbourListStage(solver)
+    return NeighbourListStage(solver, collide)
 
 
 def _hash_grid_stage(solver) -> Callable:
@@ -161,10 +164,10 @@ class NeighbourListStage:
     Each call first checks that the list still holds every pair in reach and, if not, rebuilds it from ``src``
     (``wp.capture_if``: a host decision when launching directly, a conditional node when the step is captured as a
     graph), then moves the masses by the pushes of the listed pairs. The first call always builds, also when it is
-    captured.
+    captured. ``collide``: the same pass then resolves the scene's plane and sphere (the stages CS184 runs next).
     """
 
-    def __init__(self, solver):
+    def __init__(self, solver, collide: bool = False):
         dtype, dev = solver.dtype, solver.device
         scene = solver.scene
         reach = 2.0 * scene.cloth.thickness
@@ -180,7 +183,11 @@ class NeighbourListStage:
         self.centre = wp.zeros(2, dtype=solver.vec3, device=dev)
         self.stale = wp.zeros(1, dtype=wp.int32, device=dev)
         self._check = CachedLaunch(stale_list_kernel(dtype), 1, dev)
-        self._push = CachedLaunch(listed_self_collision_kernel(dtype, LIST_CAPACITY), self.rows, dev)
+        plane, sphere = collide and scene.plane is not None, collide and scene.sphere is not None
+        self._colliders = solver.collider_arguments()
+        self._push = CachedLaunch(
+            listed_self_collision_kernel(dtype, LIST_CAPACITY, plane, sphere, bool(solver.grid.pinned.any())),
+            self.rows, dev)
 
     @property
     def rebuilds(self) -> int:
@@ -191,8 +198,11 @@ class NeighbourListStage:
         nl = self.list
         self._check(self.skin, nl.x_built, src.x, self.centre, self.stale)
         wp.capture_if(self.stale, on_true=self._rebuild, x=src.x)
+        (plane_point, plane_normal, plane_offset), (sphere_origin, sphere_radius) = self._colliders
         self._push(nl.nw, nl.nh, self.pinned, self.thickness, self.inv_substeps, nl.pairs, nl.row_start, nl.gx,
-                   nl.cell_rows, nl.cell, nl.cell_start, nl.cell_sorted, src.x, src.v, self.acc, dst.x, dst.v)
+                   nl.cell_rows, nl.cell, nl.cell_start, nl.cell_sorted, plane_point, plane_normal, plane_offset,
+                   mat.plane_friction, sphere_origin, sphere_radius, mat.sphere_friction, last.x, src.x, src.v,
+                   self.acc, dst.x, dst.v)
 
     def _rebuild(self, x) -> None:
         self.list.build(x)

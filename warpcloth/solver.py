@@ -174,6 +174,16 @@ class Solver:
             v=wp.empty(n, dtype=self.vec3, device=self.device, requires_grad=requires_grad),
         )
 
+    def collider_arguments(self) -> tuple[tuple, tuple]:
+        """``(plane_point, plane_normal, plane_offset)`` and ``(sphere_origin, sphere_radius)`` as the fused kernels
+        take them; zeros for a collider the scene does not have (the kernels then never read them)."""
+        s, vec3, dt = self.scene, self.vec3, self.dtype
+        zero = vec3(0.0, 0.0, 0.0)
+        plane = ((vec3(*s.plane.point), vec3(*s.plane.normal), dt(surface_offset(self.dt))) if s.plane is not None
+                 else (zero, zero, dt(0.0)))
+        sphere = (vec3(*s.sphere.origin), dt(s.sphere.radius)) if s.sphere is not None else (zero, dt(0.0))
+        return plane, sphere
+
     def scratch(self, requires_grad: bool = False) -> list[State]:
         """Intermediate states between the stages of one step (one fewer than the stages)."""
         return [self.new_state(requires_grad) for _ in range(len(self._stages) - 1)]
@@ -198,7 +208,8 @@ class Solver:
             stages.append((grid.verlet_name, grid.run_verlet))
         else:
             spring_forces = launcher(spring_force_kernel(dt, structural, shearing, bending), self.copies * g.nh, dev)
-            integrate = launcher(verlet_update_kernel(dt, batched), dim, dev)
+            has_pins = bool(g.pinned.any())
+            integrate = launcher(verlet_update_kernel(dt, batched, has_pins), dim, dev)
             force = wp.empty(dim, dtype=self.vec3, device=dev)  # written whole by each launch
             # The six rest lengths of each mass as one vector, as the row kernels read them.
             rest_rows = wp.array(np.ascontiguousarray(g.rest_length.T), dtype=rest_lengths_type(dt), device=dev)
@@ -210,23 +221,26 @@ class Solver:
 
             stages.append(("verlet", run_verlet))
 
+        # The CPU forward solver resolves the colliders in the self-collision's pass, which comes just before them.
+        collide_in_self_collision = scatter and s.self_collision_active
         if s.self_collision_active:
-            stages.append(("self_collision", make_self_collision_stage(self, differentiable=self.differentiable)))
+            name = "+".join(["self_collision"] + [k for k in ("plane", "sphere")
+                                                  if collide_in_self_collision and getattr(s, k) is not None])
+            stages.append((name, make_self_collision_stage(self, differentiable=self.differentiable,
+                                                           collide=collide_in_self_collision)))
 
         # CS184 order: the plane before the sphere where a scene has both.
-        if s.plane is not None and not collide_in_verlet:
+        (point, normal, offset), (origin, radius) = self.collider_arguments()
+        if s.plane is not None and not (collide_in_verlet or collide_in_self_collision):
             collide_plane = launcher(plane_kernel(dt, batched or not scatter), dim, dev)
-            point, normal = self.vec3(*s.plane.point), self.vec3(*s.plane.normal)
-            offset = dt(surface_offset(self.dt))
 
             def run_plane(mat: Material, last: State, src: State, dst: State) -> None:
                 collide_plane(n, self.pinned, point, normal, offset, mat.plane_friction, last.x, src.x, src.v, dst.x, dst.v)
 
             stages.append(("plane", run_plane))
 
-        if s.sphere is not None and not collide_in_verlet:
+        if s.sphere is not None and not (collide_in_verlet or collide_in_self_collision):
             collide_sphere = launcher(sphere_kernel(dt, batched or not scatter), dim, dev)
-            origin, radius = self.vec3(*s.sphere.origin), dt(s.sphere.radius)
 
             def run_sphere(mat: Material, last: State, src: State, dst: State) -> None:
                 collide_sphere(n, self.pinned, origin, radius, mat.sphere_friction, last.x, src.x, src.v, dst.x,
@@ -237,7 +251,7 @@ class Solver:
         if not scatter:
             run_provot = grid.run_provot
         else:
-            corrections = launcher(provot_scatter_kernel(dt), self.copies * g.nh, dev)
+            corrections = launcher(provot_scatter_kernel(dt, bool(g.pinned.any())), self.copies * g.nh, dev)
             apply_mean = launcher(apply_mean_kernel(dt), dim, dev)
             acc = wp.empty(dim, dtype=wp.types.vector(4, dt), device=dev)  # written whole by each launch
             one = dt(1.0)
