@@ -37,20 +37,20 @@ def grid_scene(base: Scene, points: int, self_collision: bool) -> Scene:
                            thickness=c.thickness * ratio).with_simulation(self_collision=self_collision)
 
 
-LAYOUT_KEYS = ("tile_rows", "fast_math", "padded")  # warpcloth.grid_passes.CUDA_TILE_ROWS, _FAST_MATH, _PADDED_POSITIONS
+LAYOUT_KEYS = ("tile_rows", "fast_math")  # warpcloth.grid_passes.CUDA_TILE_ROWS, CUDA_FAST_MATH
 
 
 def cuda_layout() -> dict:
     """The forward CUDA two-pass step's layout settings now in force (warpcloth/grid_passes.py)."""
     from warpcloth import grid_passes as g
 
-    return {"tile_rows": g.CUDA_TILE_ROWS, "fast_math": g.CUDA_FAST_MATH, "padded": g.CUDA_PADDED_POSITIONS}
+    return {"tile_rows": g.CUDA_TILE_ROWS, "fast_math": g.CUDA_FAST_MATH}
 
 
-def set_cuda_layout(tile_rows: int, fast_math: bool, padded: bool) -> None:
+def set_cuda_layout(tile_rows: int, fast_math: bool) -> None:
     from warpcloth import grid_passes as g
 
-    g.CUDA_TILE_ROWS, g.CUDA_FAST_MATH, g.CUDA_PADDED_POSITIONS = int(tile_rows), bool(fast_math), bool(padded)
+    g.CUDA_TILE_ROWS, g.CUDA_FAST_MATH = int(tile_rows), bool(fast_math)
 
 
 def load_cuda_layout(path: str | None) -> dict:
@@ -58,5 +58,5 @@ def load_cuda_layout(path: str | None) -> dict:
     if path:
         with open(path) as f:
             layout = json.load(f)
-        set_cuda_layout(*(layout.get(k, default) for k, default in zip(LAYOUT_KEYS, (0, False, False))))
+        set_cuda_layout(*(layout.get(k, default) for k, default in zip(LAYOUT_KEYS, (0, False))))
     return cuda_layout()

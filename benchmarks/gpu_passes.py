@@ -1,8 +1,8 @@
 """GPU: what each pass of a step costs, against the copy bandwidth, per thread layout and with or without fast math.
 
 Run on a CUDA machine: ``python -m benchmarks.gpu_passes [--sizes 1024,2048] [--cloths plane,selfCollision]``. For
-each grid and layout (row-major or tiles, fast math or not, positions padded to vec4 or not: kernels/grid_step.py,
-warpcloth/grid_passes.py) it replays 200 launches of
+each grid and layout (row-major or tiles, fast math or not: kernels/grid_step.py, warpcloth/grid_passes.py) it
+replays 200 launches of
 each pass alone in a CUDA graph and prints the time per launch, the bytes the pass must move (read x and v, write x
 and v: 48 per mass) and the bandwidth that makes, next to the device's copy bandwidth measured in the same run;
 ``--staged`` also times one kernel per stage.
@@ -46,8 +46,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1024,2048")
     parser.add_argument("--cloths", default="plane")
-    parser.add_argument("--layouts", default="0,false,false;4,true,false;0,true,true;4,true,true;8,true,true",
-                        help="';'-separated tile_rows,fast_math,padded layouts to time (tile_rows 0: row-major)")
+    parser.add_argument("--layouts", default="0,false;4,false;8,false;0,true;4,true;8,true",
+                        help="';'-separated tile_rows,fast_math layouts to time (tile_rows 0: row-major)")
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--best", default=None, help="write the fastest layout at the first size as JSON here")
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
         for points in (int(s) for s in args.sizes.split(",")):
             scene = grid_scene(shipped_scene(cloth), points, self_collision=False)
             nbytes = points * points * FLOOR_BYTES_PER_MASS
-            configs = [(True, layout) for layout in layouts] + ([(False, (0, False, False))] if args.staged else [])
+            configs = [(True, layout) for layout in layouts] + ([(False, (0, False))] if args.staged else [])
             for two_passes, layout in configs:
                 set_cuda_layout(*layout)
                 times = stage_times(Solver(scene, device=args.device, grid_passes=two_passes))
@@ -73,7 +73,7 @@ def main(argv=None) -> int:
                 if cloth == args.cloths.split(",")[0] and two_passes:
                     sums.setdefault(points, {})[layout] = total
                 cells = "  ".join(f"{k} {t * 1e3:.4f} ms ({nbytes / t / 1e9:.0f} GB/s)" for k, t in times.items())
-                label = (f"two passes, tile_rows {layout[0]}, fast_math {layout[1]}, padded {layout[2]}" if two_passes
+                label = (f"two passes, tile_rows {layout[0]}, fast_math {layout[1]}" if two_passes
                          else "staged")
                 print(f"  {cloth} {points}x{points} {label}: {cells}; sum {total * 1e3:.4f} ms "
                       f"({total / (nbytes / (bandwidth * 1e9)):.2f}x the floor)", flush=True)

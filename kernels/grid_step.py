@@ -91,57 +91,19 @@ def rest_length_func(dtype, uniform_rest: bool):
 
 
 @functools.cache
-def position_funcs(dtype, padded: bool):
-    """``(position type, load(x, j) -> vec3, store(x, j, vec3))`` for positions held as vec3, or padded to vec4.
-
-    Padded positions are 16 bytes, one aligned load each; a vec3 takes three 4-byte loads, and the passes load
-    thirteen positions a mass (its own and the stencil's), so the padding trades 4 more bytes a mass in DRAM for a
-    third of the load instructions. The fourth component is unused (written as 0).
-    """
-    vec3 = vector_type(dtype)
-    if not padded:
-
-        @wp.func
-        def load(x: wp.array(dtype=vec3), j: int):
-            return x[j]
-
-        @wp.func
-        def store(x: wp.array(dtype=vec3), j: int, value: vec3):
-            x[j] = value
-
-        return vec3, load, store
-
-    xtype = wp.types.vector(4, dtype)
-
-    @wp.func
-    def load(x: wp.array(dtype=xtype), j: int):
-        p = x[j]
-        return vec3(p[0], p[1], p[2])
-
-    @wp.func
-    def store(x: wp.array(dtype=xtype), j: int, value: vec3):
-        x[j] = xtype(value[0], value[1], value[2], dtype(0.0))
-
-    return xtype, load, store
-
-
-@functools.cache
 def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
-                       sphere: bool, batched: bool = True, tile_rows: int = 0, fast_math: bool = False,
-                       padded: bool = False):
+                       sphere: bool, batched: bool = True, tile_rows: int = 0, fast_math: bool = False):
     """Kernel: gravity and the springs of the enabled ``directions``, Verlet, then the plane and the sphere (CS184's
     order) where ``plane``/``sphere`` are set; over the masses of all copies, launched as :func:`launch_size` says.
 
     ``batched``: several copies (a division per thread finds the copy); ``fast_math``: CUDA's approximate square
-    roots and divisions (a few ulp in the float32 spring forces; no effect on the CPU or in float64); ``padded``:
-    positions as vec4 (see :func:`position_funcs`).
+    roots and divisions (a few ulp in the float32 spring forces; no effect on the CPU or in float64).
     """
     vec3 = vector_type(dtype)
     hooke = hooke_func(dtype)
     rest = rest_length_func(dtype, uniform_rest)
     is_pinned = pinned_func(has_pins)
     mass_of = mass_of_thread_func(tile_rows, batched)
-    xtype, load, store = position_funcs(dtype, padded)
     plane_contact = plane_contact_func(dtype)
     sphere_contact = sphere_contact_func(dtype)
 
@@ -169,10 +131,10 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
         sphere_radius: dtype,
         sphere_friction: wp.array(dtype=dtype),
         # State in:
-        x_in: wp.array(dtype=xtype),
+        x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
         # Out:
-        x_out: wp.array(dtype=xtype),
+        x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
     ):
         copy, px, py = mass_of(wp.tid(), nw, nh, tiles_x, tiles_per_copy)
@@ -180,9 +142,9 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
             return
         i = py * nw + px
         m_index = copy * nw * nh + i
-        xi = load(x_in, m_index)
+        xi = x_in[m_index]
         if is_pinned(pinned, i) != 0:
-            store(x_out, m_index, xi)
+            x_out[m_index] = xi
             v_out[m_index] = vec3(dtype(0.0))
             return
         m = mass[copy]
@@ -194,9 +156,9 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
             dy = wp.static(DIRECTION_OFFSETS[directions[s]][1])
             kd = k * dtype(wp.static(KS_SCALES[directions[s]]))
             if in_grid(px + dx, py + dy, nw, nh):  # i anchors the spring towards (px+dx, py+dy)
-                f += hooke(xi, load(x_in, m_index + dy * nw + dx), rest(rest_length, rest_uniform, d, i), kd)
+                f += hooke(xi, x_in[m_index + dy * nw + dx], rest(rest_length, rest_uniform, d, i), kd)
             if in_grid(px - dx, py - dy, nw, nh):  # i is the far end of the spring anchored at (px-dx, py-dy)
-                f += hooke(xi, load(x_in, m_index - dy * nw - dx),
+                f += hooke(xi, x_in[m_index - dy * nw - dx],
                            rest(rest_length, rest_uniform, d, i - dy * nw - dx), kd)
         # Sum the small terms first: they are far below the scale of x (kernels/integrate.py).
         v = (dtype(1.0) - damping[copy]) * v_in[m_index] + f * (dt * dt / m)
@@ -205,7 +167,7 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
             x, v = plane_contact(x, v, xi, plane_point, plane_normal, plane_offset, dtype(1.0) - plane_friction[copy])
         if wp.static(sphere):
             x, v = sphere_contact(x, v, xi, sphere_origin, sphere_radius, dtype(1.0) - sphere_friction[copy])
-        store(x_out, m_index, x)
+        x_out[m_index] = x
         v_out[m_index] = v
 
     return grid_verlet
@@ -213,7 +175,7 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
 
 @functools.cache
 def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool = True, tile_rows: int = 0,
-                       fast_math: bool = False, padded: bool = False):
+                       fast_math: bool = False):
     """Kernel: Provot's constraint on every spring (enabled or not), each free mass moved by the mean correction.
 
     Arguments as for :func:`grid_verlet_kernel`.
@@ -223,7 +185,6 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
     rest = rest_length_func(dtype, uniform_rest)
     is_pinned = pinned_func(has_pins)
     mass_of = mass_of_thread_func(tile_rows, batched)
-    xtype, load, store = position_funcs(dtype, padded)
 
     @wp.kernel(module="unique", module_options={"fast_math": fast_math})
     def grid_provot(
@@ -236,10 +197,10 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
         rest_uniform: vec6(dtype),
         pinned: wp.array(dtype=wp.int32),
         # State in:
-        x_in: wp.array(dtype=xtype),
+        x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
         # Out:
-        x_out: wp.array(dtype=xtype),
+        x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
     ):
         copy, px, py = mass_of(wp.tid(), nw, nh, tiles_x, tiles_per_copy)
@@ -247,7 +208,7 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
             return
         i = py * nw + px
         m_index = copy * nw * nh + i
-        xi = load(x_in, m_index)
+        xi = x_in[m_index]
         vi = v_in[m_index]
         total = vec3(dtype(0.0))
         count = int(0)
@@ -262,7 +223,7 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
                         anchor = i
                         if s < 0:
                             anchor = j
-                        e = load(x_in, m_index + j - i) - xi
+                        e = x_in[m_index + j - i] - xi
                         limit = dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor)
                         # Most springs are not over-stretched: rule them out without a square root (0.99: a
                         # rounding margin, the exact test follows).
@@ -275,7 +236,7 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
             delta = total / dtype(count)
             xi = xi + delta
             vi = vi + delta
-        store(x_out, m_index, xi)
+        x_out[m_index] = xi
         v_out[m_index] = vi
 
     return grid_provot

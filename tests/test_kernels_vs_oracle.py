@@ -169,9 +169,7 @@ def probe(scene: Scene, stage: str, rng: np.random.Generator) -> tuple[np.ndarra
 
 
 def state_of(solver: Solver, x: np.ndarray, v: np.ndarray) -> State:
-    if solver.padded_positions:  # vec4 positions, the 4th component unused
-        x = np.concatenate([x, np.zeros((len(x), 1))], axis=1)
-    return State(x=wp.array(x, dtype=solver.position_type, device=solver.device),
+    return State(x=wp.array(x, dtype=solver.vec3, device=solver.device),
                  v=wp.array(v, dtype=solver.vec3, device=solver.device))
 
 
@@ -323,19 +321,18 @@ def oracle_rollout(case: str, steps: int, copies: int = 1) -> np.ndarray:
     return np.concatenate(out, axis=1)
 
 
-def warp_rollout(case: str, steps: int, precision: str, copies: int = 1, grid_passes: bool | None = None,
-                 padded_positions: bool | None = None) -> np.ndarray:
+def warp_rollout(case: str, steps: int, precision: str, copies: int = 1, grid_passes: bool | None = None
+                 ) -> np.ndarray:
     scene = variant(case)
-    solver = Solver(scene, device="cpu", precision=precision, copies=copies, grid_passes=grid_passes,
-                    padded_positions=padded_positions)
+    solver = Solver(scene, device="cpu", precision=precision, copies=copies, grid_passes=grid_passes)
     mat = material_for(solver, copy_scenes(scene, copies)) if copies > 1 else solver.material()
     x, x_last = perturbed_start(scene)
     state = state_of(solver, np.tile(x, (copies, 1)), np.tile(x - x_last, (copies, 1)))
     scratch = solver.scratch()
-    traj = [state.x.numpy()[:, :3].copy()]
+    traj = [state.x.numpy().copy()]
     for _ in range(steps):
         solver.step(mat, state, state, scratch)
-        traj.append(state.x.numpy()[:, :3].copy())  # numpy() of a CPU array is a view
+        traj.append(state.x.numpy().copy())  # numpy() of a CPU array is a view
     return np.stack(traj).astype(np.float64)
 
 
@@ -372,8 +369,7 @@ GRID_PASS_CASES = [
 @pytest.mark.parametrize("case,steps,copies", GRID_PASS_CASES)
 def test_grid_passes_rollout(case, steps, copies, precision):
     steps = steps if precision == "float64" else min(steps, 10)  # float32: see F32_ROLLOUT_ATOL
-    padded = not variant(case).self_collision_active  # positions as vec4 where the step allows it
-    got = warp_rollout(case, steps, precision, copies=copies, grid_passes=True, padded_positions=padded)
+    got = warp_rollout(case, steps, precision, copies=copies, grid_passes=True)
     want = oracle_rollout(case, steps, copies=copies)
     np.testing.assert_allclose(got, want, rtol=0, atol=F64_ATOL if precision == "float64" else F32_ROLLOUT_ATOL)
 
@@ -533,8 +529,6 @@ def test_grid_passes_take_rest_lengths_as_numbers_only_where_they_are_uniform():
                                spacing * np.array([1, 1, np.sqrt(2), np.sqrt(2), 2, 2]), rtol=1e-6)
     with pytest.raises(ValueError, match="forward-only"):
         Solver(variant("pinned2"), device="cpu", differentiable=True, grid_passes=True)
-    with pytest.raises(ValueError, match="without self-collision"):
-        Solver(variant("pinned2"), device="cpu", grid_passes=True, padded_positions=True)
 
 
 @pytest.mark.parametrize("tile_rows", [4, 8])

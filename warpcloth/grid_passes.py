@@ -26,16 +26,8 @@ UNIFORM_REST_TOLERANCE = 1e-12
 # exact row-major form.
 CUDA_TILE_ROWS = 4
 CUDA_FAST_MATH = True
-# Positions as 16-byte vec4 in the forward CUDA two-pass step (kernels/grid_step.py position_funcs); only where no
-# stage between the passes reads vec3 positions (no self-collision). Off: not measured on a GPU yet
-# (benchmarks/gpu_passes.py times it).
-CUDA_PADDED_POSITIONS = False
-
-
-def pads_positions(solver) -> bool:
-    """Whether a solver built with defaults holds its positions padded to vec4 (see ``CUDA_PADDED_POSITIONS``)."""
-    return (CUDA_PADDED_POSITIONS and solver.grid_passes and solver.device.is_cuda and not solver.differentiable
-            and not solver.scene.self_collision_active)
+# (Positions padded to 16-byte vec4 were tried as well: slower, 0.0752 against 0.0711 ms at 1024^2,
+# docs/gpu/h100-passes-padded.log.)
 
 
 def uniform_rest_lengths(rest_length: np.ndarray, has_spring: np.ndarray) -> np.ndarray | None:
@@ -79,8 +71,7 @@ class GridPasses:
         self.fast_math = (CUDA_FAST_MATH and forward_cuda) if fast_math is None else fast_math
         dim, self.tiles_x, self.tiles_per_copy = launch_size(g.nw, g.nh, solver.copies, self.tile_rows)
         directions = enabled_directions(structural, shearing, bending)
-        layout = dict(batched=solver.copies > 1, tile_rows=self.tile_rows, fast_math=self.fast_math,
-                      padded=solver.padded_positions)
+        layout = dict(batched=solver.copies > 1, tile_rows=self.tile_rows, fast_math=self.fast_math)
         self._verlet = PlainLaunch(
             grid_verlet_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere, **layout),
             dim, dev, block_dim=TILE)

@@ -60,7 +60,7 @@ class Simulator:
     @property
     def positions(self) -> np.ndarray:
         """Current positions, (N, 3) float64 in scene units; (K, N, 3) with variants."""
-        x = self.state.x.numpy()[:, :3].astype(np.float64)  # [:, :3]: padded positions carry a 4th component
+        x = self.state.x.numpy().astype(np.float64)
         return x.reshape(self.copies, -1, 3) if self.copies else x
 
     def step(self) -> None:

@@ -25,7 +25,7 @@ from .kernels.stencil import vector_type
 
 from .model import ClothGrid, build_grid
 from .scene import Scene
-from .grid_passes import GridPasses, pads_positions
+from .grid_passes import GridPasses
 from .self_collision import make_self_collision_stage
 
 __all__ = ["Material", "State", "Solver", "PRECISIONS"]
@@ -38,8 +38,7 @@ class State:
     """Per-step state of all copies.
 
     Attributes:
-        x: (copies * N,) vec3 positions, scene units (vec4, the last component unused, where the solver pads them:
-            ``Solver.padded_positions``).
+        x: (copies * N,) vec3 positions, scene units.
         v: (copies * N,) vec3 displacement over the last step (``x - x_last``), scene units.
     """
 
@@ -78,8 +77,6 @@ class Solver:
             search then runs outside the differentiated path, over listed candidate pairs).
         grid_passes: step in two fused gather passes (kernels/grid_step.py) instead of one kernel per stage.
             ``None`` (the default): on CUDA when not differentiable, where it moves less than half the bytes.
-        padded_positions: hold positions as vec4 (the two-pass step without self-collision only); ``None``: as
-            ``warpcloth.grid_passes.CUDA_PADDED_POSITIONS`` says for CUDA.
     """
 
     def __init__(
@@ -90,7 +87,6 @@ class Solver:
         copies: int = 1,
         differentiable: bool = False,
         grid_passes: bool | None = None,
-        padded_positions: bool | None = None,
     ):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
@@ -106,10 +102,6 @@ class Solver:
         self.grid_passes = (self.device.is_cuda and not differentiable) if grid_passes is None else grid_passes
         if self.grid_passes and differentiable:
             raise ValueError("grid_passes=True is a forward-only solver; the differentiable one runs stage by stage")
-        self.padded_positions = pads_positions(self) if padded_positions is None else padded_positions
-        if self.padded_positions and not (self.grid_passes and not scene.self_collision_active):
-            raise ValueError("padded_positions needs the two-pass step without self-collision (grid_passes=True)")
-        self.position_type = wp.types.vector(4, self.dtype) if self.padded_positions else self.vec3
         self.grid: ClothGrid = build_grid(scene)
         self.num_points = self.grid.num_points
         c = scene.cloth
@@ -160,17 +152,15 @@ class Solver:
 
     def initial_state(self, requires_grad: bool = False) -> State:
         x0 = np.tile(self.grid.rest_positions, (self.copies, 1))
-        if self.padded_positions:
-            x0 = np.concatenate([x0, np.zeros((len(x0), 1))], axis=1)
         return State(
-            x=wp.array(x0, dtype=self.position_type, device=self.device, requires_grad=requires_grad),
+            x=wp.array(x0, dtype=self.vec3, device=self.device, requires_grad=requires_grad),
             v=wp.zeros(len(x0), dtype=self.vec3, device=self.device, requires_grad=requires_grad),
         )
 
     def new_state(self, requires_grad: bool = False) -> State:
         n = self.copies * self.num_points
         return State(
-            x=wp.empty(n, dtype=self.position_type, device=self.device, requires_grad=requires_grad),
+            x=wp.empty(n, dtype=self.vec3, device=self.device, requires_grad=requires_grad),
             v=wp.empty(n, dtype=self.vec3, device=self.device, requires_grad=requires_grad),
         )
 
