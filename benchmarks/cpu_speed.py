@@ -8,9 +8,10 @@ replaying a captured graph (``graph=True``); each simulator first runs one frame
 loading the kernels, capturing the graph), then the frames that are.
 Times are CPU time of the simulating thread (``time.thread_time``; Warp's CPU kernels run in the calling thread),
 so that other processes on a shared machine do not count; every frame is timed on its own and the median
-reported. The baseline is :class:`warpcloth.cs184.CS184Reference`, CS184's sequential
-in-place step as one single-threaded compiled kernel, timed the same way in the same run; the issue's C++ figures
-(0.51-0.66 ms per step at 50 x 50 on this kind of machine) are printed beside it.
+reported. Two baselines are timed the same way in the same run: a single-threaded C++ CS184 solution compiled here
+(benchmarks/cs184_cpp: the homework's data structures and algorithm, ``g++ -O2``; NaN without a compiler), and
+:class:`warpcloth.cs184.CS184Reference`, CS184's sequential in-place step as one single-threaded Warp kernel. The
+issue's quoted C++ figures (0.51-0.66 ms per step at 50 x 50 on this kind of machine) are printed beside them.
 
 The per-stage table times each stage while stepping without a graph (CPU launches run synchronously), so it
 includes each stage's share of the Python launch overhead that graph replay removes. The
@@ -32,6 +33,7 @@ from warpcloth import Simulator
 from warpcloth.cs184 import CS184Reference
 
 from .common import cpu_name, grid_scene, shipped_scene
+from .cs184_cpp import time_baseline
 
 SCENES = ("pinned2", "pinned4", "plane", "selfCollision", "sphere")
 CPP_MS_PER_STEP = (0.51, 0.66)  # the issue's single-threaded C++ CS184 solution on the five 50 x 50 scenes
@@ -103,10 +105,11 @@ def main() -> None:
         cases.append((f"pinned2 {n}x{n}", grid_scene(base, n, self_collision=True),
                       max(3, args.frames * 2500 // (n * n))))
 
-    header = (f"{'scene':<16} {'points':>6} {'frames':>6} {'CS184 ref':>9} {'no graph':>9} {'graph':>9} "
-              f"{'x ref':>6} {'x C++':>6}  stages, ms/step (no graph); list rebuilds")
+    header = (f"{'scene':<16} {'points':>6} {'frames':>6} {'C++':>7} {'CS184 ref':>9} {'no graph':>9} {'graph':>9} "
+              f"{'x C++':>6} {'x ref':>6} {'x 0.51':>6}  stages, ms/step (no graph); list rebuilds")
     print(header)
     for name, scene, frames in cases:
+        cpp_ms = time_baseline(scene, frames)  # NaN without a C++ compiler
         ref = float(np.median(frame_ms(warmed(CS184Reference, scene), frames)))
         no_graph = float(np.median(frame_ms(
             warmed(lambda s: Simulator(s, device="cpu", precision=args.precision, graph=False), scene), frames)))
@@ -114,14 +117,15 @@ def main() -> None:
             warmed(lambda s: Simulator(s, device="cpu", precision=args.precision, graph=True), scene), frames)))
         stages, rebuilds = stage_ms(scene, args.precision, frames)
         best = min(no_graph, graph)
-        cpp = f"{CPP_MS_PER_STEP[0] / best:5.1f}x" if scene.cloth.num_points == 2500 else f"{'':>6}"
+        quoted = f"{CPP_MS_PER_STEP[0] / best:5.1f}x" if scene.cloth.num_points == 2500 else f"{'':>6}"
         per_stage = "  ".join(f"{k} {v:.3f}" for k, v in stages.items())
         steps = frames * scene.simulation.simulation_steps
         rb = f"; {rebuilds} in {steps} steps" if rebuilds is not None else ""
-        print(f"{name:<16} {scene.cloth.num_points:>6} {frames:>6} {ref:>9.3f} {no_graph:>9.3f} {graph:>9.3f} "
-              f"{ref / best:5.1f}x {cpp}  {per_stage}{rb}", flush=True)
+        print(f"{name:<16} {scene.cloth.num_points:>6} {frames:>6} {cpp_ms:>7.3f} {ref:>9.3f} {no_graph:>9.3f} "
+              f"{graph:>9.3f} {cpp_ms / best:5.1f}x {ref / best:5.1f}x {quoted}  {per_stage}{rb}", flush=True)
     print()
-    print("x ref: CS184 ref / the faster of ours; x C++: the issue's fastest C++ figure (0.51) / the faster of ours.")
+    print("x C++: the C++ CS184 baseline timed in this run (benchmarks/cs184_cpp) / the faster of ours; x ref: CS184 "
+          "ref / the faster of ours; x 0.51: the issue's fastest quoted C++ figure / the faster of ours.")
 
 
 if __name__ == "__main__":
