@@ -9,24 +9,33 @@ inequality), so the self-collision looks at the list only, and the list is rebui
 out: a flat cloth keeps them within ``radius`` (CS184: spacing 0.0204 against a reach of 0.019), so the
 self-collision checks them every step by stencil, without the list's index loads.
 
-The build sorts the masses into cells (a counting sort: count, scan, fill) a little wider than ``radius`` along y
-and z and half as wide along x, so that a pair within ``radius`` lies in cells at most one apart in y and z and two
-in x. Cells are dense along x (clamped to ``gx`` cells from the lowest mass, which keeps neighbours within two
-cells of each other) and hashed over (y, z) into ``cell_rows`` rows per copy, so the five cells x - 2 .. x + 2 of a
-row are one contiguous range of the sorted masses (half-width cells, and so ranges 2.5 rather than 3 radii long,
-take 17% of the candidates away on the crumpled selfCollision cloth; the ranges stay five). The sort also copies
-the positions into that order, so that the candidate loop reads them one after the other, and the list kernel runs
-over the masses in that order, so that consecutive threads look at the same cells. Each mass looks only at the
-half of its neighbourhood that comes after its own cell (5 ranges, see ``half_shell_range``), so that each pair is
-found once; a last pass lays the pairs out as one flat range per grid row (``flatten_list_kernel``). The hash gives
-the 3 x 3 rows around a row 9 different hashes; rows farther apart may share one, which only adds candidates that
-the distance test drops (a mass that passes it lies in one of the 3 x 3 rows, so it is found in its own row's
-range and only there).
+The build sorts the masses into cells (a counting sort, in one launch) a little wider than ``radius`` along y and z and
+half as wide along x, so that a pair within ``radius`` lies in cells at most one apart in y and z and two in x. Cells
+are dense along x (clamped to ``gx`` cells from the lowest mass, which keeps neighbours within two cells of each other)
+and hashed over (y, z) into ``cell_rows`` rows per copy, so the five cells x - 2 .. x + 2 of a row are one contiguous
+range of the sorted masses (half-width cells, and so ranges 2.5 rather than 3 radii long, take 17% of the candidates
+away on the crumpled selfCollision cloth; the ranges stay five). The sort also copies the positions into that order, so
+that the candidate loop reads them one after the other, and the list kernel runs over the masses in that order, so that
+consecutive threads look at the same cells. Each mass looks only at the half of its neighbourhood that comes after its
+own cell (5 ranges, see ``half_shell_range``), so that each pair is found once; a last pass lays the pairs out as one
+flat range per grid row (``flatten_list_kernel``). The hash gives the 3 x 3 rows around a row 9 different hashes; rows
+farther apart may share one, which only adds candidates that the distance test drops (a mass that passes it lies in one
+of the 3 x 3 rows, so it is found in its own row's range and only there).
 
 Measured on the crumpled selfCollision cloth at 50 x 50 (one CPU core; 24 candidates and 4 pairs within the radius
-per mass with cells as wide as the radius, 20 candidates now): the list kernel took 350 us per build when each
-thread took a mass in index order and loaded each candidate's index, then its position, and 290 us now; the whole
-build (cells, list, flat pairs) 370 us. Most of it is the candidate loop. The flat cloth builds in about 100 us.
+per mass with cells as wide as the radius, 20 candidates now, of which 3.7 within the radius, 2 of them stencil
+pairs): the list kernel took 350 us per build when each thread took a mass in index order and loaded each
+candidate's index, then its position, and 290 us with the sorted order. Builds on positions recorded from that
+scene, alternating with the previous form in one process (thread CPU time, medians): 451 us for the previous build
+(separate count, scan and fill launches, ``range()`` loops, ranges looked up between the candidate loops), 350 us
+now, of which the sort 60 to 95 us, the list about 270 (the five range lookups about 75, the candidate loops about
+100, listing the pairs found about 100) and the flat layout about 20. Tried and dropped: cutting each range to the cells
+within the exact reach of the mass (4.6 rows instead of 5 and 25% fewer candidates) made the list slower, the
+square root and rounding on each range's critical path costing more than the candidates saved; cells half as wide
+in y and z (5 x 5 rows, 13 ranges instead of 5) would trade 30% of the candidates (about 30 us) for 8 more range
+lookups (about 15 us each), and the hashed rows would need 4 times the buckets (and the scan) to keep the masses of
+other rows out of the ranges (18 to 23 candidates per mass with today's 128 rows); one thread for the whole list was
+no faster. The flat cloth (the scene's start) builds in 170 us measured the same way (214 us before).
 
 None of this is differentiated: it only chooses which pairs the self-collision kernel looks at.
 """
@@ -44,6 +53,10 @@ ROW_STRIDE = 37
 # Pairs a mass's half shell can hold before the build lists them a slower way (one branch per candidate). On the
 # crumpled selfCollision cloth no mass has more than 17 masses within the radius in all of its cells.
 FOUND_CAPACITY = 24
+
+# Pairs of a mass that the flat layout copies without a branch on their number (most masses have at most 4): the
+# pairs array has this many entries to spare.
+FLAT_SLOTS = 4
 
 
 def cell_row_count(gx: int, masses: int) -> int:
@@ -101,16 +114,20 @@ def stencil_pair(a: int, b: int, nw: int):
 
 
 @functools.cache
-def cell_count_kernel(dtype):
-    """One-thread kernel giving each mass its cell and counting bucket b's masses at ``count_out[b + 1]``.
+def sort_cells_kernel(dtype):
+    """One-thread kernel sorting the masses into their cells (a counting sort), with their positions.
 
-    ``count_out`` (one entry more than the buckets) must start at zero. One thread, without atomics: a launch for
-    the lower bound and one for the cells cost more than the work at 50 x 50.
+    Count, scan and fill in one launch, which also keeps the positions of the build (``x_built_out``) and clears
+    ``neighbour_count_out`` for :func:`build_list_kernel`. ``count`` (one entry per bucket) must be zero on entry
+    and is left so: the scan clears it as it goes. Within a bucket the masses keep their index order;
+    ``cell_start_out[b]`` is the first sorted mass of bucket b (its last entry: the number of masses). One thread
+    and while loops: a ``range()`` loop over an array took several times as long here (a 16k-entry scan: 39 us
+    against 6, and 14 us for ``wp.utils.array_scan``), and each launch or array operation avoided saves about 3 us.
     """
     vec3 = vector_type(dtype)
 
     @wp.kernel(module="unique")
-    def cell_count(
+    def sort_cells(
         # Model:
         n: int,  # masses per copy
         gx: int,
@@ -118,19 +135,35 @@ def cell_count_kernel(dtype):
         inv_width: vec3,  # 1 / cell width along x, y, z
         # State in:
         x_in: wp.array(dtype=vec3),
+        # Scratch (zero in, zero out):
+        count: wp.array(dtype=int),
+        # Scratch:
+        bucket: wp.array(dtype=int),
         # Out:
+        x_built_out: wp.array(dtype=vec3),
         cell_out: wp.array(dtype=wp.vec4i),
-        bucket_out: wp.array(dtype=int),
-        count_out: wp.array(dtype=int),
+        cell_start_out: wp.array(dtype=int),
+        cell_sorted_out: wp.array(dtype=int),
+        x_sorted_out: wp.array(dtype=vec3),
+        neighbour_count_out: wp.array(dtype=int),
     ):
         masses = x_in.shape[0]
-        # Cells counted from a lower bound of the positions, so that their indices are never negative.
-        lo = x_in[0]
-        for i in range(1, masses):
-            lo = wp.min(lo, x_in[i])
+        buckets = count.shape[0]
+        # Cells counted from a lower bound of the positions, so that their indices are never negative. By
+        # comparison from +inf: a NaN coordinate is skipped (wp.min would also skip it, at twice the cost).
+        lo = vec3(dtype(wp.inf))
+        i = int(0)
+        while i < masses:
+            p = x_in[i]
+            x_built_out[i] = p
+            neighbour_count_out[i] = 0
+            lo = vec3(wp.where(p[0] < lo[0], p[0], lo[0]), wp.where(p[1] < lo[1], p[1], lo[1]),
+                      wp.where(p[2] < lo[2], p[2], lo[2]))
+            i += 1
         copy = int(0)
         copy_end = n
-        for i in range(masses):
+        i = int(0)
+        while i < masses:
             if i == copy_end:
                 copy += 1
                 copy_end += n
@@ -140,66 +173,56 @@ def cell_count_kernel(dtype):
             cz = int(wp.floor(p[2]))
             b = row_base(cy, cz, copy, gx, cell_rows) + cx
             cell_out[i] = wp.vec4i(cx, cy, cz, copy)
-            bucket_out[i] = b
-            count_out[b + 1] += 1
-
-    return cell_count
-
-
-@functools.cache
-def cell_fill_kernel(dtype):
-    """One-thread kernel sorting the masses into their buckets, by index within a bucket, and their positions too.
-
-    ``cell_start`` comes in as the exclusive scan of :func:`cell_count_kernel`'s counts, in which entry b + 1 is the
-    start of bucket b; used as bucket b's cursor while filling, it ends as the start of bucket b + 1, so it leaves
-    as the first sorted mass of each bucket (its last entry: the number of masses).
-    """
-    vec3 = vector_type(dtype)
-
-    @wp.kernel(module="unique")
-    def cell_fill(
-        # In:
-        x_in: wp.array(dtype=vec3),
-        bucket: wp.array(dtype=int),
-        # In and out:
-        cell_start: wp.array(dtype=int),
-        # Out:
-        sorted_out: wp.array(dtype=int),
-        x_sorted_out: wp.array(dtype=vec3),
-    ):
-        for i in range(x_in.shape[0]):
-            b = bucket[i] + 1
-            k = cell_start[b]
-            cell_start[b] = k + 1
-            sorted_out[k] = i
+            bucket[i] = b
+            count[b] = count[b] + 1
+            i += 1
+        # Inclusive scan: each bucket's end, which the fill below counts down to its start.
+        total = int(0)
+        b = int(0)
+        while b < buckets:
+            total += count[b]
+            count[b] = 0
+            cell_start_out[b] = total
+            b += 1
+        cell_start_out[buckets] = total
+        i = masses - 1
+        while i >= 0:  # backwards, so that each bucket keeps its masses in index order
+            b = bucket[i]
+            k = cell_start_out[b] - 1
+            cell_start_out[b] = k
+            cell_sorted_out[k] = i
             x_sorted_out[k] = x_in[i]
+            i -= 1
 
-    return cell_fill
+    return sort_cells
 
 
 @functools.cache
 def build_list_kernel(dtype, capacity: int, found_capacity: int = FOUND_CAPACITY):
     """Kernel listing the pairs within ``radius`` at their lower mass index, grid neighbours left out.
 
-    One thread per sorted position (see :func:`cell_fill_kernel`); each finds the pairs of its half shell, up to
+    One thread per sorted position (see :func:`sort_cells_kernel`); each finds the pairs of its half shell, up to
     ``found_capacity`` of them without a branch per candidate. The first ``capacity`` pairs of a mass are listed;
     ``count_out`` (which must start at zero) counts all of them.
     """
     vec3 = vector_type(dtype)
     found_vec = wp.types.vector(found_capacity + 1, dtype=int)  # one more slot, for the candidates after a full one
+    spans_vec = wp.types.vector(10, dtype=int)  # [begin, end) of the five ranges of the half shell
 
     @wp.func
-    def add_pair(neighbours_out: wp.array2d(dtype=int), count_out: wp.array(dtype=int), nw: int, i: int, px: int,
+    def add_pair(neighbours_out: wp.array2d(dtype=int), count_out: wp.array(dtype=int), i: int, stencil: wp.vec4i,
                  j: int):
-        # Lists the pair (i, j) at its lower mass, unless it is a stencil pair. ``px``: i's column. Without a
-        # branch on the stencil test, which a crumpled cloth makes unpredictable: a stencil pair is written to the
-        # next free slot too, but not counted, so the next pair takes the slot.
+        # Lists the pair (i, j) at its lower mass, unless j is one of i's stencil pairs (``stencil``: the masses
+        # (x +- 1, y), (x, y +- 1) of i, -1 where there is none). Without a branch on the stencil test, which a
+        # crumpled cloth makes unpredictable: a stencil pair is written to the next free slot too, but not
+        # counted, so the next pair takes the slot.
         a = wp.min(i, j)
-        stencil = (j == i + nw) or (j == i - nw) or (j == i + 1 and px != nw - 1) or (j == i - 1 and px != 0)
+        skip = wp.where(j == stencil[0], 1, 0) | wp.where(j == stencil[1], 1, 0) | wp.where(j == stencil[2], 1, 0)
+        skip = skip | wp.where(j == stencil[3], 1, 0)
         k = count_out[a]
         if k < wp.static(capacity):
             neighbours_out[a, k] = wp.max(i, j)
-        count_out[a] = k + wp.where(stencil, 0, 1)
+        count_out[a] = k + 1 - skip
 
     @wp.kernel(module="unique")
     def build_list(
@@ -219,36 +242,48 @@ def build_list_kernel(dtype, capacity: int, found_capacity: int = FOUND_CAPACITY
     ):
         s = wp.tid()
         i = cell_sorted[s]
+        # Its stencil pairs, worked out first: the division then overlaps the candidate loops rather than following
+        # them.
+        px = i % nw
+        stencil = wp.vec4i(i + nw, i - nw, wp.where(px != nw - 1, i + 1, -1), wp.where(px != 0, i - 1, -1))
         p = x_sorted[s]
         c = cell[i]
         r2 = radius * radius
         # Without branches in the candidate loop: in a crumpled cloth a candidate is within the radius too often
         # and too irregularly for a branch to be predicted (measured 1.4x faster there, the same on a flat cloth).
         # Each candidate is written to the next free slot, which only the ones within the radius take (once the
-        # slots are full, candidates go to a spare slot and the count tells that they overflowed).
+        # slots are full, candidates go to a spare slot and the count tells that they overflowed). All five ranges
+        # are looked up before the first loop, so that their loads overlap rather than each waiting for the
+        # mispredicted end of the loop before it.
+        spans = spans_vec()
+        for r in range(5):
+            span = half_shell_range(cell_start, c, s, r, gx, cell_rows)
+            spans[2 * r] = span[0]
+            spans[2 * r + 1] = span[1]
         found = found_vec()
         count = int(0)
         for r in range(5):
-            span = half_shell_range(cell_start, c, s, r, gx, cell_rows)
-            k = span[0]
-            while k < span[1]:  # a while loop: range() steps either way, which costs instructions here
+            k = spans[2 * r]
+            end = spans[2 * r + 1]
+            while k < end:  # a while loop: range() steps either way, which costs instructions here
                 d = p - x_sorted[k]
                 found[wp.min(count, wp.static(found_capacity))] = k
                 count += wp.where(wp.dot(d, d) < r2, 1, 0)
                 k += 1
-        px = i % nw
         if count <= wp.static(found_capacity):
             q = int(0)
             while q < count:
-                add_pair(neighbours_out, count_out, nw, i, px, cell_sorted[found[q]])
+                add_pair(neighbours_out, count_out, i, stencil, cell_sorted[found[q]])
                 q += 1
         else:  # more pairs than slots: go over the candidates again and list each pair as it is found
             for r in range(5):
-                span = half_shell_range(cell_start, c, s, r, gx, cell_rows)
-                for k in range(span[0], span[1]):
+                k = spans[2 * r]
+                end = spans[2 * r + 1]
+                while k < end:
                     d = p - x_sorted[k]
                     if wp.dot(d, d) < r2:
-                        add_pair(neighbours_out, count_out, nw, i, px, cell_sorted[k])
+                        add_pair(neighbours_out, count_out, i, stencil, cell_sorted[k])
+                    k += 1
 
     return build_list
 
@@ -274,17 +309,26 @@ def flatten_list_kernel(capacity: int):
     ):
         rows = row_start_out.shape[0] - 1
         k = int(0)
-        for row in range(rows):
+        i = int(0)
+        row = int(0)
+        while row < rows:
             row_start_out[row] = k
-            for i in range(row * nw, row * nw + nw):
+            row_end = i + nw
+            while i < row_end:
                 count = neighbour_count[i]
-                if count <= wp.static(capacity):
-                    for q in range(count):
-                        pairs_out[k] = wp.vec2i(i, neighbours[i, q])
-                        k += 1
-                else:
-                    pairs_out[k] = wp.vec2i(i, -1)
-                    k += 1
+                over = count > wp.static(capacity)
+                listed = wp.where(over, 1, count)
+                # The first slots whatever the count (without a branch on it; what lies past the mass's pairs is
+                # overwritten by the next mass's, or lies past the end), the rest one by one.
+                for q in range(wp.static(min(capacity, FLAT_SLOTS))):
+                    pairs_out[k + q] = wp.vec2i(i, wp.where(over, -1, neighbours[i, q]))
+                q = int(wp.static(min(capacity, FLAT_SLOTS)))
+                while q < listed:
+                    pairs_out[k + q] = wp.vec2i(i, neighbours[i, q])
+                    q += 1
+                k += listed
+                i += 1
+            row += 1
         row_start_out[rows] = k
 
     return flatten_list

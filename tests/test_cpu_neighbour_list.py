@@ -8,7 +8,8 @@ import warp as wp
 
 from test_kernels_vs_oracle import perturbed_start, state_of, variant
 from warpcloth.kernels.launch import CachedLaunch
-from warpcloth.kernels.neighbour_list import build_list_kernel
+from warpcloth.kernels.neighbour_list import FLAT_SLOTS, build_list_kernel
+from warpcloth.self_collision import NeighbourList
 from warpcloth.solver import Solver
 
 
@@ -50,6 +51,84 @@ def test_build_lists_each_pair_within_the_radius_once_at_its_lower_mass(found_ca
     assert set(flat) == want and len(flat) == len(want)
     for row in range(len(row_start) - 1):
         assert all(i // nl.nw == row for i, _ in flat[row_start[row]:row_start[row + 1]])
+
+
+def _crumpled_list(capacity: int | None = None, seed: int = 3):
+    # A float64 list of the crumpled selfCollision:small14 start (``capacity``: the stage's own, or a list of that
+    # capacity), and the positions.
+    scene = variant("selfCollision:small14")
+    solver = Solver(scene, device="cpu", precision="float64")
+    nl = _stage(solver).list
+    if capacity is not None:
+        nl = NeighbourList(solver, float(nl.radius), capacity)
+    x, _ = perturbed_start(scene, seed)
+    return solver, nl, x
+
+
+def _build(solver, nl, x):
+    nl.build(wp.array(x, dtype=solver.vec3, device=solver.device))
+
+
+def test_sort_puts_each_bucket_in_index_order_and_leaves_its_counts_zero():
+    solver, nl, x = _crumpled_list()
+    _build(solver, nl, x)
+    cell, start, order = nl.cell.numpy(), nl.cell_start.numpy(), nl.cell_sorted.numpy()
+    bucket = nl.bucket.numpy()
+    assert sorted(order.tolist()) == list(range(nl.masses)) and start[0] == 0 and start[-1] == nl.masses
+    assert np.all(np.diff(start) >= 0)
+    for b in np.unique(bucket):
+        masses = order[start[b]:start[b + 1]]
+        assert np.all(bucket[masses] == b) and np.all(np.diff(masses) > 0)
+    # The bucket is the cell's: its row's hash, and x.
+    row = (cell[:, 1] * 37 + cell[:, 2]) & (nl.cell_rows - 1)
+    np.testing.assert_array_equal(bucket, (cell[:, 3] * nl.cell_rows + row) * nl.gx + cell[:, 0])
+    np.testing.assert_array_equal(nl.x_sorted.numpy(), x[order])
+    np.testing.assert_array_equal(nl.x_built.numpy(), x)
+    assert not nl.count.numpy().any()  # zero for the next build
+
+
+def test_a_rebuild_matches_a_fresh_build():
+    # What one build leaves (counts, neighbour counts, cursors) must not leak into the next.
+    solver, nl, x = _crumpled_list()
+    _, fresh, y = _crumpled_list(seed=4)
+    _build(solver, nl, x)
+    _build(solver, nl, y)
+    _build(solver, fresh, y)
+    for name in ("x_built", "cell", "cell_start", "cell_sorted", "x_sorted", "neighbour_count", "row_start"):
+        np.testing.assert_array_equal(getattr(nl, name).numpy(), getattr(fresh, name).numpy(), err_msg=name)
+    end = nl.row_start.numpy()[-1]
+    np.testing.assert_array_equal(nl.pairs.numpy()[:end], fresh.pairs.numpy()[:end])
+    assert _listed(nl) == _within(y, float(nl.radius), nl.nw)
+
+
+@pytest.mark.parametrize("capacity", [1, FLAT_SLOTS - 1, 16])
+def test_flat_layout_lists_each_mass_pairs_or_sends_it_to_the_cells(capacity):
+    # Capacity 1: most masses overflow; FLAT_SLOTS - 1: fewer slots than the copies made without a branch; 16:
+    # masses with more pairs than FLAT_SLOTS (the crumpled cloth squeezed to half its size), copied past those
+    # slots one by one.
+    solver, nl, x = _crumpled_list(capacity)
+    x = x.mean(axis=0) + 0.5 * (x - x.mean(axis=0))
+    _build(solver, nl, x)
+    want = _within(x, float(nl.radius), nl.nw)
+    per_mass = {i: [] for i in range(nl.masses)}
+    for i, j in sorted(want):
+        per_mass[i].append(j)
+    counts = np.array([len(v) for v in per_mass.values()])
+    np.testing.assert_array_equal(nl.neighbour_count.numpy(), counts)
+    if capacity == 16:
+        assert FLAT_SLOTS < counts.max() <= capacity
+    else:
+        assert (counts > capacity).any() and ((counts > 0) & (counts <= capacity)).any()
+    pairs, row_start = nl.pairs.numpy(), nl.row_start.numpy()
+    expect = []
+    for i in range(nl.masses):
+        if counts[i] > capacity:
+            expect.append((i, -1))
+        else:
+            expect += [(i, j) for j in nl.neighbours.numpy()[i, :counts[i]]]
+    assert [tuple(p) for p in pairs[:row_start[-1]].tolist()] == expect
+    assert {(i, j) for i, j in expect if j >= 0} == {(i, j) for i, j in want if counts[i] <= capacity}
+    np.testing.assert_array_equal(row_start, [sum(1 for i, _ in expect if i < r * nl.nw) for r in range(nl.nh + 1)])
 
 
 def test_list_is_kept_while_the_two_largest_displacements_about_the_centre_add_up_to_less_than_the_skin():

@@ -6,8 +6,8 @@
 - CPU: a neighbour list with a skin (kernels/neighbour_list.py), rebuilt only when the masses have moved so much
   since the last build that it may miss a pair (see ``stale_list_kernel``). At 50 x 50 the hash grid costs about
   0.6 ms per step on one CPU core (its build alone 0.1 ms); the list costs 45 us per step (check and pushes, on
-  the crumpled selfCollision cloth), and a rebuild (0.1 ms on a flat cloth, 0.37 ms crumpled) every 8 steps
-  there, every 15 on pinned2.
+  the crumpled selfCollision cloth), and a rebuild (about 0.08 ms on a flat cloth, 0.29 ms crumpled) every 8
+  steps there, every 15 on pinned2.
 
 All three compute the same pushes (every other mass of the copy within ``2 * thickness``); they differ only in
 which pairs they look at and in the order of the sums.
@@ -23,11 +23,11 @@ import warp as wp
 
 from .kernels.launch import CachedLaunch
 from .kernels.neighbour_list import (
+    FLAT_SLOTS,
     build_list_kernel,
-    cell_count_kernel,
-    cell_fill_kernel,
     cell_row_count,
     flatten_list_kernel,
+    sort_cells_kernel,
 )
 from .kernels.self_collision import (
     listed_self_collision_kernel,
@@ -129,33 +129,30 @@ class NeighbourList:
         self.x_built = wp.array(spread, dtype=solver.vec3, device=dev)
         self.neighbours = new((self.masses, capacity), int)
         self.neighbour_count = new(self.masses, int)
-        self.pairs = new(self.masses * capacity, wp.vec2i)
+        self.pairs = new(self.masses * capacity + FLAT_SLOTS, wp.vec2i)  # FLAT_SLOTS to spare
         self.row_start = new(solver.copies * grid.nh + 1, int)
         self.cell = new(self.masses, wp.vec4i)
         self.bucket = new(self.masses, int)
-        self.count = new(buckets + 1, int)  # bucket b's masses at b + 1
+        self.count = new(buckets, int)  # the sort's scratch, zero between builds
         self.cell_start = new(buckets + 1, int)  # the last entry: K * N
         self.cell_sorted = new(self.masses, int)
         self.x_sorted = new(self.masses, solver.vec3)
         self.builds = 0
 
-        self._count = CachedLaunch(cell_count_kernel(dtype), 1, dev)
-        self._fill = CachedLaunch(cell_fill_kernel(dtype), 1, dev)
+        self._sort = CachedLaunch(sort_cells_kernel(dtype), 1, dev)
         self._list = CachedLaunch(build_list_kernel(dtype, capacity), self.masses, dev)
         self._flatten = CachedLaunch(flatten_list_kernel(capacity), 1, dev)
 
     def build(self, x: wp.array) -> None:
         """Lists the pairs within ``radius`` of each other at positions ``x``."""
         self.builds += 1
-        self.count.zero_()
-        self._count(self.n, self.gx, self.cell_rows, self.inv_width, x, self.cell, self.bucket, self.count)
-        wp.utils.array_scan(self.count, self.cell_start, inclusive=False)  # native: 3x the one-thread loop's speed
-        self._fill(x, self.bucket, self.cell_start, self.cell_sorted, self.x_sorted)
-        self.neighbour_count.zero_()
+        # Three launches: the sort also keeps x_built and clears neighbour_count (each launch or array operation
+        # saved is about 3 us).
+        self._sort(self.n, self.gx, self.cell_rows, self.inv_width, x, self.count, self.bucket, self.x_built,
+                   self.cell, self.cell_start, self.cell_sorted, self.x_sorted, self.neighbour_count)
         self._list(self.nw, self.gx, self.cell_rows, self.radius, self.cell, self.cell_start, self.cell_sorted,
                    self.x_sorted, self.neighbours, self.neighbour_count)
         self._flatten(self.nw, self.neighbours, self.neighbour_count, self.pairs, self.row_start)
-        wp.copy(self.x_built, x)
 
 
 class NeighbourListStage:
