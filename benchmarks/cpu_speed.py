@@ -8,7 +8,8 @@ replaying a captured graph (``graph=True``); each simulator first runs one frame
 loading the kernels, capturing the graph), then the frames that are.
 Times are CPU time of the simulating thread (``time.thread_time``; Warp's CPU kernels run in the calling thread),
 so that other processes on a shared machine do not count; every frame is timed on its own and the median
-reported. Two baselines are timed the same way in the same run: a single-threaded C++ CS184 solution compiled here
+reported. Next to them, the tests' NumPy oracle (tests/oracle.py: float64, brute-force self-collision) is timed
+over a few steps (process CPU time, so that its BLAS threads count). Two baselines are timed the same way in the same run: a single-threaded C++ CS184 solution compiled here
 (benchmarks/cs184_cpp: the homework's data structures and algorithm, ``g++ -O2``; NaN without a compiler), and
 :class:`warpcloth.cs184.CS184Reference`, CS184's sequential in-place step as one single-threaded Warp kernel. The
 issue's quoted C++ figures (0.51-0.66 ms per step at 50 x 50 on this kind of machine) are printed beside them.
@@ -22,9 +23,12 @@ substep stable, thickness kept in proportion to the spacing).
 from __future__ import annotations
 
 import argparse
+import functools
+import importlib.util
 import os
 import platform
 import time
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -49,6 +53,28 @@ def frame_ms(sim, frames: int) -> np.ndarray:
         sim.advance_frame()
         out[k] = (time.thread_time() - t0) * 1e3 / steps
     return out
+
+
+@functools.cache
+def _oracle():
+    # The NumPy oracle of the tests (tests/oracle.py), loaded by path: tests/ is not a package.
+    spec = importlib.util.spec_from_file_location("_oracle", Path(__file__).resolve().parent.parent / "tests" / "oracle.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def oracle_ms(scene, steps: int) -> float:
+    """ms per step of the NumPy oracle (float64, brute-force self-collision), process CPU time (its BLAS threads
+    count), over ``steps`` steps after one untimed step."""
+    oracle = _oracle()
+    x = oracle.grid_positions(scene)
+    springs = oracle.build_springs(scene, x)
+    x, x_last = oracle.step(scene, x, x.copy(), springs)
+    t0 = time.process_time()
+    for _ in range(steps):
+        x, x_last = oracle.step(scene, x, x_last, springs)
+    return (time.process_time() - t0) * 1e3 / steps
 
 
 def warmed(make, scene):
@@ -105,10 +131,12 @@ def main() -> None:
         cases.append((f"pinned2 {n}x{n}", grid_scene(base, n, self_collision=True),
                       max(3, args.frames * 2500 // (n * n))))
 
-    header = (f"{'scene':<16} {'points':>6} {'frames':>6} {'C++':>7} {'CS184 ref':>9} {'no graph':>9} {'graph':>9} "
-              f"{'x C++':>6} {'x ref':>6} {'x 0.51':>6}  stages, ms/step (no graph); list rebuilds")
+    header = (f"{'scene':<16} {'points':>6} {'frames':>6} {'NumPy':>8} {'C++':>7} {'CS184 ref':>9} {'no graph':>9} "
+              f"{'graph':>9} {'x NumPy':>7} {'x C++':>6} {'x ref':>6} {'x 0.51':>6}  stages, ms/step (no graph); "
+              f"list rebuilds")
     print(header)
     for name, scene, frames in cases:
+        numpy_ms = oracle_ms(scene, max(1, 25000 // scene.cloth.num_points))
         cpp_ms = time_baseline(scene, frames)  # NaN without a C++ compiler
         ref = float(np.median(frame_ms(warmed(CS184Reference, scene), frames)))
         no_graph = float(np.median(frame_ms(
@@ -121,9 +149,11 @@ def main() -> None:
         per_stage = "  ".join(f"{k} {v:.3f}" for k, v in stages.items())
         steps = frames * scene.simulation.simulation_steps
         rb = f"; {rebuilds} in {steps} steps" if rebuilds is not None else ""
-        print(f"{name:<16} {scene.cloth.num_points:>6} {frames:>6} {cpp_ms:>7.3f} {ref:>9.3f} {no_graph:>9.3f} "
-              f"{graph:>9.3f} {cpp_ms / best:5.1f}x {ref / best:5.1f}x {quoted}  {per_stage}{rb}", flush=True)
+        print(f"{name:<16} {scene.cloth.num_points:>6} {frames:>6} {numpy_ms:>8.2f} {cpp_ms:>7.3f} {ref:>9.3f} "
+              f"{no_graph:>9.3f} {graph:>9.3f} {numpy_ms / best:6.0f}x {cpp_ms / best:5.1f}x {ref / best:5.1f}x "
+              f"{quoted}  {per_stage}{rb}", flush=True)
     print()
+    print("NumPy: the tests' NumPy oracle (tests/oracle.py), process CPU time; x NumPy: NumPy / the faster of ours.")
     print("x C++: the C++ CS184 baseline timed in this run (benchmarks/cs184_cpp) / the faster of ours; x ref: CS184 "
           "ref / the faster of ours; x 0.51: the issue's fastest quoted C++ figure / the faster of ours.")
 
