@@ -37,6 +37,9 @@ lookups (about 15 us each), and the hashed rows would need 4 times the buckets (
 other rows out of the ranges (18 to 23 candidates per mass with today's 128 rows); one thread for the whole list was
 no faster. The flat cloth (the scene's start) builds in 170 us measured the same way (214 us before).
 
+The sort keeps the lower bound its cells are counted from, so that the self-collision can find a position's cell
+in the build (``cell_func``): the masses the staleness check exempts from the list's bound look up their pairs there.
+
 None of this is differentiated: it only chooses which pairs the self-collision kernel looks at.
 """
 
@@ -114,17 +117,36 @@ def stencil_pair(a: int, b: int, nw: int):
 
 
 @functools.cache
+def cell_func(dtype):
+    """``cell_of(x, lo, inv_width, gx, copy)``: the cell (x, y, z, copy) of position x in a build.
+
+    ``lo``: the build's lower bound of the positions; ``inv_width``: 1 / cell width along x, y, z. x is clamped to
+    ``0 .. gx - 1`` (also for a non-finite coordinate); y and z are not, and are hashed into rows (``row_base``).
+    """
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def cell_of(x: vec3, lo: vec3, inv_width: vec3, gx: int, copy: int):
+        p = wp.cw_mul(x - lo, inv_width)
+        return wp.vec4i(wp.clamp(int(wp.floor(p[0])), 0, gx - 1), int(wp.floor(p[1])), int(wp.floor(p[2])), copy)
+
+    return cell_of
+
+
+@functools.cache
 def sort_cells_kernel(dtype):
     """One-thread kernel sorting the masses into their cells (a counting sort), with their positions.
 
-    Count, scan and fill in one launch, which also keeps the positions of the build (``x_built_out``) and clears
-    ``neighbour_count_out`` for :func:`build_list_kernel`. ``count`` (one entry per bucket) must be zero on entry
+    Count, scan and fill in one launch, which also keeps the positions of the build (``x_built_out``) and the lower
+    bound its cells are counted from (``lo_out``, for :func:`cell_func`), and clears ``neighbour_count_out`` for
+    :func:`build_list_kernel`. ``count`` (one entry per bucket) must be zero on entry
     and is left so: the scan clears it as it goes. Within a bucket the masses keep their index order;
     ``cell_start_out[b]`` is the first sorted mass of bucket b (its last entry: the number of masses). One thread
     and while loops: a ``range()`` loop over an array took several times as long here (a 16k-entry scan: 39 us
     against 6, and 14 us for ``wp.utils.array_scan``), and each launch or array operation avoided saves about 3 us.
     """
     vec3 = vector_type(dtype)
+    cell_of = cell_func(dtype)
 
     @wp.kernel(module="unique")
     def sort_cells(
@@ -141,6 +163,7 @@ def sort_cells_kernel(dtype):
         bucket: wp.array(dtype=int),
         # Out:
         x_built_out: wp.array(dtype=vec3),
+        lo_out: wp.array(dtype=vec3),
         cell_out: wp.array(dtype=wp.vec4i),
         cell_start_out: wp.array(dtype=int),
         cell_sorted_out: wp.array(dtype=int),
@@ -160,6 +183,7 @@ def sort_cells_kernel(dtype):
             lo = vec3(wp.where(p[0] < lo[0], p[0], lo[0]), wp.where(p[1] < lo[1], p[1], lo[1]),
                       wp.where(p[2] < lo[2], p[2], lo[2]))
             i += 1
+        lo_out[0] = lo
         copy = int(0)
         copy_end = n
         i = int(0)
@@ -167,12 +191,9 @@ def sort_cells_kernel(dtype):
             if i == copy_end:
                 copy += 1
                 copy_end += n
-            p = wp.cw_mul(x_in[i] - lo, inv_width)
-            cx = wp.clamp(int(wp.floor(p[0])), 0, gx - 1)  # clamped: also for non-finite x
-            cy = int(wp.floor(p[1]))
-            cz = int(wp.floor(p[2]))
-            b = row_base(cy, cz, copy, gx, cell_rows) + cx
-            cell_out[i] = wp.vec4i(cx, cy, cz, copy)
+            c = cell_of(x_in[i], lo, inv_width, gx, copy)
+            b = row_base(c[1], c[2], copy, gx, cell_rows) + c[0]
+            cell_out[i] = c
             bucket[i] = b
             count[b] = count[b] + 1
             i += 1

@@ -11,7 +11,8 @@ Forms of the stage:
 - ``listed_self_collision_kernel`` (CPU forward solver) looks only at the pairs of a neighbour list that stays
   valid over many steps (kernels/neighbour_list.py), evaluates each pair once and adds its pushes to both masses,
   and applies the means of a grid row as soon as all its pairs are done, in the same pass; ``stale_list_kernel``
-  tells beforehand whether the list still holds every pair in reach;
+  tells beforehand whether the list still holds every pair in reach, but for the pairs of a few fast masses that it
+  exempts from its bound, whose pushes ``fast_pairs_kernel`` finds in the cells of the build just before the pass;
 - the differentiable solver lists candidate pairs off the tape and pushes over them on it
   (kernels/diff_self_collision.py).
 """
@@ -22,7 +23,7 @@ import functools
 import warp as wp
 
 from .collide import plane_contact_func, sphere_contact_func
-from .neighbour_list import row_range, stencil_pair
+from .neighbour_list import cell_func, row_range, stencil_pair
 from .stencil import pinned_func, vector_type
 
 
@@ -87,6 +88,48 @@ def to_float32_kernel(dtype):
 
 
 @functools.cache
+def push_func(dtype):
+    """``push(p, q, reach)``: how far q pushes p, by the overlap (reach - |p - q|) along unit(p - q).
+
+    Zero out of reach, and at q itself.
+    """
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def push(p: vec3, q: vec3, reach: dtype):
+        offset = p - q
+        # Most listed pairs are out of reach: rule them out without a square root (1.01: rounding margin).
+        if wp.dot(offset, offset) < dtype(1.01) * reach * reach:
+            dist = wp.length(offset)
+            if dist < reach and dist > dtype(0.0):
+                return offset * ((reach - dist) / dist)
+        return vec3(dtype(0.0))
+
+    return push
+
+
+@functools.cache
+def add_pair_func(dtype, has_pins: bool):
+    """``add_pair(pinned, first, i, j, c, acc)``: the push c on i and -c on j, each with a count of 1, into ``acc``.
+
+    Only to the masses that may move; nothing for c = 0 (out of reach). ``first``: index of the copy's first mass.
+    """
+    vec3 = vector_type(dtype)
+    vec4 = wp.types.vector(4, dtype)
+    is_pinned = pinned_func(has_pins)
+
+    @wp.func
+    def add_pair(pinned: wp.array(dtype=wp.int32), first: int, i: int, j: int, c: vec3, acc: wp.array(dtype=vec4)):
+        if wp.length_sq(c) > dtype(0.0):
+            if is_pinned(pinned, i - first) == 0:
+                wp.atomic_add(acc, i, vec4(c[0], c[1], c[2], dtype(1.0)))
+            if is_pinned(pinned, j - first) == 0:
+                wp.atomic_add(acc, j, vec4(-c[0], -c[1], -c[2], dtype(1.0)))
+
+    return add_pair
+
+
+@functools.cache
 def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphere: bool = False,
                                  has_pins: bool = True):
     """Kernel moving every mass by the mean push of the pairs within reach; one thread per grid row, in order.
@@ -95,8 +138,10 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
     each mass of its row, then the row's listed pairs (``pairs[row_start[row]:row_start[row + 1]]``, each (i, j)
     with i in the row and j > i; (i, -1) for a mass with more pairs than the list holds, which are looked up in the
     cells of the build instead), adding each push to both masses in ``acc`` (xyz: summed push, w: count), which
-    must start at zero. Every pair of a row's masses is then in: the others have the lower mass in an earlier row, whose thread
-    came before (the CPU runs a launch's threads one after the other). So the thread moves its row there, and
+    must start at zero or hold only pushes of other pairs (``fast_pairs_kernel``'s: the listed pairs and cell
+    lookups skip every pair with a mass flagged in ``is_fast``; the grid neighbours are checked for all masses).
+    Every pair of a row's masses is then in: the others have the lower mass in an earlier row, whose thread came
+    before (the CPU runs a launch's threads one after the other). So the thread moves its row there, and
     clears its entries of ``acc`` for the next call: one launch instead of zeroing, scattering and applying the
     means in three. The row's pairs are one flat range rather than a list per mass, which spares a loop exit per
     mass (measured 38 us against 45 us per step on the crumpled selfCollision cloth at 50 x 50, one CPU core).
@@ -110,27 +155,8 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
     is_pinned = pinned_func(has_pins)
     plane_contact = plane_contact_func(dtype)
     sphere_contact = sphere_contact_func(dtype)
-
-    @wp.func
-    def push(p: vec3, q: vec3, reach: dtype):
-        # How far q pushes p: by the overlap (reach - |p - q|) along unit(p - q); zero out of reach or at q itself.
-        offset = p - q
-        # Most listed pairs are out of reach: rule them out without a square root (1.01: rounding margin).
-        if wp.dot(offset, offset) < dtype(1.01) * reach * reach:
-            dist = wp.length(offset)
-            if dist < reach and dist > dtype(0.0):
-                return offset * ((reach - dist) / dist)
-        return vec3(dtype(0.0))
-
-    @wp.func
-    def add_pair(pinned: wp.array(dtype=wp.int32), first: int, i: int, j: int, c: vec3, acc: wp.array(dtype=vec4)):
-        # The push c on i, -c on j, each with a count of 1, to the masses that may move. ``first``: index of the
-        # copy's first mass.
-        if wp.length_sq(c) > dtype(0.0):
-            if is_pinned(pinned, i - first) == 0:
-                wp.atomic_add(acc, i, vec4(c[0], c[1], c[2], dtype(1.0)))
-            if is_pinned(pinned, j - first) == 0:
-                wp.atomic_add(acc, j, vec4(-c[0], -c[1], -c[2], dtype(1.0)))
+    push = push_func(dtype)
+    add_pair = add_pair_func(dtype, has_pins)
 
     @wp.kernel(module="unique")
     def listed_self_collide(
@@ -148,6 +174,8 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
         cell: wp.array(dtype=wp.vec4i),
         cell_start: wp.array(dtype=int),
         cell_sorted: wp.array(dtype=int),
+        # 1 for a mass exempted from the list's bound (``stale_list_kernel``): its pairs are done before this pass.
+        is_fast: wp.array(dtype=wp.int32),
         # Colliders (unused where the scene has none, or the stage does not resolve them):
         plane_point: vec3,
         plane_normal: vec3,
@@ -199,16 +227,18 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
         while k < end:  # a while loop: range() steps either way, which costs instructions here
             ij = pairs[k]
             i = ij[0]
-            if ij[1] >= 0:
-                add_pair(pinned, first, i, ij[1], push(x_in[i], x_in[ij[1]], reach), acc)
-            else:  # more pairs than the list holds: all the masses after i in its 27 cells
+            j = ij[1]
+            if j >= 0:
+                if (is_fast[i] | is_fast[j]) == 0:
+                    add_pair(pinned, first, i, j, push(x_in[i], x_in[j], reach), acc)
+            elif is_fast[i] == 0:  # more pairs than the list holds: all the masses after i in its 27 cells
                 p = x_in[i]
                 c3 = cell[i]
                 for r in range(9):
                     span = row_range(cell_start, c3, r // 3 - 1, r % 3 - 1, gx, cell_rows)
                     for m in range(span[0], span[1]):
                         j = cell_sorted[m]
-                        if j > i and not stencil_pair(i, j, nw):
+                        if j > i and is_fast[j] == 0 and not stencil_pair(i, j, nw):
                             add_pair(pinned, first, i, j, push(p, x_in[j], reach), acc)
             k += 1
         for px in range(nw):
@@ -236,16 +266,29 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
 
 
 @functools.cache
-def stale_list_kernel(dtype):
-    """One-thread kernel: 1 if the neighbour list may miss a pair within reach, else 0.
+def stale_list_kernel(dtype, fast_capacity: int):
+    """One-thread kernel: 1 if the neighbour list may miss a pair within reach, else 0; and the masses it exempts.
 
     A pair (i, j) not listed was at least ``reach + skin`` apart at the build; it can have come within reach only if
-    |d_i - d_j| >= skin for their displacements d since then. Either bound below rules that out, and the list is
-    kept: the two largest of |d_i - c| add up to less than ``skin``, for any one vector c (|d_i - d_j| <=
-    |d_i - c| + |d_j - c|), or the box of all displacements has a diagonal under ``skin``. c is the box's centre
-    extrapolated from the last two checks (the box of this check is only known at its end), which keeps a cloth that
-    falls or slides as a whole, and a few masses that move more than the rest, from spoiling the first bound. On the
-    selfCollision scene this rebuilds 326 times in 2700 steps where twice the largest |d_i| did 372.
+    |d_i - d_j| >= skin for their displacements d since then. The list is kept for every pair of masses outside a
+    "fast" set F (the pushes of F's pairs are then found in the cells: ``fast_pairs_kernel``) if one of these holds:
+
+    - the box of all displacements has a diagonal under ``skin`` (F empty);
+    - with the masses in decreasing order of r_i = |d_i - c|, for one vector c: F is the first m masses, where m is
+      the number with r_i >= skin / 2, or m - 1 if r_m + r_(m + 1) < skin still; at most ``fast_capacity`` of them.
+      Any two masses outside F then have r_i + r_j < skin, and |d_i - d_j| <= r_i + r_j. (m - 1 = 0 is the bound
+      of the two largest r_i, which F extends to masses that move much more than the rest.)
+
+    c is the box's centre extrapolated from the last two checks (the box of this check is only known at its end),
+    which keeps a cloth that falls or slides as a whole from spoiling the second bound. Otherwise the list is stale
+    and F empty (the list is rebuilt). On the selfCollision scene (2700 steps after its first frame, float32) the
+    list is rebuilt 325 times with F always empty (the two largest r_i alone; twice the largest |d_i| did 372),
+    253, 238, 216 and 197 times with room for 16, 32, 64 and 128 masses in F (on sphere 202, 170, 162, 151, 140; on
+    pinned2, whose cloth swings about its pins as a whole, 180 to 171). This loop costs about 0.3 us more than with
+    the two largest r_i alone (6.6 us at 50 x 50).
+
+    ``fast``: F's masses (``fast_count`` of them), kept from the last check, whose flags ``is_fast`` (1 in F)
+    are cleared first; ``centre[2]``: this check's c.
     """
     vec3 = vector_type(dtype)
 
@@ -268,29 +311,136 @@ def stale_list_kernel(dtype):
         # State in:
         x_built: wp.array(dtype=vec3),
         x_in: wp.array(dtype=vec3),
-        # Carried from check to check (zeroed at each build): the box centres of the last two checks.
+        # Carried from check to check (zeroed at each build): the box centres of the last two checks; out: c.
         centre: wp.array(dtype=vec3),
+        # Carried from check to check: F (fast_capacity + 1 slots), its size, and a flag per mass.
+        fast: wp.array(dtype=wp.int32),
+        fast_count: wp.array(dtype=wp.int32),
+        is_fast: wp.array(dtype=wp.int32),
         # Out:
         stale_out: wp.array(dtype=wp.int32),
     ):
+        k = int(0)
+        while k < fast_count[0]:  # the last check's flags, the only ones set
+            is_fast[fast[k]] = 0
+            k += 1
         c = dtype(2.0) * centre[0] - centre[1]
+        half_sq = dtype(0.25) * skin * skin
         lo = x_in[0] - x_built[0]
         hi = lo
-        largest = dtype(0.0)  # the two largest |d - c|^2
-        second = dtype(0.0)
+        slow = dtype(0.0)  # the largest r^2 below half_sq
+        least = dtype(wp.inf)  # the smallest r^2 of the masses in F, at fast[least_at]
+        least_at = int(0)
+        count = int(0)
         for i in range(x_in.shape[0]):
             d = x_in[i] - x_built[i]
             lo = lower(lo, d)
             hi = upper(hi, d)
             e = d - c
             q = wp.dot(e, e)
-            second = wp.where(q > second, wp.where(q < largest, q, largest), second)
-            largest = wp.where(q > largest, q, largest)
+            if q >= half_sq:  # rare: a branch that is predicted
+                if count <= wp.static(fast_capacity):
+                    fast[count] = i
+                    if q < least:
+                        least = q
+                        least_at = count
+                count += 1
+            else:
+                slow = wp.where(q > slow, q, slow)
         centre[1] = centre[0]
         centre[0] = dtype(0.5) * (lo + hi)
+        centre[2] = c
         stale = 0
-        if wp.sqrt(largest) + wp.sqrt(second) >= skin and wp.length_sq(hi - lo) >= skin * skin:
-            stale = 1
+        if wp.length_sq(hi - lo) < skin * skin:
+            count = 0
+        else:
+            if count >= 1 and count <= wp.static(fast_capacity + 1):
+                if wp.sqrt(least) + wp.sqrt(slow) < skin:  # the slowest of F can stay with the others
+                    count -= 1
+                    fast[least_at] = fast[count]
+            if count > wp.static(fast_capacity):
+                stale = 1
+                count = 0
+        k = int(0)
+        while k < count:
+            is_fast[fast[k]] = 1
+            k += 1
+        fast_count[0] = count
         stale_out[0] = stale
 
     return stale_list
+
+
+@functools.cache
+def fast_pairs_kernel(dtype, has_pins: bool = True):
+    """One-thread kernel adding the pushes of every pair with a mass in F (``stale_list_kernel``) into ``acc``.
+
+    For the pushes of :func:`listed_self_collision_kernel`, which skips these pairs, launched before it (it moves each
+    mass by what ``acc`` holds when its row is done). Each pair of two F masses once, from the first in ``fast``;
+    the other masses j of the copy through the build's cells around (p_i - c): j is within reach of i only if
+    |(p_i - c) - x_built_j| <= |p_i - p_j| + |d_j - c| < reach + skin, within the build's radius, so x_built_j lies
+    in the 3 x 3 rows around the cell of (p_i - c) and within two (half-width) cells of it along x
+    (kernels/neighbour_list.py; clamping x to the grid keeps that). The stencil pairs (x + 1, y), (x, y + 1) are
+    left to the row kernel, as for the other masses. About 0.2 us per mass in F on the crumpled selfCollision cloth
+    (6 us for 32, 38 for 128, the pairs of F among themselves included), 0.2 us with F empty.
+    """
+    vec3 = vector_type(dtype)
+    vec4 = wp.types.vector(4, dtype)
+    push = push_func(dtype)
+    add_pair = add_pair_func(dtype, has_pins)
+    cell_of = cell_func(dtype)
+
+    @wp.func
+    def not_stencil(i: int, j: int, nw: int):
+        return not stencil_pair(wp.min(i, j), wp.max(i, j), nw)
+
+    @wp.kernel(module="unique")
+    def fast_pairs(
+        # Model:
+        nw: int,
+        n: int,  # masses per copy
+        pinned: wp.array(dtype=wp.int32),
+        thickness: dtype,
+        # The build's cells:
+        gx: int,
+        cell_rows: int,
+        inv_width: vec3,
+        lo: wp.array(dtype=vec3),
+        cell_start: wp.array(dtype=int),
+        cell_sorted: wp.array(dtype=int),
+        # F, and the centre its displacements were measured from (centre[2]):
+        centre: wp.array(dtype=vec3),
+        fast: wp.array(dtype=wp.int32),
+        fast_count: wp.array(dtype=wp.int32),
+        is_fast: wp.array(dtype=wp.int32),
+        # State in:
+        x_in: wp.array(dtype=vec3),
+        # Out (added to):
+        acc: wp.array(dtype=vec4),
+    ):
+        count = fast_count[0]
+        reach = dtype(2.0) * thickness
+        a = int(0)
+        while a < count:
+            i = int(fast[a])
+            copy = i // n
+            first = copy * n
+            p = x_in[i]
+            b = a + 1
+            while b < count:
+                j = int(fast[b])
+                if j >= first and j < first + n and not_stencil(i, j, nw):  # the same copy, without a division
+                    add_pair(pinned, first, i, j, push(p, x_in[j], reach), acc)
+                b += 1
+            cq = cell_of(p - centre[2], lo[0], inv_width, gx, copy)
+            for r in range(9):
+                span = row_range(cell_start, cq, r // 3 - 1, r % 3 - 1, gx, cell_rows)
+                m = span[0]
+                while m < span[1]:
+                    j = cell_sorted[m]
+                    if is_fast[j] == 0 and not_stencil(i, j, nw):  # F masses (i too) done above
+                        add_pair(pinned, first, i, j, push(p, x_in[j], reach), acc)
+                    m += 1
+            a += 1
+
+    return fast_pairs

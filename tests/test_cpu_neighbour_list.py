@@ -1,4 +1,5 @@
-"""The CPU self-collision's neighbour list against brute force: the pairs it lists and when it goes stale."""
+"""The CPU self-collision's neighbour list against brute force: the pairs it lists, when it goes stale, and the
+masses it exempts from its bound (whose pairs the stage finds in the cells)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-from test_kernels_vs_oracle import perturbed_start, state_of, variant
+import oracle
+from test_kernels_vs_oracle import F64_ATOL, oracle_stage, perturbed_start, state_of, variant
+from warpcloth import self_collision
 from warpcloth.kernels.launch import CachedLaunch
 from warpcloth.kernels.neighbour_list import FLAT_SLOTS, build_list_kernel
 from warpcloth.self_collision import NeighbourList
@@ -133,8 +136,9 @@ def test_flat_layout_lists_each_mass_pairs_or_sends_it_to_the_cells(capacity):
 
 def test_list_is_kept_while_the_two_largest_displacements_about_the_centre_add_up_to_less_than_the_skin():
     # A cloth that slides as a whole keeps its list (the box of the displacements is a point); once the centre the
-    # check extrapolates has caught up, four masses moving 0.45 skin apart along x and y also keep it, though the
-    # box's diagonal (1.27 skin) alone would not; a fifth displacement of 0.6 skin does not.
+    # check extrapolates has caught up, four masses moving 0.45 skin apart along x and y also keep it with no mass
+    # exempted, though the box's diagonal (1.27 skin) alone would not; a fifth displacement of 0.6 skin (0.6 + 0.45 >=
+    # 1) keeps it with that mass exempted.
     scene = variant("pinned4:small16")
     solver = Solver(scene, device="cpu", precision="float64")
     stage = _stage(solver)
@@ -144,8 +148,9 @@ def test_list_is_kept_while_the_two_largest_displacements_about_the_centre_add_u
     free = [i for i in range(len(x)) if i not in scene.cloth.pinned_indices]
 
     def run(positions):
-        stage(mat, state_of(solver, x_last, np.zeros_like(x)), state_of(solver, positions, np.zeros_like(x)),
-              solver.new_state())
+        dst = solver.new_state()
+        stage(mat, state_of(solver, x_last, np.zeros_like(x)), state_of(solver, positions, np.zeros_like(x)), dst)
+        np.testing.assert_allclose(dst.x.numpy(), oracle.self_collision(scene, positions), rtol=0, atol=F64_ATOL)
         return stage.rebuilds
 
     assert run(x) == 1
@@ -154,6 +159,118 @@ def test_list_is_kept_while_the_two_largest_displacements_about_the_centre_add_u
     assert run(moved) == 1
     for k, step in enumerate([(0.45, 0, 0), (-0.45, 0, 0), (0, 0.45, 0), (0, -0.45, 0)]):
         moved[free[k]] += np.array(step) * skin
-    assert run(moved) == 1
+    assert run(moved) == 1 and _fast(stage) == set()
     moved[free[4]] += np.array([0.0, 0.0, 0.6]) * skin
-    assert run(moved) == 2
+    assert run(moved) == 1 and _fast(stage) == {free[4]}
+
+
+def _fast(stage) -> set[int]:
+    # The masses the last check exempted, from its list and from the flags (which must agree).
+    count = int(stage.fast_count.numpy()[0])
+    listed = set(stage.fast.numpy()[:count].tolist())
+    assert len(listed) == count and set(np.flatnonzero(stage.is_fast.numpy()).tolist()) == listed
+    return listed
+
+
+def _stage_case(case: str):
+    # The float64 self-collision stage of a scene, a crumpled start, and a call that checks the stage's output
+    # against the oracle's on the same inputs (the self-collision, and the colliders the stage resolves too).
+    scene = variant(case)
+    solver = Solver(scene, device="cpu", precision="float64")
+    name, stage = next((name, run) for name, run in solver._stages if name.startswith("self_collision"))
+    mat = solver.material()
+    x, x_last = perturbed_start(scene)
+
+    def run(positions):
+        dst = solver.new_state()
+        zero = np.zeros_like(x)
+        stage(mat, state_of(solver, x_last, zero), state_of(solver, positions, zero), dst)
+        want = oracle_stage(scene, name, x_last, positions, None)
+        np.testing.assert_allclose(dst.x.numpy(), want, rtol=0, atol=F64_ATOL)
+        return stage.rebuilds
+
+    return scene, solver, stage, x, run
+
+
+@pytest.mark.parametrize("slide,list_capacity", [((0.0, 0.0, 0.0), None), ((3.0, -1.5, 2.0), None),
+                                                 ((0.0, 0.0, 0.0), 1)])
+def test_fast_masses_are_exempted_and_their_pairs_found_in_the_cells(slide, list_capacity, monkeypatch):
+    # After a build on the crumpled cloth (with a pinned row and column), a few masses move by 0.8-0.9 skin, each
+    # towards a mass it was not listed with (1.51-1.56 reach away at the build, beyond the list's 1.5), or
+    # towards a pinned mass, or two towards each other; the others move by less than 0.3 skin. The list must be kept
+    # with exactly the fast masses exempted, and the pushes must be the oracle's: pairs of a fast and a slow mass
+    # (found in the cells), of two fast masses, and the listed pairs of the others, each once. ``slide``: the cloth
+    # also slides as a whole by that many skins, which the centre of the displacements follows (the fast masses'
+    # cells are looked up from their positions less that centre). ``list_capacity`` 1: most masses have more pairs
+    # than the list holds, and the pushes skip the fast masses in the cells too.
+    if list_capacity is not None:
+        monkeypatch.setattr(self_collision, "LIST_CAPACITY", list_capacity)
+    scene, solver, stage, x, run = _stage_case("selfCollision:small14:pins")
+    nw = scene.cloth.num_width_points
+    reach = 2.0 * scene.cloth.thickness
+    skin = self_collision.SKIN * reach
+    pinned = set(scene.cloth.pinned_indices)
+    assert run(x) == 1
+    shift = np.array(slide) * skin
+    if slide[0]:  # twice, so that the centre the check extrapolates from its last two catches up
+        assert run(x + shift) == 1 and run(x + shift) == 1
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    stencil = {(i, j) for i in range(len(x)) for j in (i + 1, i + nw) if j < len(x) and (j != i + 1 or j % nw)}
+
+    def free_pair(i, j):
+        return (min(i, j), max(i, j)) not in stencil and i not in pinned
+
+    rng = np.random.default_rng(7)
+    moved = x + rng.uniform(-0.17, 0.17, x.shape) * skin  # |d| < 0.3 skin
+    used, fast = set(), set()
+
+    def pick(lo, hi, want, ok):
+        # ``want`` pairs (i, j) of unused masses lo * reach <= |x_i - x_j| < hi * reach that ``ok`` accepts.
+        out = []
+        for i, j in zip(*np.nonzero((d >= lo * reach) & (d < hi * reach))):
+            i, j = int(i), int(j)
+            if len(out) < want and not {i, j} & used and free_pair(i, j) and ok(i, j):
+                out.append((i, j))
+                used.update((i, j))
+        assert len(out) == want
+        return out
+
+    def toward(i, j, amount):
+        u = x[j] - x[i]
+        return x[i] + amount * skin * u / np.linalg.norm(u)
+
+    for i, j in pick(1.51, 1.56, 3, lambda i, j: j not in pinned):  # fast i, slow j, not listed
+        moved[i], moved[j] = toward(i, j, 0.9), toward(j, i, 0.25)
+        fast.add(i)
+    for i, j in pick(1.51, 1.56, 2, lambda i, j: j not in pinned):  # two fast masses, not listed
+        moved[i], moved[j] = toward(i, j, 0.85), toward(j, i, 0.8)
+        fast.update((i, j))
+    for i, j in pick(1.1, 1.4, 1, lambda i, j: j in pinned):  # fast i onto a pinned mass
+        moved[i], moved[j] = toward(i, j, 0.85), x[j]
+        fast.add(i)
+    # Pairs in reach now that the list could not have held: each has a fast mass.
+    new = {p for p in _within(moved, reach, nw) if d[p] >= 1.5 * reach}
+    assert len(new) >= 5 and all(set(p) & fast for p in new)
+    assert any(set(p) <= fast for p in new)  # a pair of two fast masses
+    assert run(moved + shift) == 1 and _fast(stage) == fast
+    # Back where they were built: no mass exempted (the last check's flags cleared), the list still kept.
+    assert run(x) == 1 and _fast(stage) == set()
+
+
+@pytest.mark.parametrize("extra", [0, 1])
+def test_more_fast_masses_than_the_capacity_rebuild_the_list(extra):
+    # FAST_CAPACITY (+ 1) masses move by 0.7 skin, the others by 0.35 (0.7 + 0.35 >= 1: none of them can join the
+    # others): the list is kept with them exempted, one more and it is rebuilt (and none exempted).
+    scene, solver, stage, x, run = _stage_case("selfCollision:small14")
+    skin = self_collision.SKIN * 2.0 * scene.cloth.thickness
+    capacity = self_collision.FAST_CAPACITY
+    assert capacity + 1 < len(x)
+    assert run(x) == 1
+    rng = np.random.default_rng(11)
+    u = rng.normal(size=x.shape)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    fast = rng.choice(len(x), capacity + extra, replace=False)
+    amount = np.full(len(x), 0.35)
+    amount[fast] = 0.7
+    assert run(x + amount[:, None] * skin * u) == 1 + extra
+    assert _fast(stage) == (set() if extra else set(fast.tolist()))

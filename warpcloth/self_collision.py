@@ -4,10 +4,12 @@
 - CUDA: a ``wp.HashGrid`` built every step and one query kernel; the step stays a fixed list of launches that a
   CUDA graph replays.
 - CPU: a neighbour list with a skin (kernels/neighbour_list.py), rebuilt only when the masses have moved so much
-  since the last build that it may miss a pair (see ``stale_list_kernel``). At 50 x 50 the hash grid costs about
-  0.6 ms per step on one CPU core (its build alone 0.1 ms); the list costs 45 us per step (check and pushes, on
-  the crumpled selfCollision cloth), and a rebuild (about 0.08 ms on a flat cloth, 0.29 ms crumpled) every 8
-  steps there, every 15 on pinned2.
+  since the last build that it may miss a pair (see ``stale_list_kernel``), but for up to ``FAST_CAPACITY`` fast
+  masses that the check exempts, whose pairs are looked up in the build's cells each step instead. At 50 x 50 the
+  hash grid costs about 0.6 ms per step on one CPU core (its build alone 0.1 ms); the list costs 45 us per step
+  (check and pushes, on the crumpled selfCollision cloth; the exemption adds about 1 us to the check and pushes
+  and 1.5 us on average for the fast masses' pairs), and a rebuild (about 0.08 ms on a flat cloth, 0.29 ms
+  crumpled) every 12.5 steps there (every 8.3 without the exemption), every 15.5 on pinned2, 18 on sphere.
 
 All three compute the same pushes (every other mass of the copy within ``2 * thickness``); they differ only in
 which pairs they look at and in the order of the sums.
@@ -30,6 +32,7 @@ from .kernels.neighbour_list import (
     sort_cells_kernel,
 )
 from .kernels.self_collision import (
+    fast_pairs_kernel,
     listed_self_collision_kernel,
     self_collision_kernel,
     stale_list_kernel,
@@ -40,6 +43,11 @@ from .kernels.self_collision import (
 # 0.4, 0.65 and 0.8 were 2-5% slower on selfCollision (more builds, or more listed pairs and candidates).
 SKIN = 0.5
 LIST_CAPACITY = 16  # listed neighbours j > i per mass; a mass with more looks them up in the cells instead
+# Masses the staleness check may exempt from the list's bound (their pairs then found in the build's cells, about
+# 0.2 us each). List builds in selfCollision's 2700 steps: 325 without, 253, 238, 216 and 197 with 16, 32, 64 and 128;
+# 64 and 128 about equally fast (the rebuilds saved against the cost of more fast masses per step; selfCollision
+# in graph mode 0.170-0.181 ms/step with 128, against 0.173-0.213 without, the two alternated on a noisy machine).
+FAST_CAPACITY = 128
 
 
 def make_self_collision_stage(solver, differentiable: bool = False, collide: bool = False) -> Callable:
@@ -92,6 +100,7 @@ class NeighbourList:
 
     Attributes:
         x_built: (K * N,) vec3 positions at the build.
+        lo: (1,) vec3 lower bound of ``x_built`` that the cells are counted from.
         neighbours: (K * N, capacity) int32: the first of the masses listed at each mass (each pair at its lower
             index; grid neighbours (x + 1, y) and (x, y + 1) left out), ``neighbour_count`` of them, which may
             exceed the capacity.
@@ -127,6 +136,7 @@ class NeighbourList:
         spread = np.zeros((self.masses, 3))
         spread[:, 0] = 1000.0 * np.arange(self.masses)
         self.x_built = wp.array(spread, dtype=solver.vec3, device=dev)
+        self.lo = new(1, solver.vec3)
         self.neighbours = new((self.masses, capacity), int)
         self.neighbour_count = new(self.masses, int)
         self.pairs = new(self.masses * capacity + FLAT_SLOTS, wp.vec2i)  # FLAT_SLOTS to spare
@@ -148,7 +158,7 @@ class NeighbourList:
         self.builds += 1
         # Three launches: the sort also keeps x_built and clears neighbour_count (each launch or array operation
         # saved is about 3 us).
-        self._sort(self.n, self.gx, self.cell_rows, self.inv_width, x, self.count, self.bucket, self.x_built,
+        self._sort(self.n, self.gx, self.cell_rows, self.inv_width, x, self.count, self.bucket, self.x_built, self.lo,
                    self.cell, self.cell_start, self.cell_sorted, self.x_sorted, self.neighbour_count)
         self._list(self.nw, self.gx, self.cell_rows, self.radius, self.cell, self.cell_start, self.cell_sorted,
                    self.x_sorted, self.neighbours, self.neighbour_count)
@@ -158,10 +168,16 @@ class NeighbourList:
 class NeighbourListStage:
     """``run(material, last, src, dst)``: self-collision over a :class:`NeighbourList` kept across steps (CPU).
 
-    Each call first checks that the list still holds every pair in reach and, if not, rebuilds it from ``src``
-    (``wp.capture_if``: a host decision when launching directly, a conditional node when the step is captured as a
-    graph), then moves the masses by the pushes of the listed pairs. The first call always builds, also when it is
+    Each call first checks that the list still holds every pair in reach but for those of a few fast masses (at
+    most ``FAST_CAPACITY``) and, if not, rebuilds it from ``src`` (``wp.capture_if``: a host decision when launching
+    directly, a conditional node when the step is captured as a graph), then adds the pushes of the fast masses'
+    pairs, found in the build's cells (one thread), and moves the masses by these and the pushes of the other
+    listed pairs. The first call always builds, also when it is
     captured. ``collide``: the same pass then resolves the scene's plane and sphere (the stages CS184 runs next).
+
+    Attributes:
+        fast, fast_count: (FAST_CAPACITY + 1,) and (1,) int32: the masses the last check exempted, ``fast_count``
+            of them; ``is_fast``: (K * N,) int32, 1 for those masses.
     """
 
     def __init__(self, solver, collide: bool = False):
@@ -177,14 +193,19 @@ class NeighbourListStage:
         self.skin = dtype(skin)
         self.inv_substeps = dtype(1.0 / scene.simulation.simulation_steps)
         self.acc = wp.zeros(self.list.masses, dtype=wp.types.vector(4, dtype), device=dev)
-        self.centre = wp.zeros(2, dtype=solver.vec3, device=dev)
+        self.centre = wp.zeros(3, dtype=solver.vec3, device=dev)
         self.stale = wp.zeros(1, dtype=wp.int32, device=dev)
-        self._check = CachedLaunch(stale_list_kernel(dtype), 1, dev)
+        # The masses exempted from the list's bound (see stale_list_kernel), and a flag per mass.
+        self.fast = wp.zeros(FAST_CAPACITY + 1, dtype=wp.int32, device=dev)
+        self.fast_count = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.is_fast = wp.zeros(self.list.masses, dtype=wp.int32, device=dev)
+        has_pins = bool(solver.grid.pinned.any())
+        self._check = CachedLaunch(stale_list_kernel(dtype, FAST_CAPACITY), 1, dev)
+        self._fast = CachedLaunch(fast_pairs_kernel(dtype, has_pins), 1, dev)
         plane, sphere = collide and scene.plane is not None, collide and scene.sphere is not None
         self._colliders = solver.collider_arguments()
-        self._push = CachedLaunch(
-            listed_self_collision_kernel(dtype, LIST_CAPACITY, plane, sphere, bool(solver.grid.pinned.any())),
-            self.rows, dev)
+        self._push = CachedLaunch(listed_self_collision_kernel(dtype, LIST_CAPACITY, plane, sphere, has_pins),
+                                  self.rows, dev)
 
     @property
     def rebuilds(self) -> int:
@@ -193,13 +214,15 @@ class NeighbourListStage:
 
     def __call__(self, mat, last, src, dst) -> None:
         nl = self.list
-        self._check(self.skin, nl.x_built, src.x, self.centre, self.stale)
+        self._check(self.skin, nl.x_built, src.x, self.centre, self.fast, self.fast_count, self.is_fast, self.stale)
         wp.capture_if(self.stale, on_true=self._rebuild, x=src.x)
+        self._fast(nl.nw, nl.n, self.pinned, self.thickness, nl.gx, nl.cell_rows, nl.inv_width, nl.lo, nl.cell_start,
+                   nl.cell_sorted, self.centre, self.fast, self.fast_count, self.is_fast, src.x, self.acc)
         (plane_point, plane_normal, plane_offset), (sphere_origin, sphere_radius) = self._colliders
         self._push(nl.nw, nl.nh, self.pinned, self.thickness, self.inv_substeps, nl.pairs, nl.row_start, nl.gx,
-                   nl.cell_rows, nl.cell, nl.cell_start, nl.cell_sorted, plane_point, plane_normal, plane_offset,
-                   mat.plane_friction, sphere_origin, sphere_radius, mat.sphere_friction, last.x, src.x, src.v,
-                   self.acc, dst.x, dst.v)
+                   nl.cell_rows, nl.cell, nl.cell_start, nl.cell_sorted, self.is_fast, plane_point, plane_normal,
+                   plane_offset, mat.plane_friction, sphere_origin, sphere_radius, mat.sphere_friction, last.x, src.x,
+                   src.v, self.acc, dst.x, dst.v)
 
     def _rebuild(self, x) -> None:
         self.list.build(x)
