@@ -103,9 +103,10 @@ def test_self_collision_keeps_far_masses_apart():
     sc = scene("selfCollision")
     with_sc = min_far_distance(sc)
     without = min_far_distance(sc.with_simulation(self_collision=False))
-    # Measured: 0.016-0.018 with self-collision (2 * thickness = 0.019; the folding is chaotic, so the figure moves
-    # with the summation order of the pushes) and 0.0004 without.
-    assert with_sc > 1.5 * sc.cloth.thickness
+    # Measured: 0.0136-0.018 with self-collision (2 * thickness = 0.019; the folding is chaotic, so the closest far
+    # pair moves with the summation order of the pushes: 0.0136 to 0.0170 over exact variants of the CPU neighbour
+    # list) and 0.0004 without. The bound, one thickness (half the reach), sits between with room on both sides.
+    assert with_sc > sc.cloth.thickness
     assert without < 0.5 * sc.cloth.thickness
 
 
