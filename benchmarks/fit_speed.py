@@ -21,7 +21,6 @@ import argparse
 import json
 import math
 import os
-import time
 from importlib.resources import files
 
 import numpy as np

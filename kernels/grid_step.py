@@ -138,8 +138,9 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
         v_out: wp.array(dtype=vec3),
     ):
         copy, px, py = mass_of(wp.tid(), nw, nh, tiles_x, tiles_per_copy)
-        if px >= nw or py >= nh:
-            return
+        if wp.static(tile_rows != 0):  # only tiles overhang the grid; a row-major launch has one thread a mass
+            if px >= nw or py >= nh:
+                return
         i = py * nw + px
         m_index = copy * nw * nh + i
         xi = x_in[m_index]
@@ -204,8 +205,9 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
         v_out: wp.array(dtype=vec3),
     ):
         copy, px, py = mass_of(wp.tid(), nw, nh, tiles_x, tiles_per_copy)
-        if px >= nw or py >= nh:
-            return
+        if wp.static(tile_rows != 0):  # only tiles overhang the grid; a row-major launch has one thread a mass
+            if px >= nw or py >= nh:
+                return
         i = py * nw + px
         m_index = copy * nw * nh + i
         xi = x_in[m_index]

@@ -3,7 +3,6 @@ and smaller cloths; the outputs stored in the notebooks are those of the full fo
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest

@@ -7,7 +7,6 @@ with the stage-by-stage step), though there the scatter kernels are faster.
 from __future__ import annotations
 
 import numpy as np
-import warp as wp
 
 from .kernels.integrate import enabled_directions
 from .kernels.grid_step import TILE, grid_provot_kernel, grid_verlet_kernel, launch_size, vec6
