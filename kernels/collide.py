@@ -79,6 +79,32 @@ def plane_contact_func(dtype):
 
 
 @functools.cache
+def colliders_func(dtype, plane: bool, sphere: bool):
+    """``resolve(x, v, last, copy, plane..., sphere...) -> (x, v)``: the plane, then the sphere (CS184's order), for
+    the colliders a scene has (decided when the kernel is built); a fused pass calls it for each free mass.
+
+    The colliders' arguments are those of :func:`plane_contact_func` and :func:`sphere_contact_func`, with the
+    frictions as per-copy arrays read only for the colliders present.
+    """
+    vec3 = vector_type(dtype)
+    plane_contact = plane_contact_func(dtype)
+    sphere_contact = sphere_contact_func(dtype)
+
+    @wp.func
+    def resolve(x: vec3, v: vec3, last: vec3, copy: int, plane_point: vec3, plane_normal: vec3, plane_offset: dtype,
+                plane_friction: wp.array(dtype=dtype), sphere_origin: vec3, sphere_radius: dtype,
+                sphere_friction: wp.array(dtype=dtype)):
+        if wp.static(plane):
+            x, v = plane_contact(x, v, last, plane_point, plane_normal, plane_offset,
+                                 dtype(1.0) - plane_friction[copy])
+        if wp.static(sphere):
+            x, v = sphere_contact(x, v, last, sphere_origin, sphere_radius, dtype(1.0) - sphere_friction[copy])
+        return x, v
+
+    return resolve
+
+
+@functools.cache
 def sphere_kernel(dtype, batched: bool = True):
     """``batched``: several copies, whose friction is looked up per mass (a division a mass; CPU copies=1 skip it)."""
     vec3 = vector_type(dtype)

@@ -26,7 +26,7 @@ import functools
 
 import warp as wp
 
-from .collide import plane_contact_func, sphere_contact_func
+from .collide import colliders_func
 from .integrate import KS_SCALES, hooke_func
 from .provot import MAX_STRETCH, share_func
 from .stencil import DIRECTION_OFFSETS, in_grid, pinned_func, vector_type
@@ -104,8 +104,7 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
     rest = rest_length_func(dtype, uniform_rest)
     is_pinned = pinned_func(has_pins)
     mass_of = mass_of_thread_func(tile_rows, batched)
-    plane_contact = plane_contact_func(dtype)
-    sphere_contact = sphere_contact_func(dtype)
+    resolve_colliders = colliders_func(dtype, plane, sphere)
 
     @wp.kernel(module="unique", module_options={"fast_math": fast_math})
     def grid_verlet(
@@ -164,10 +163,9 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
         # Sum the small terms first: they are far below the scale of x (kernels/integrate.py).
         v = (dtype(1.0) - damping[copy]) * v_in[m_index] + f * (dt * dt / m)
         x = xi + v
-        if wp.static(plane):
-            x, v = plane_contact(x, v, xi, plane_point, plane_normal, plane_offset, dtype(1.0) - plane_friction[copy])
-        if wp.static(sphere):
-            x, v = sphere_contact(x, v, xi, sphere_origin, sphere_radius, dtype(1.0) - sphere_friction[copy])
+        if wp.static(plane or sphere):
+            x, v = resolve_colliders(x, v, xi, copy, plane_point, plane_normal, plane_offset, plane_friction,
+                                     sphere_origin, sphere_radius, sphere_friction)
         x_out[m_index] = x
         v_out[m_index] = v
 

@@ -22,7 +22,7 @@ import functools
 
 import warp as wp
 
-from .collide import plane_contact_func, sphere_contact_func
+from .collide import colliders_func
 from .neighbour_list import cell_func, row_range, stencil_pair
 from .stencil import pinned_func, vector_type
 
@@ -153,8 +153,7 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)
     is_pinned = pinned_func(has_pins)
-    plane_contact = plane_contact_func(dtype)
-    sphere_contact = sphere_contact_func(dtype)
+    resolve_colliders = colliders_func(dtype, plane, sphere)
     push = push_func(dtype)
     add_pair = add_pair_func(dtype, has_pins)
 
@@ -253,12 +252,8 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
                 v = v + delta
             if wp.static(plane or sphere):
                 if is_pinned(pinned, i - first) == 0:
-                    if wp.static(plane):
-                        x, v = plane_contact(x, v, x_last[i], plane_point, plane_normal, plane_offset,
-                                             dtype(1.0) - plane_friction[copy])
-                    if wp.static(sphere):
-                        x, v = sphere_contact(x, v, x_last[i], sphere_origin, sphere_radius,
-                                              dtype(1.0) - sphere_friction[copy])
+                    x, v = resolve_colliders(x, v, x_last[i], copy, plane_point, plane_normal, plane_offset,
+                                             plane_friction, sphere_origin, sphere_radius, sphere_friction)
             x_out[i] = x
             v_out[i] = v
 
