@@ -8,8 +8,8 @@
   masses that the check exempts, whose pairs are looked up in the build's cells each step instead. At 50 x 50 the
   hash grid costs about 0.6 ms per step on one CPU core (its build alone 0.1 ms); the list costs 45 us per step
   (check and pushes, on the crumpled selfCollision cloth; the exemption adds about 1 us to the check and pushes
-  and 1.5 us on average for the fast masses' pairs), and a rebuild (about 0.08 ms on a flat cloth, 0.29 ms
-  crumpled) every 12.5 steps there (every 8.3 without the exemption), every 15.5 on pinned2, 18 on sphere.
+  and 1.5 us on average for the fast masses' pairs), and a rebuild (0.17 ms on a flat cloth, 0.35 ms
+  crumpled, over frames 40-90 of selfCollision) every 12.5 steps there (every 8.3 without the exemption), every 15.5 on pinned2, 18 on sphere.
 
 All three compute the same pushes (every other mass of the copy within ``2 * thickness``); they differ only in
 which pairs they look at and in the order of the sums.
