@@ -37,20 +37,38 @@ def grid_scene(base: Scene, points: int, self_collision: bool) -> Scene:
                            thickness=c.thickness * ratio).with_simulation(self_collision=self_collision)
 
 
-LAYOUT_KEYS = ("tile_rows", "fast_math")  # warpcloth.grid_passes.CUDA_TILE_ROWS, CUDA_FAST_MATH
+# warpcloth.grid_passes.CUDA_TILE_ROWS, CUDA_FAST_MATH, CUDA_STEP_REGION (None: two passes)
+LAYOUT_KEYS = ("tile_rows", "fast_math", "step_region")
+LAYOUT_DEFAULTS = (0, False, None)
 
 
 def cuda_layout() -> dict:
-    """The forward CUDA two-pass step's layout settings now in force (warpcloth/grid_passes.py)."""
+    """The forward CUDA step's layout settings now in force (warpcloth/grid_passes.py)."""
     from warpcloth import grid_passes as g
 
-    return {"tile_rows": g.CUDA_TILE_ROWS, "fast_math": g.CUDA_FAST_MATH}
+    region = g.CUDA_STEP_REGION
+    return {"tile_rows": g.CUDA_TILE_ROWS, "fast_math": g.CUDA_FAST_MATH,
+            "step_region": list(region) if region else None}
 
 
-def set_cuda_layout(tile_rows: int, fast_math: bool) -> None:
+def set_cuda_layout(tile_rows: int, fast_math: bool, step_region=None) -> None:
     from warpcloth import grid_passes as g
 
     g.CUDA_TILE_ROWS, g.CUDA_FAST_MATH = int(tile_rows), bool(fast_math)
+    g.CUDA_STEP_REGION = tuple(int(k) for k in step_region) if step_region else None
+
+
+def parse_layout(text: str) -> tuple:
+    """``"tile_rows,fast_math[,WxH]"`` (e.g. ``4,true`` or ``4,true,32x16``) as a layout tuple."""
+    parts = text.split(",")
+    region = tuple(int(k) for k in parts[2].split("x")) if len(parts) > 2 and parts[2] != "none" else None
+    return int(parts[0]), parts[1].strip().lower() == "true", region
+
+
+def layout_label(layout: tuple) -> str:
+    tile_rows, fast_math, region = layout
+    passes = f"one pass, blocks of {region[0]}x{region[1]}" if region else f"two passes, tile_rows {tile_rows}"
+    return f"{passes}, fast_math {fast_math}"
 
 
 def load_cuda_layout(path: str | None) -> dict:
@@ -58,5 +76,5 @@ def load_cuda_layout(path: str | None) -> dict:
     if path:
         with open(path) as f:
             layout = json.load(f)
-        set_cuda_layout(*(layout.get(k, default) for k, default in zip(LAYOUT_KEYS, (0, False))))
+        set_cuda_layout(*(layout.get(k, default) for k, default in zip(LAYOUT_KEYS, LAYOUT_DEFAULTS)))
     return cuda_layout()

@@ -24,17 +24,20 @@ def main(argv=None) -> int:
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     layout = load_cuda_layout(argv[1] if len(argv) > 1 else None)  # a file from benchmarks.gpu_passes --best
-    print(f"device: {gpu_name()}, warp {wp.__version__}; two passes: {layout}")
+    print(f"device: {gpu_name()}, warp {wp.__version__}; layout: {layout}")
     worst = 0.0
-    for name in SCENES:
-        scene = shipped_scene(name)
+    # The shipped scenes (self-collision on: two passes and the hash grid on CUDA) and the same without
+    # self-collision (the one-pass step where the layout has one).
+    for name, self_collision in [(n, True) for n in SCENES] + [(n, False) for n in SCENES if n != "selfCollision"]:
+        scene = shipped_scene(name).with_simulation(self_collision=self_collision)
         for precision in ("float64", "float32"):
             cpu = Simulator(scene, device="cpu", precision=precision).rollout(20)
             for graph in (True, False):
-                gpu = Simulator(scene, device="cuda:0", precision=precision, graph=graph).rollout(20)
+                sim = Simulator(scene, device="cuda:0", precision=precision, graph=graph)
+                gpu = sim.rollout(20)
                 diffs = [np.abs(gpu[k] - cpu[k]).max() for k in (1, 5, 20)]
-                print(f"  {name:14s} {precision} graph={graph!s:5s} max |cuda - cpu| at frames 1/5/20: "
-                      + " / ".join(f"{d:.2e}" for d in diffs), flush=True)
+                print(f"  {name:14s} {'|'.join(sim.solver.stage_names):34s} {precision} graph={graph!s:5s} "
+                      "max |cuda - cpu| at frames 1/5/20: " + " / ".join(f"{d:.2e}" for d in diffs), flush=True)
                 if precision == "float64":
                     worst = max(worst, diffs[0])
     batched = Simulator(shipped_scene("sphere"), device="cuda:0", variants={"ks": [500.0, 5000.0]}).rollout(5)

@@ -1,11 +1,11 @@
 """GPU: what each pass of a step costs, against the copy bandwidth, per thread layout and with or without fast math.
 
 Run on a CUDA machine: ``python -m benchmarks.gpu_passes [--sizes 1024,2048] [--cloths plane,selfCollision]``. For
-each grid and layout (row-major or tiles, fast math or not: kernels/grid_step.py, warpcloth/grid_passes.py) it
-replays 200 launches of
-each pass alone in a CUDA graph and prints the time per launch, the bytes the pass must move (read x and v, write x
-and v: 48 per mass) and the bandwidth that makes, next to the device's copy bandwidth measured in the same run;
-``--staged`` also times one kernel per stage.
+each grid and layout (two passes, row-major or in tiles, or one pass in blocks of a given shape; fast math or not:
+kernels/grid_step.py, warpcloth/grid_passes.py) it replays 200 launches of each pass alone in a CUDA graph and
+prints the time per launch, the bytes the pass must move (read x and v, write x and v: 48 per mass) and the
+bandwidth that makes, next to the device's copy bandwidth measured in the same run; ``--staged`` also times one
+kernel per stage.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ import time
 
 import warp as wp
 
-from .common import LAYOUT_KEYS, cuda_layout, gpu_name, grid_scene, set_cuda_layout, shipped_scene
+from .common import (LAYOUT_KEYS, cuda_layout, gpu_name, grid_scene, layout_label, parse_layout,
+                     set_cuda_layout, shipped_scene)
 from .gpu_speed import FLOOR_BYTES_PER_MASS, copy_bandwidth
 
 REPEATS = 200
@@ -46,8 +47,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1024,2048")
     parser.add_argument("--cloths", default="plane")
-    parser.add_argument("--layouts", default="0,false;4,false;8,false;0,true;4,true;8,true",
-                        help="';'-separated tile_rows,fast_math layouts to time (tile_rows 0: row-major)")
+    parser.add_argument("--layouts", default="4,false;4,true;4,true,32x8;4,true,32x16;4,false,32x16;4,true,64x8",
+                        help="';'-separated tile_rows,fast_math[,WxH] layouts to time (tile_rows 0: row-major; WxH: "
+                             "one pass in blocks of W x H threads)")
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--best", default=None, help="write the fastest layout at the first size as JSON here")
@@ -59,22 +61,25 @@ def main(argv=None) -> int:
     shipped_layout = cuda_layout()
     bandwidth = copy_bandwidth(args.device)
     print(f"device: {gpu_name()} ({args.device}), warp {wp.__version__}; copy bandwidth {bandwidth:.0f} GB/s")
-    layouts = [tuple(json.loads(f"[{c}]")) for c in args.layouts.split(";")]
+    layouts = [parse_layout(c) for c in args.layouts.split(";")]
     sums = {}
     for cloth in args.cloths.split(","):
         for points in (int(s) for s in args.sizes.split(",")):
             scene = grid_scene(shipped_scene(cloth), points, self_collision=False)
             nbytes = points * points * FLOOR_BYTES_PER_MASS
-            configs = [(True, layout) for layout in layouts] + ([(False, (0, False))] if args.staged else [])
+            configs = [(True, layout) for layout in layouts] + ([(False, (0, False, None))] if args.staged else [])
             for two_passes, layout in configs:
                 set_cuda_layout(*layout)
-                times = stage_times(Solver(scene, device=args.device, grid_passes=two_passes))
+                try:
+                    times = stage_times(Solver(scene, device=args.device, grid_passes=two_passes))
+                except Exception as e:  # e.g. a block shape the kernel's registers do not allow
+                    print(f"  {cloth} {points}x{points} {layout_label(layout)}: failed: {e}", flush=True)
+                    continue
                 total = sum(times.values())
                 if cloth == args.cloths.split(",")[0] and two_passes:
                     sums.setdefault(points, {})[layout] = total
                 cells = "  ".join(f"{k} {t * 1e3:.4f} ms ({nbytes / t / 1e9:.0f} GB/s)" for k, t in times.items())
-                label = (f"two passes, tile_rows {layout[0]}, fast_math {layout[1]}" if two_passes
-                         else "staged")
+                label = layout_label(layout) if two_passes else "staged"
                 print(f"  {cloth} {points}x{points} {label}: {cells}; sum {total * 1e3:.4f} ms "
                       f"({total / (nbytes / (bandwidth * 1e9)):.2f}x the floor)", flush=True)
     set_cuda_layout(**shipped_layout)

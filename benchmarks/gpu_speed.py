@@ -131,13 +131,13 @@ def main(argv=None) -> int:
     parser.add_argument("--no-peers", action="store_true", help="skip the batches and Newton")
     parser.add_argument("--cloths", default="plane", help="shipped scenes whose cloth to scale, e.g. plane,selfCollision")
     parser.add_argument("--layout", default=None,
-                        help="JSON file from benchmarks.gpu_passes --best: the two passes' layout and fast-math setting")
+                        help="JSON file from benchmarks.gpu_passes --best: the step's layout and fast-math setting")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     sizes = [int(s) for s in args.sizes.split(",") if s]
     layout = load_cuda_layout(args.layout)
-    print(f"two passes: {layout}", flush=True)
+    print(f"layout: {layout}", flush=True)
     device = args.device
     print(f"device: {gpu_name()} ({device}), warp {wp.__version__}", flush=True)
     bandwidth = copy_bandwidth(device)

@@ -23,6 +23,7 @@ per copy.
 
 
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -91,6 +92,89 @@ def rest_length_func(dtype, uniform_rest: bool):
 
 
 @functools.cache
+def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: bool, sphere: bool):
+    """``advance(xs, c, stride, xi, vi, px, py, nw, nh, i, copy, ...) -> (x, v)``: one free mass's step, gravity and
+    the springs of ``directions``, Verlet, then the plane and the sphere where set.
+
+    ``xs`` holds the positions, mass (px, py) at ``c`` and its rows ``stride`` apart: the state array in global
+    memory (``c`` the mass's index, ``stride = nw``) or a block's tile of it in shared memory; ``i`` is the mass's
+    index in one copy (rest lengths), ``copy`` its copy (material).
+    """
+    vec3 = vector_type(dtype)
+    hooke = hooke_func(dtype)
+    rest = rest_length_func(dtype, uniform_rest)
+    resolve_colliders = colliders_func(dtype, plane, sphere)
+
+    @wp.func
+    def advance(xs: Any, c: int, stride: int, xi: vec3, vi: vec3, px: int, py: int, nw: int, nh: int, i: int,
+                copy: int, rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), ks: wp.array(dtype=dtype),
+                damping: wp.array(dtype=dtype), mass: wp.array(dtype=dtype), gravity: vec3, dt: dtype,
+                plane_point: vec3, plane_normal: vec3, plane_offset: dtype, plane_friction: wp.array(dtype=dtype),
+                sphere_origin: vec3, sphere_radius: dtype, sphere_friction: wp.array(dtype=dtype)):
+        m = mass[copy]
+        k = ks[copy]
+        f = gravity * m
+        for s in range(wp.static(len(directions))):
+            d = wp.static(directions[s])
+            dx = wp.static(DIRECTION_OFFSETS[directions[s]][0])
+            dy = wp.static(DIRECTION_OFFSETS[directions[s]][1])
+            kd = k * dtype(wp.static(KS_SCALES[directions[s]]))
+            if in_grid(px + dx, py + dy, nw, nh):  # i anchors the spring towards (px+dx, py+dy)
+                f += hooke(xi, xs[c + dy * stride + dx], rest(rest_length, rest_uniform, d, i), kd)
+            if in_grid(px - dx, py - dy, nw, nh):  # i is the far end of the spring anchored at (px-dx, py-dy)
+                f += hooke(xi, xs[c - dy * stride - dx], rest(rest_length, rest_uniform, d, i - dy * nw - dx), kd)
+        # Sum the small terms first: they are far below the scale of x (kernels/integrate.py).
+        v = (dtype(1.0) - damping[copy]) * vi + f * (dt * dt / m)
+        x = xi + v
+        if wp.static(plane or sphere):
+            x, v = resolve_colliders(x, v, xi, copy, plane_point, plane_normal, plane_offset, plane_friction,
+                                     sphere_origin, sphere_radius, sphere_friction)
+        return x, v
+
+    return advance
+
+
+@functools.cache
+def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool):
+    """``provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned) -> delta``: the mean
+    correction of a free mass's over-stretched springs (zero if none), positions read as in :func:`advance_func`."""
+    vec3 = vector_type(dtype)
+    share_of = share_func(dtype)
+    rest = rest_length_func(dtype, uniform_rest)
+    is_pinned = pinned_func(has_pins)
+
+    @wp.func
+    def provot_mean(xs: Any, c: int, stride: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
+                    rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32)):
+        total = vec3(dtype(0.0))
+        count = int(0)
+        for d in range(wp.static(len(DIRECTION_OFFSETS))):
+            dx = wp.static(DIRECTION_OFFSETS[d][0])
+            dy = wp.static(DIRECTION_OFFSETS[d][1])
+            for sign in range(2):
+                s = 1 - 2 * sign  # +1: i anchors the spring; -1: i is its far end
+                if in_grid(px + s * dx, py + s * dy, nw, nh):
+                    j = i + s * (dy * nw + dx)
+                    anchor = i
+                    if s < 0:
+                        anchor = j
+                    e = xs[c + s * (dy * stride + dx)] - xi
+                    limit = dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor)
+                    # Most springs are not over-stretched: rule them out without a square root (0.99: a rounding
+                    # margin, the exact test follows).
+                    if wp.dot(e, e) > dtype(0.99) * limit * limit:
+                        length = wp.length(e)
+                        if length > limit:
+                            total += e * (share_of(is_pinned(pinned, j)) * (length - limit) / length)
+                            count += 1
+        if count > 0:
+            return total / dtype(count)
+        return total
+
+    return provot_mean
+
+
+@functools.cache
 def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
                        sphere: bool, batched: bool = True, tile_rows: int = 0, fast_math: bool = False):
     """Kernel: gravity and the springs of the enabled ``directions``, Verlet, then the plane and the sphere (CS184's
@@ -100,11 +184,9 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
     roots and divisions (a few ulp in the float32 spring forces; no effect on the CPU or in float64).
     """
     vec3 = vector_type(dtype)
-    hooke = hooke_func(dtype)
-    rest = rest_length_func(dtype, uniform_rest)
     is_pinned = pinned_func(has_pins)
     mass_of = mass_of_thread_func(tile_rows, batched)
-    resolve_colliders = colliders_func(dtype, plane, sphere)
+    advance = advance_func(dtype, directions, uniform_rest, plane, sphere)
 
     @wp.kernel(module="unique", module_options={"fast_math": fast_math})
     def grid_verlet(
@@ -147,25 +229,9 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
             x_out[m_index] = xi
             v_out[m_index] = vec3(dtype(0.0))
             return
-        m = mass[copy]
-        k = ks[copy]
-        f = gravity * m
-        for s in range(wp.static(len(directions))):
-            d = wp.static(directions[s])
-            dx = wp.static(DIRECTION_OFFSETS[directions[s]][0])
-            dy = wp.static(DIRECTION_OFFSETS[directions[s]][1])
-            kd = k * dtype(wp.static(KS_SCALES[directions[s]]))
-            if in_grid(px + dx, py + dy, nw, nh):  # i anchors the spring towards (px+dx, py+dy)
-                f += hooke(xi, x_in[m_index + dy * nw + dx], rest(rest_length, rest_uniform, d, i), kd)
-            if in_grid(px - dx, py - dy, nw, nh):  # i is the far end of the spring anchored at (px-dx, py-dy)
-                f += hooke(xi, x_in[m_index - dy * nw - dx],
-                           rest(rest_length, rest_uniform, d, i - dy * nw - dx), kd)
-        # Sum the small terms first: they are far below the scale of x (kernels/integrate.py).
-        v = (dtype(1.0) - damping[copy]) * v_in[m_index] + f * (dt * dt / m)
-        x = xi + v
-        if wp.static(plane or sphere):
-            x, v = resolve_colliders(x, v, xi, copy, plane_point, plane_normal, plane_offset, plane_friction,
-                                     sphere_origin, sphere_radius, sphere_friction)
+        x, v = advance(x_in, m_index, nw, xi, v_in[m_index], px, py, nw, nh, i, copy, rest_length, rest_uniform, ks,
+                       damping, mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
+                       sphere_origin, sphere_radius, sphere_friction)
         x_out[m_index] = x
         v_out[m_index] = v
 
@@ -180,10 +246,9 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
     Arguments as for :func:`grid_verlet_kernel`.
     """
     vec3 = vector_type(dtype)
-    share_of = share_func(dtype)
-    rest = rest_length_func(dtype, uniform_rest)
     is_pinned = pinned_func(has_pins)
     mass_of = mass_of_thread_func(tile_rows, batched)
+    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins)
 
     @wp.kernel(module="unique", module_options={"fast_math": fast_math})
     def grid_provot(
@@ -210,33 +275,148 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
         m_index = copy * nw * nh + i
         xi = x_in[m_index]
         vi = v_in[m_index]
-        total = vec3(dtype(0.0))
-        count = int(0)
         if is_pinned(pinned, i) == 0:
-            for d in range(wp.static(len(DIRECTION_OFFSETS))):
-                dx = wp.static(DIRECTION_OFFSETS[d][0])
-                dy = wp.static(DIRECTION_OFFSETS[d][1])
-                for sign in range(2):
-                    s = 1 - 2 * sign  # +1: i anchors the spring; -1: i is its far end
-                    if in_grid(px + s * dx, py + s * dy, nw, nh):
-                        j = i + s * (dy * nw + dx)
-                        anchor = i
-                        if s < 0:
-                            anchor = j
-                        e = x_in[m_index + j - i] - xi
-                        limit = dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor)
-                        # Most springs are not over-stretched: rule them out without a square root (0.99: a
-                        # rounding margin, the exact test follows).
-                        if wp.dot(e, e) > dtype(0.99) * limit * limit:
-                            length = wp.length(e)
-                            if length > limit:
-                                total += e * (share_of(is_pinned(pinned, j)) * (length - limit) / length)
-                                count += 1
-        if count > 0:
-            delta = total / dtype(count)
+            delta = provot_mean(x_in, m_index, nw, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
             xi = xi + delta
             vi = vi + delta
         x_out[m_index] = xi
         v_out[m_index] = vi
 
     return grid_provot
+
+
+def step_block(region: tuple[int, int]) -> tuple[int, int, int, int]:
+    """``(block_dim, out_width, out_rows, staged)`` of the one-pass step's blocks of ``region = (width, rows)``
+    threads: the masses each block writes, and the size of the shared tile of input positions it stages."""
+    width, rows = region
+    if width <= 2 * STEP_HALO or rows <= 2 * STEP_HALO:
+        raise ValueError(f"a step region must be wider and taller than {2 * STEP_HALO} masses, got {region}")
+    staged = (width + 2 * STEP_HALO) * (rows + 2 * STEP_HALO)
+    return width * rows, width - 2 * STEP_HALO, rows - 2 * STEP_HALO, staged
+
+
+def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, int]) -> tuple[int, int, int]:
+    """``(threads, tiles_x, tiles_per_copy)`` of a one-pass step launch over ``copies`` grids."""
+    block, out_w, out_h, _ = step_block(region)
+    tiles_x = -(-nw // out_w)
+    tiles_per_copy = tiles_x * -(-nh // out_h)
+    return copies * tiles_per_copy * block, tiles_x, tiles_per_copy
+
+
+# How far the stencil reaches (bending springs: two masses). Provot at a mass needs its neighbours' new positions,
+# and their new positions need their neighbours' old ones: a block writing a tile of masses updates a ring of
+# STEP_HALO masses more around it and reads a ring of 2 * STEP_HALO.
+STEP_HALO = 2
+
+
+@functools.cache
+def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
+                     sphere: bool, batched: bool = True, region: tuple[int, int] = (32, 16), fast_math: bool = False):
+    """Kernel: a whole step in one pass, :func:`grid_verlet_kernel` then :func:`grid_provot_kernel`, for scenes with
+    no self-collision between them.
+
+    Each CUDA block of ``region = (width, rows)`` threads (launched with ``block_dim = width * rows``, over
+    :func:`step_launch_size` threads) stages the old positions of a (width + 8) x (rows + 8) patch in shared memory,
+    advances the (width x rows) masses inside it (a ring of two around the masses it writes, which the neighbouring
+    blocks advance too: the price of one pass), shares their new positions, and applies Provot to the
+    (width - 4) x (rows - 4) masses at its centre. A step then reads x and v and writes them once (48 bytes a mass in
+    float32 against 96 for the two passes), the stencil's reads coming from shared memory instead of the cache.
+    Every thread of a block must reach its barriers (the tile writes), so none returns early. On the CPU it needs
+    ``wp.config.enable_cpu_blocks`` (the blocks' threads as fibers); the results are the two passes', bit for bit.
+    """
+    vec3 = vector_type(dtype)
+    is_pinned = pinned_func(has_pins)
+    advance = advance_func(dtype, directions, uniform_rest, plane, sphere)
+    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins)
+    block, out_w, out_h, staged = step_block(region)
+    width, rows = region
+    staged_w = width + 2 * STEP_HALO
+    rounds = -(-staged // block)  # staging writes per thread
+    halo = STEP_HALO
+
+    @wp.kernel(module="unique", module_options={"fast_math": fast_math})
+    def grid_step(
+        # Model:
+        nw: int,
+        nh: int,
+        tiles_x: int,
+        tiles_per_copy: int,
+        rest_length: wp.array2d(dtype=dtype),
+        rest_uniform: vec6(dtype),
+        pinned: wp.array(dtype=wp.int32),
+        ks: wp.array(dtype=dtype),
+        damping: wp.array(dtype=dtype),
+        mass: wp.array(dtype=dtype),
+        gravity: vec3,
+        dt: dtype,
+        # Colliders (unused where the scene has none):
+        plane_point: vec3,
+        plane_normal: vec3,
+        plane_offset: dtype,
+        plane_friction: wp.array(dtype=dtype),
+        sphere_origin: vec3,
+        sphere_radius: dtype,
+        sphere_friction: wp.array(dtype=dtype),
+        # State in:
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        # Out:
+        x_out: wp.array(dtype=vec3),
+        v_out: wp.array(dtype=vec3),
+    ):
+        tid = wp.tid()
+        tile = tid // wp.static(block)
+        lane = tid - tile * wp.static(block)
+        copy = int(0)
+        if wp.static(batched):
+            copy = tile // tiles_per_copy
+            tile = tile - copy * tiles_per_copy
+        ty = tile // tiles_x
+        tx = tile - ty * tiles_x
+        # The staged patch's corner, in grid coordinates.
+        ox = tx * wp.static(out_w) - wp.static(2 * halo)
+        oy = ty * wp.static(out_h) - wp.static(2 * halo)
+        base = copy * nw * nh
+
+        # Stage the old positions (zero outside the grid, never read there). Each round every thread writes one
+        # element, a barrier following each write, so the tile has room for whole rounds.
+        old = wp.tile_empty(shape=(wp.static(rounds * block),), dtype=vec3, storage="shared")
+        for r in range(wp.static(rounds)):
+            k = lane + r * wp.static(block)
+            qy = k // wp.static(staged_w)
+            qx = k - qy * wp.static(staged_w)
+            value = vec3(dtype(0.0))
+            if k < wp.static(staged) and in_grid(ox + qx, oy + qy, nw, nh):
+                value = x_in[base + (oy + qy) * nw + ox + qx]
+            old[k] = value
+
+        # Advance the region's masses (from the staged positions; their own v from global memory).
+        ly = lane // wp.static(width)
+        lx = lane - ly * wp.static(width)
+        px = ox + halo + lx
+        py = oy + halo + ly
+        inside = in_grid(px, py, nw, nh)
+        i = py * nw + px
+        x = vec3(dtype(0.0))
+        v = vec3(dtype(0.0))
+        if inside:
+            c = (ly + halo) * wp.static(staged_w) + lx + halo
+            x = old[c]
+            if is_pinned(pinned, i) == 0:
+                x, v = advance(old, c, wp.static(staged_w), x, v_in[base + i], px, py, nw, nh, i, copy, rest_length,
+                               rest_uniform, ks, damping, mass, gravity, dt, plane_point, plane_normal, plane_offset,
+                               plane_friction, sphere_origin, sphere_radius, sphere_friction)
+        new = wp.tile_empty(shape=(wp.static(block),), dtype=vec3, storage="shared")
+        new[lane] = x
+
+        # Provot on the masses at the centre, which see all their neighbours' new positions.
+        if inside and lx >= halo and lx < wp.static(width - halo) and ly >= halo and ly < wp.static(rows - halo):
+            if is_pinned(pinned, i) == 0:
+                delta = provot_mean(new, lane, wp.static(width), x, px, py, nw, nh, i, rest_length, rest_uniform,
+                                    pinned)
+                x = x + delta
+                v = v + delta
+            x_out[base + i] = x
+            v_out[base + i] = v
+
+    return grid_step

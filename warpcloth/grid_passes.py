@@ -1,7 +1,9 @@
-"""The solver's two-pass form of a step (kernels/grid_step.py): what the scene lets it specialise, and its launches.
+"""The solver's gather form of a step (kernels/grid_step.py): what the scene lets it specialise, and its launches.
 
-The CUDA forward solver uses it by default (``Solver(grid_passes=None)``); the CPU can run it too (tests compare it
-with the stage-by-stage step), though there the scatter kernels are faster.
+Two passes (Verlet, then Provot), or, where no self-collision comes between them, one pass that does both in
+blocks that share their masses' new positions. The CUDA forward solver uses it by default
+(``Solver(grid_passes=None)``); the CPU can run it too (tests compare it with the stage-by-stage step, the one-pass
+form only with ``wp.config.enable_cpu_blocks``), though there the scatter kernels are faster.
 """
 
 from __future__ import annotations
@@ -9,7 +11,10 @@ from __future__ import annotations
 import numpy as np
 
 from .kernels.integrate import enabled_directions
-from .kernels.grid_step import TILE, grid_provot_kernel, grid_verlet_kernel, launch_size, vec6
+import warp as wp
+
+from .kernels.grid_step import (TILE, grid_provot_kernel, grid_step_kernel, grid_verlet_kernel, launch_size,
+                                step_block, step_launch_size, vec6)
 from .kernels.launch import PlainLaunch
 
 # Rest lengths of one direction that differ by less than this fraction of their mean are taken as equal: a flat
@@ -27,6 +32,8 @@ CUDA_TILE_ROWS = 4
 CUDA_FAST_MATH = True
 # (Positions padded to 16-byte vec4 were tried as well: slower, 0.0752 against 0.0711 ms at 1024^2,
 # docs/gpu/h100-passes-padded.log.)
+# The one-pass step's blocks (width, rows) of threads, or None for two passes (kernels/grid_step.py).
+CUDA_STEP_REGION: tuple[int, int] | None = (32, 16)
 
 
 def uniform_rest_lengths(rest_length: np.ndarray, has_spring: np.ndarray) -> np.ndarray | None:
@@ -52,10 +59,18 @@ class GridPasses:
         collide: resolve the plane and the sphere in the Verlet pass (when no self-collision comes between).
         tile_rows, fast_math: the layout and compilation of kernels/grid_step.py; ``None``: ``CUDA_TILE_ROWS`` and
             ``CUDA_FAST_MATH`` for the forward CUDA solver, row-major and exact otherwise.
+        step_region: ``(width, rows)`` threads per block of the one-pass step, used where ``collide`` is set (no
+            self-collision between the passes); ``None``: ``CUDA_STEP_REGION`` for the forward CUDA solver (and on
+            the CPU with ``wp.config.enable_cpu_blocks``), two passes otherwise; ``False``: two passes.
+
+    Attributes:
+        one_pass: the step is the single launch ``run_step`` (named ``step_name``), not ``run_verlet`` then
+            ``run_provot``.
     """
 
     def __init__(self, solver, structural: bool, shearing: bool, bending: bool, collide: bool,
-                 tile_rows: int | None = None, fast_math: bool | None = None):
+                 tile_rows: int | None = None, fast_math: bool | None = None,
+                 step_region: tuple[int, int] | bool | None = None):
         g, s, dtype, dev = solver.grid, solver.scene, solver.dtype, solver.device
         self.solver = solver
         uniform = uniform_rest_lengths(g.rest_length, g.has_spring)
@@ -79,6 +94,23 @@ class GridPasses:
         self._plane_args, self._sphere_args = solver.collider_arguments()
         self._dt = dtype(solver.dt)
 
+        if step_region is None:
+            # Where the blocks' threads can share positions: CUDA, or the CPU when it runs blocks as fibers (tests).
+            can_share = forward_cuda or (dev.is_cpu and wp.config.enable_cpu_blocks and not solver.differentiable)
+            step_region = CUDA_STEP_REGION if can_share else None
+        self.one_pass = bool(collide and step_region)
+        self.step_name = self.verlet_name + "+provot"
+        if self.one_pass:
+            region = tuple(int(k) for k in step_region)
+            if dev.is_cpu and not wp.config.enable_cpu_blocks:
+                raise ValueError("the one-pass grid step needs wp.config.enable_cpu_blocks on the CPU (its blocks "
+                                 "share positions); pass step_region=False for two passes")
+            dim, self.step_tiles_x, self.step_tiles_per_copy = step_launch_size(g.nw, g.nh, solver.copies, region)
+            self._step = PlainLaunch(
+                grid_step_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere,
+                                 batched=solver.copies > 1, region=region, fast_math=self.fast_math),
+                dim, dev, block_dim=step_block(region)[0])
+
     def run_verlet(self, mat, last, src, dst) -> None:
         sv, g = self.solver, self.solver.grid
         self._verlet(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, sv.rest_length, self.rest_uniform, sv.pinned, mat.ks, mat.damping, mat.mass,
@@ -88,3 +120,9 @@ class GridPasses:
     def run_provot(self, mat, last, src, dst) -> None:
         sv, g = self.solver, self.solver.grid
         self._provot(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, sv.rest_length, self.rest_uniform, sv.pinned, src.x, src.v, dst.x, dst.v)
+
+    def run_step(self, mat, last, src, dst) -> None:
+        sv, g = self.solver, self.solver.grid
+        self._step(g.nw, g.nh, self.step_tiles_x, self.step_tiles_per_copy, sv.rest_length, self.rest_uniform,
+                   sv.pinned, mat.ks, mat.damping, mat.mass, sv.gravity, self._dt, *self._plane_args,
+                   mat.plane_friction, *self._sphere_args, mat.sphere_friction, src.x, src.v, dst.x, dst.v)

@@ -50,12 +50,27 @@ class Simulator:
         check_precision(scene, precision, self.solver.grid.rest_positions)
         self.device = self.solver.device
         self.material = self.solver.material(**_material_values(scene, variants or {}))
-        self.state = self.solver.initial_state()
+        # A one-launch step cannot write over its input (Solver.step): its steps alternate between two states.
+        # Other steps write back into the one state (the CPU's recorded launches then keep their arguments).
+        self._states = [self.solver.initial_state()]
+        if len(self.solver.stage_names) == 1:
+            self._states.append(self.solver.new_state())
+        self._current = 0
         self._scratch = self.solver.scratch()
         self.frame = 0  # frames completed
         self.steps = 0  # substeps completed
         self._use_graph = True if graph is None else graph
-        self._graph = None
+        self._graphs: dict[int, object] = {}  # a captured frame per state it starts from
+
+    @property
+    def state(self):
+        """The current :class:`~warpcloth.solver.State` (positions and last displacements of all copies)."""
+        return self._states[self._current]
+
+    def _substep(self) -> None:
+        after = (self._current + 1) % len(self._states)
+        self.solver.step(self.material, self.state, self._states[after], self._scratch)
+        self._current = after
 
     @property
     def positions(self) -> np.ndarray:
@@ -65,7 +80,7 @@ class Simulator:
 
     def step(self) -> None:
         """One substep (``1 / frames_per_sec / simulation_steps`` seconds)."""
-        self.solver.step(self.material, self.state, self.state, self._scratch)
+        self._substep()
         self.steps += 1
 
     def advance_frame(self) -> None:
@@ -73,15 +88,20 @@ class Simulator:
         n = self.scene.simulation.simulation_steps
         if not self._use_graph:
             for _ in range(n):
-                self.solver.step(self.material, self.state, self.state, self._scratch)
+                self._substep()
         else:
-            if self._graph is None:
-                # The step writes its result back into self.state, so one captured frame replays on the same arrays.
+            start = self._current
+            if start not in self._graphs:
+                # A frame's launches read and write fixed arrays: where steps alternate between two states and a
+                # frame has an odd number of them, it ends in the other state, and the next frame replays the one
+                # captured from there.
                 with wp.ScopedCapture(device=self.device) as capture:
                     for _ in range(n):
-                        self.solver.step(self.material, self.state, self.state, self._scratch)
-                self._graph = capture.graph
-            wp.capture_launch(self._graph)
+                        self._substep()
+                self._graphs[start] = capture.graph
+                self._current = start
+            wp.capture_launch(self._graphs[start])
+            self._current = (start + n) % len(self._states)
         self.steps += n
         self.frame += 1
 

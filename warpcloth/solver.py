@@ -175,8 +175,9 @@ class Solver:
         return plane, sphere
 
     def scratch(self, requires_grad: bool = False) -> list[State]:
-        """Intermediate states between the stages of one step (one fewer than the stages)."""
-        return [self.new_state(requires_grad) for _ in range(len(self._stages) - 1)]
+        """Intermediate states between the stages of one step (one fewer than the stages; one for a one-launch
+        step, which cannot write over its own input: see :meth:`step`)."""
+        return [self.new_state(requires_grad) for _ in range(max(len(self._stages) - 1, 1))]
 
     def _build_stages(self, structural: bool, shearing: bool, bending: bool) -> list[tuple[str, Callable]]:
         g, s, dt, n = self.grid, self.scene, self.dtype, self.num_points
@@ -195,6 +196,8 @@ class Solver:
         collide_in_verlet = self.grid_passes and not s.self_collision_active
         if not scatter:
             grid = GridPasses(self, structural, shearing, bending, collide_in_verlet)
+            if grid.one_pass:  # the whole step in one launch (kernels/grid_step.py)
+                return [(grid.step_name, grid.run_step)]
             stages.append((grid.verlet_name, grid.run_verlet))
         else:
             spring_forces = launcher(spring_force_kernel(dt, structural, shearing, bending), self.copies * g.nh, dev)
@@ -258,9 +261,20 @@ class Solver:
     def step(self, material: Material, state_in: State, state_out: State, scratch: list[State]) -> None:
         """One substep from ``state_in`` to ``state_out`` through the ``scratch`` intermediates.
 
-        ``state_out`` may be ``state_in`` (the last stage reads only the scratch); a differentiable rollout passes
-        fresh ``state_out`` and ``scratch`` arrays each step so the tape keeps every intermediate.
+        ``state_out`` may be ``state_in`` (the last stage reads only the scratch; a one-launch step, whose threads
+        read their neighbours' input, then writes the scratch and copies it back, which callers that alternate two
+        states avoid); a differentiable rollout passes fresh ``state_out`` and ``scratch`` arrays each step so the
+        tape keeps every intermediate.
         """
+        if len(self._stages) == 1:
+            run = self._stages[0][1]
+            if state_out is not state_in:
+                run(material, state_in, state_in, state_out)
+                return
+            run(material, state_in, state_in, scratch[0])
+            wp.copy(state_out.x, scratch[0].x)
+            wp.copy(state_out.v, scratch[0].v)
+            return
         chain = [state_in, *scratch, state_out]
         for k, (_, run) in enumerate(self._stages):
             run(material, state_in, chain[k], chain[k + 1])
