@@ -51,6 +51,8 @@ def main(argv=None) -> int:
                         help="';'-separated tile_rows,fast_math[,WxH] layouts to time (tile_rows 0: row-major; WxH: "
                              "one pass in blocks of W x H threads)")
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")
+    parser.add_argument("--self-collision", action="store_true",
+                        help="also time the stages of the step with self-collision (first layout only)")
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--best", default=None, help="write the fastest layout at the first size as JSON here")
     args = parser.parse_args(argv)
@@ -67,19 +69,22 @@ def main(argv=None) -> int:
         for points in (int(s) for s in args.sizes.split(",")):
             scene = grid_scene(shipped_scene(cloth), points, self_collision=False)
             nbytes = points * points * FLOOR_BYTES_PER_MASS
-            configs = [(True, layout) for layout in layouts] + ([(False, (0, False, None))] if args.staged else [])
-            for two_passes, layout in configs:
+            configs = [(True, layout, False) for layout in layouts]
+            configs += [(False, (0, False, None), False)] if args.staged else []
+            configs += [(True, layouts[0], True)] if args.self_collision else []
+            for two_passes, layout, self_collision in configs:
                 set_cuda_layout(*layout)
                 try:
-                    times = stage_times(Solver(scene, device=args.device, grid_passes=two_passes))
+                    stepped = scene.with_simulation(self_collision=self_collision)
+                    times = stage_times(Solver(stepped, device=args.device, grid_passes=two_passes))
                 except Exception as e:  # e.g. a block shape the kernel's registers do not allow
                     print(f"  {cloth} {points}x{points} {layout_label(layout)}: failed: {e}", flush=True)
                     continue
                 total = sum(times.values())
-                if cloth == args.cloths.split(",")[0] and two_passes:
+                if cloth == args.cloths.split(",")[0] and two_passes and not self_collision:
                     sums.setdefault(points, {})[layout] = total
                 cells = "  ".join(f"{k} {t * 1e3:.4f} ms ({nbytes / t / 1e9:.0f} GB/s)" for k, t in times.items())
-                label = layout_label(layout) if two_passes else "staged"
+                label = (layout_label(layout) if two_passes else "staged") + (", self-collision" if self_collision else "")
                 print(f"  {cloth} {points}x{points} {label}: {cells}; sum {total * 1e3:.4f} ms "
                       f"({total / (nbytes / (bandwidth * 1e9)):.2f}x the floor)", flush=True)
     set_cuda_layout(**shipped_layout)

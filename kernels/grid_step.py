@@ -1,12 +1,16 @@
-"""The gather kernels of a regular cloth grid: a step in two passes over the masses (CUDA, differentiable solver).
+"""The gather kernels of a regular cloth grid: a step in one or two passes over the masses (CUDA, differentiable
+solver).
 
-A step must see every mass's new position before Provot can compare spring lengths, so it takes at least two
-passes: ``grid_verlet_kernel`` (gravity, springs, Verlet and, where the scene has them and no self-collision comes
-between, the plane and sphere responses) and ``grid_provot_kernel``. Each pass reads x and v once and writes them
-once; the neighbours' positions come from the cache (the stencil reaches two rows either way). Against one kernel
-per stage (verlet, plane, provot: 216 bytes a mass, each pass also reading six rest lengths and the pin flags), this
-moves 96 bytes a mass on a scene without pins and with uniform rest lengths, the only extra bytes being what a scene
-needs:
+Provot compares spring lengths at the new positions, so a mass's correction needs its neighbours' new positions.
+Two passes do that through global memory: ``grid_verlet_kernel`` (gravity, springs, Verlet and, where the scene has
+them and no self-collision comes between, the plane and sphere responses), then ``grid_provot_kernel``. Each pass
+reads x and v once and writes them once; the neighbours' positions come from the cache (the stencil reaches two
+rows either way). Against one kernel per stage (verlet, plane, provot: 216 bytes a mass, each pass also reading six
+rest lengths and the pin flags), this moves 96 bytes a mass on a scene without pins and with uniform rest lengths.
+Where nothing comes between the two (no self-collision), ``grid_step_kernel`` does the step in one pass, 48 bytes
+a mass: each CUDA block stages its patch of old positions in shared memory and shares its masses' new positions
+there, at the price of advancing a ring of masses that the neighbouring blocks advance too. The only other bytes
+are what a scene needs:
 
 - ``uniform_rest``: on a flat grid every spring of a direction has the same rest length, passed as six numbers
   instead of read per spring (a vertical CS184 cloth has a random z offset per mass, so its rest lengths differ and
@@ -15,10 +19,11 @@ needs:
 
 The springs are gathered per mass: each mass evaluates the (up to twelve) springs it touches, so every spring is
 evaluated twice, once per end, without atomics (deterministic). Provot moves each free mass by the mean of its
-springs' corrections (see kernels/provot.py for why the mean). The differentiable solver runs the same kernels
-stage by stage (colliders in their own launches, see warpcloth/solver.py), so that each stage's gradient can be
-checked alone. Written for batches: thread ``tid`` is mass ``tid % N`` of copy ``tid // N``, with material values
-per copy.
+springs' corrections (see kernels/provot.py for why the mean). The three kernels share that arithmetic
+(``advance_func``, ``provot_mean_func``), so the one-pass step gives the two passes' result bit for bit. The
+differentiable solver runs the two-pass kernels stage by stage (colliders in their own launches, see
+warpcloth/solver.py), so that each stage's gradient can be checked alone. Written for batches: thread ``tid`` is
+mass ``tid % N`` of copy ``tid // N``, with material values per copy.
 """
 
 
