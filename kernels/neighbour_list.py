@@ -1,12 +1,13 @@
 """Neighbour lists for the self-collision of the CPU forward solver (a Verlet list with a skin).
 
-The list holds the pairs of masses of a cloth copy within ``radius = reach + skin`` of each other at the time of
-the build, each pair once, at its lower mass index (so that a pass over the masses in index order has every pair
-of a mass done when it reaches the mass: kernels/self_collision.py). As long as no two masses have moved relative
-to each other by ``skin`` or more since the build, every pair within ``reach`` is in the list (triangle
-inequality), so the self-collision looks at the list only, and the list is rebuilt when that check fails
-(kernels/self_collision.py, warpcloth/self_collision.py). The two grid neighbours (x + 1, y) and (x, y + 1) are left
-out: a flat cloth keeps them within ``radius`` (CS184: spacing 0.0204 against a reach of 0.019), so the
+The list holds the pairs of masses of a cloth copy within ``radius = reach + skin`` of each other at the build's
+positions (where the masses will be a few steps on, if they keep their displacement per step: see
+``sort_cells_kernel``), each pair once, at its lower mass index (so that a pass over the masses in index order has
+every pair of a mass done when it reaches the mass: kernels/self_collision.py). As long as no two masses have
+moved relative to each other by ``skin`` or more from the build's positions, every pair within ``reach`` is in the
+list (triangle inequality), so the self-collision looks at the list only, and the list is rebuilt when that check
+fails (kernels/self_collision.py, warpcloth/self_collision.py). The two grid neighbours (x + 1, y) and (x, y + 1)
+are left out: a flat cloth keeps them within ``radius`` (CS184: spacing 0.0204 against a reach of 0.019), so the
 self-collision checks them every step by stencil, without the list's index loads.
 
 The build sorts the masses into cells (a counting sort, in one launch) a little wider than ``radius`` along y and z and
@@ -47,7 +48,7 @@ import functools
 
 import warp as wp
 
-from .stencil import vector_type
+from .stencil import box_funcs, vector_type
 
 # Row hash (37 y + z) mod cell_rows (a power of two, at least 128): the 3 x 3 rows around any row get 9 distinct
 # hashes (37 > 2 and 2 * 37 + 2 < 128).
@@ -137,6 +138,16 @@ def cell_func(dtype):
 def sort_cells_kernel(dtype):
     """One-thread kernel sorting the masses into their cells (a counting sort), with their positions.
 
+    The positions sorted are the build's, ``x_built_out = x + h * v``: where the masses will be h steps on if each
+    keeps its displacement per step v, h at most ``lead`` and small enough that no two masses move farther than
+    ``spread_limit`` apart on the way (h * 2 max |v - c_v| <= spread_limit, c_v: the centre of the box of the v).
+    The pairs listed are then those near each other halfway through the list's life rather than at its start,
+    which a cloth whose parts move apart or together steadily keeps longer (selfCollision: 198 builds -> 139). With
+    ``spread_limit`` below the skin, the list still holds every pair within reach now (``|x_built_i - x_built_j|
+    <= |x_i - x_j| + h |v_i - v_j|``). ``centre_out[0]``, ``[1]``: the box centres of the displacements from the
+    build that the staleness check would have seen now and a step before, were the cloth moving at c_v (see
+    ``stale_list_kernel``). ``lead`` 0: the build at x itself.
+
     Count, scan and fill in one launch, which also keeps the positions of the build (``x_built_out``) and the lower
     bound its cells are counted from (``lo_out``, for :func:`cell_func`), and clears ``neighbour_count_out`` for
     :func:`build_list_kernel`. ``count`` (one entry per bucket) must be zero on entry
@@ -147,6 +158,7 @@ def sort_cells_kernel(dtype):
     """
     vec3 = vector_type(dtype)
     cell_of = cell_func(dtype)
+    lower, upper = box_funcs(dtype)
 
     @wp.kernel(module="unique")
     def sort_cells(
@@ -155,8 +167,11 @@ def sort_cells_kernel(dtype):
         gx: int,
         cell_rows: int,
         inv_width: vec3,  # 1 / cell width along x, y, z
+        lead: dtype,  # steps the build may look ahead
+        spread_limit: dtype,  # how far apart looking ahead may move two masses
         # State in:
         x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),  # displacement per step
         # Scratch (zero in, zero out):
         count: wp.array(dtype=int),
         # Scratch:
@@ -164,6 +179,7 @@ def sort_cells_kernel(dtype):
         # Out:
         x_built_out: wp.array(dtype=vec3),
         lo_out: wp.array(dtype=vec3),
+        centre_out: wp.array(dtype=vec3),
         cell_out: wp.array(dtype=wp.vec4i),
         cell_start_out: wp.array(dtype=int),
         cell_sorted_out: wp.array(dtype=int),
@@ -172,16 +188,35 @@ def sort_cells_kernel(dtype):
     ):
         masses = x_in.shape[0]
         buckets = count.shape[0]
-        # Cells counted from a lower bound of the positions, so that their indices are never negative. By
-        # comparison from +inf: a NaN coordinate is skipped (wp.min would also skip it, at twice the cost).
+        # How far to look ahead: two masses' displacements differ by at most twice the farthest from their box's
+        # centre. (A NaN displacement counts in neither; h = lead when all agree.)
+        v_lo = vec3(dtype(wp.inf))
+        v_hi = vec3(dtype(-wp.inf))
+        i = int(0)
+        while i < masses:
+            v = v_in[i]
+            v_lo = lower(v_lo, v)
+            v_hi = upper(v_hi, v)
+            i += 1
+        v_centre = dtype(0.5) * (v_lo + v_hi)
+        far_sq = dtype(0.0)
+        i = int(0)
+        while i < masses:
+            e = v_in[i] - v_centre
+            far_sq = wp.where(wp.dot(e, e) > far_sq, wp.dot(e, e), far_sq)
+            i += 1
+        spread = dtype(2.0) * wp.sqrt(far_sq)
+        h = wp.where(spread * lead > spread_limit, spread_limit / spread, lead)
+        centre_out[0] = -h * v_centre
+        centre_out[1] = -(h + dtype(1.0)) * v_centre
+        # Cells counted from a lower bound of the positions, so that their indices are never negative.
         lo = vec3(dtype(wp.inf))
         i = int(0)
         while i < masses:
-            p = x_in[i]
+            p = x_in[i] + h * v_in[i]
             x_built_out[i] = p
             neighbour_count_out[i] = 0
-            lo = vec3(wp.where(p[0] < lo[0], p[0], lo[0]), wp.where(p[1] < lo[1], p[1], lo[1]),
-                      wp.where(p[2] < lo[2], p[2], lo[2]))
+            lo = lower(lo, p)
             i += 1
         lo_out[0] = lo
         copy = int(0)
@@ -191,7 +226,7 @@ def sort_cells_kernel(dtype):
             if i == copy_end:
                 copy += 1
                 copy_end += n
-            c = cell_of(x_in[i], lo, inv_width, gx, copy)
+            c = cell_of(x_built_out[i], lo, inv_width, gx, copy)
             b = row_base(c[1], c[2], copy, gx, cell_rows) + c[0]
             cell_out[i] = c
             bucket[i] = b
@@ -212,7 +247,7 @@ def sort_cells_kernel(dtype):
             k = cell_start_out[b] - 1
             cell_start_out[b] = k
             cell_sorted_out[k] = i
-            x_sorted_out[k] = x_in[i]
+            x_sorted_out[k] = x_built_out[i]
             i -= 1
 
     return sort_cells

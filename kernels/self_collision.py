@@ -24,7 +24,7 @@ import warp as wp
 
 from .collide import colliders_func
 from .neighbour_list import cell_func, row_range, stencil_pair
-from .stencil import pinned_func, vector_type
+from .stencil import box_funcs, pinned_func, vector_type
 
 
 @functools.cache
@@ -91,21 +91,39 @@ def to_float32_kernel(dtype):
 def push_func(dtype):
     """``push(p, q, reach)``: how far q pushes p, by the overlap (reach - |p - q|) along unit(p - q).
 
-    Zero out of reach, and at q itself.
+    Zero out of reach, and at q itself. Most pairs are out of reach: the passes rule them out first, without a
+    square root (:func:`near_func`).
     """
     vec3 = vector_type(dtype)
 
     @wp.func
     def push(p: vec3, q: vec3, reach: dtype):
         offset = p - q
-        # Most listed pairs are out of reach: rule them out without a square root (1.01: rounding margin).
-        if wp.dot(offset, offset) < dtype(1.01) * reach * reach:
-            dist = wp.length(offset)
-            if dist < reach and dist > dtype(0.0):
-                return offset * ((reach - dist) / dist)
+        dist = wp.length(offset)
+        if dist < reach and dist > dtype(0.0):
+            return offset * ((reach - dist) / dist)
         return vec3(dtype(0.0))
 
     return push
+
+
+@functools.cache
+def near_func(dtype):
+    """``near(p, q, reach)``: whether q may be within reach of p (1.01: a margin for the rounding of |p - q|).
+
+    The pair passes test this first, before a pair's push and fast flags: most of the pairs they look at are out of
+    reach (on the crumpled selfCollision cloth 1 in 8 listed pairs and 1 in 60 grid neighbours are in), and a
+    branch on it alone, with the pair's other loads behind it, took 15% off the listed pass (42 -> 35 us a step at
+    50 x 50), which the same test inside ``push`` did not.
+    """
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def near(p: vec3, q: vec3, reach: dtype):
+        offset = p - q
+        return wp.dot(offset, offset) < dtype(1.01) * reach * reach
+
+    return near
 
 
 @functools.cache
@@ -141,10 +159,12 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
     must start at zero or hold only pushes of other pairs (``fast_pairs_kernel``'s: the listed pairs and cell
     lookups skip every pair with a mass flagged in ``is_fast``; the grid neighbours are checked for all masses).
     Every pair of a row's masses is then in: the others have the lower mass in an earlier row, whose thread came
-    before (the CPU runs a launch's threads one after the other). So the thread moves its row there, and
-    clears its entries of ``acc`` for the next call: one launch instead of zeroing, scattering and applying the
-    means in three. The row's pairs are one flat range rather than a list per mass, which spares a loop exit per
-    mass (measured 38 us against 45 us per step on the crumpled selfCollision cloth at 50 x 50, one CPU core).
+    before (the CPU runs a launch's threads one after the other). So the next row's thread moves the row, in its
+    loop over the grid neighbours (the copy's last row moves itself at the end), and clears its entries of ``acc``
+    for the next call: one launch instead of zeroing, scattering and applying the means in three, and no loop of
+    its own for the means (1-3 us a step at 50 x 50). The row's pairs are one flat range rather than a list per
+    mass, which spares a loop exit per mass (measured 38 us against 45 us per step on the crumpled selfCollision
+    cloth at 50 x 50, one CPU core).
 
     ``plane``, ``sphere``: the colliders that follow the self-collision in CS184's step are resolved in the same
     pass, as each row is moved (``x_last``: the positions before the step); their own launch and pass over the
@@ -155,7 +175,30 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
     is_pinned = pinned_func(has_pins)
     resolve_colliders = colliders_func(dtype, plane, sphere)
     push = push_func(dtype)
+    near = near_func(dtype)
     add_pair = add_pair_func(dtype, has_pins)
+
+    @wp.func
+    def move(i: int, first: int, copy: int, pinned: wp.array(dtype=wp.int32), inv_substeps: dtype,
+             plane_point: vec3, plane_normal: vec3, plane_offset: dtype, plane_friction: wp.array(dtype=dtype),
+             sphere_origin: vec3, sphere_radius: dtype, sphere_friction: wp.array(dtype=dtype),
+             x_last: wp.array(dtype=vec3), x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
+             acc: wp.array(dtype=vec4), x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
+        # Mass i by the mean of its pushes, then the colliders; clears its entry of acc for the next call.
+        a = acc[i]
+        acc[i] = vec4(dtype(0.0))
+        x = x_in[i]
+        v = v_in[i]
+        if a[3] > dtype(0.0):
+            delta = vec3(a[0], a[1], a[2]) * (inv_substeps / a[3])
+            x = x + delta
+            v = v + delta
+        if wp.static(plane or sphere):
+            if is_pinned(pinned, i - first) == 0:
+                x, v = resolve_colliders(x, v, x_last[i], copy, plane_point, plane_normal, plane_offset,
+                                         plane_friction, sphere_origin, sphere_radius, sphere_friction)
+        x_out[i] = x
+        v_out[i] = v
 
     @wp.kernel(module="unique")
     def listed_self_collide(
@@ -199,28 +242,25 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
         first = copy * nw * nh
         base = row * nw
         reach = dtype(2.0) * thickness
-        from_left = vec4(dtype(0.0))  # the push of (x - 1, y) on (x, y)
+        # The grid neighbours: few are in reach, so their pushes go straight to acc, as the listed pairs' do, and
+        # the loop only loads the positions (each once: (x + 1, y) is the next mass's own). The same loop moves the
+        # row before, whose pairs are all in (see above): one loop over the row instead of two.
+        right = x_in[base]
         for px in range(nw):
             i = base + px
-            p = x_in[i]
-            free = is_pinned(pinned, i - first) == 0
-            mine = acc[i] + from_left
-            from_left = vec4(dtype(0.0))
+            p = right
             if px + 1 < nw:
-                c = push(p, x_in[i + 1], reach)
-                if wp.length_sq(c) > dtype(0.0):
-                    if free:
-                        mine += vec4(c[0], c[1], c[2], dtype(1.0))
-                    if is_pinned(pinned, i + 1 - first) == 0:
-                        from_left = vec4(-c[0], -c[1], -c[2], dtype(1.0))
+                right = x_in[i + 1]
+                if near(p, right, reach):
+                    add_pair(pinned, first, i, i + 1, push(p, right, reach), acc)
             if py + 1 < nh:
-                c = push(p, x_in[i + nw], reach)
-                if wp.length_sq(c) > dtype(0.0):
-                    if free:
-                        mine += vec4(c[0], c[1], c[2], dtype(1.0))
-                    if is_pinned(pinned, i + nw - first) == 0:
-                        wp.atomic_add(acc, i + nw, vec4(-c[0], -c[1], -c[2], dtype(1.0)))
-            acc[i] = mine
+                down = x_in[i + nw]
+                if near(p, down, reach):
+                    add_pair(pinned, first, i, i + nw, push(p, down, reach), acc)
+            if py >= 1:
+                move(i - nw, first, copy, pinned, inv_substeps, plane_point, plane_normal, plane_offset,
+                     plane_friction, sphere_origin, sphere_radius, sphere_friction, x_last, x_in, v_in, acc, x_out,
+                     v_out)
         k = row_start[row]
         end = row_start[row + 1]
         while k < end:  # a while loop: range() steps either way, which costs instructions here
@@ -228,8 +268,11 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
             i = ij[0]
             j = ij[1]
             if j >= 0:
-                if (is_fast[i] | is_fast[j]) == 0:
-                    add_pair(pinned, first, i, j, push(x_in[i], x_in[j], reach), acc)
+                p = x_in[i]
+                q = x_in[j]
+                if near(p, q, reach):
+                    if (is_fast[i] | is_fast[j]) == 0:
+                        add_pair(pinned, first, i, j, push(p, q, reach), acc)
             elif is_fast[i] == 0:  # more pairs than the list holds: all the masses after i in its 27 cells
                 p = x_in[i]
                 c3 = cell[i]
@@ -237,25 +280,16 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
                     span = row_range(cell_start, c3, r // 3 - 1, r % 3 - 1, gx, cell_rows)
                     for m in range(span[0], span[1]):
                         j = cell_sorted[m]
-                        if j > i and is_fast[j] == 0 and not stencil_pair(i, j, nw):
-                            add_pair(pinned, first, i, j, push(p, x_in[j], reach), acc)
+                        q = x_in[j]
+                        if j > i and near(p, q, reach):
+                            if is_fast[j] == 0 and not stencil_pair(i, j, nw):
+                                add_pair(pinned, first, i, j, push(p, q, reach), acc)
             k += 1
-        for px in range(nw):
-            i = base + px
-            a = acc[i]
-            acc[i] = vec4(dtype(0.0))
-            x = x_in[i]
-            v = v_in[i]
-            if a[3] > dtype(0.0):
-                delta = vec3(a[0], a[1], a[2]) * (inv_substeps / a[3])
-                x = x + delta
-                v = v + delta
-            if wp.static(plane or sphere):
-                if is_pinned(pinned, i - first) == 0:
-                    x, v = resolve_colliders(x, v, x_last[i], copy, plane_point, plane_normal, plane_offset,
-                                             plane_friction, sphere_origin, sphere_radius, sphere_friction)
-            x_out[i] = x
-            v_out[i] = v
+        if py == nh - 1:  # the copy's last row: no thread comes after it to move it
+            for px in range(nw):
+                move(base + px, first, copy, pinned, inv_substeps, plane_point, plane_normal, plane_offset,
+                     plane_friction, sphere_origin, sphere_radius, sphere_friction, x_last, x_in, v_in, acc, x_out,
+                     v_out)
 
     return listed_self_collide
 
@@ -274,30 +308,32 @@ def stale_list_kernel(dtype, fast_capacity: int):
       Any two masses outside F then have r_i + r_j < skin, and |d_i - d_j| <= r_i + r_j. (m - 1 = 0 is the bound
       of the two largest r_i, which F extends to masses that move much more than the rest.)
 
-    c is the box's centre extrapolated from the last two checks (the box of this check is only known at its end),
-    which keeps a cloth that falls or slides as a whole from spoiling the second bound. Otherwise the list is stale
-    and F empty (the list is rebuilt). On the selfCollision scene (2700 steps after its first frame, float32) the
-    list is rebuilt 325 times with F always empty (the two largest r_i alone; twice the largest |d_i| did 372),
-    253, 238, 216 and 197 times with room for 16, 32, 64 and 128 masses in F (on sphere 202, 170, 162, 151, 140; on
-    pinned2, whose cloth swings about its pins as a whole, 180 to 171). This loop costs about 0.3 us more than with
-    the two largest r_i alone (6.6 us at 50 x 50).
+    c is the box's centre extrapolated from the last two checks (the box of this check is only known at its end;
+    a build sets them as for a cloth moving at its displacements' centre, see ``sort_cells_kernel``), which keeps a
+    cloth that falls or slides as a whole from spoiling the second bound. Otherwise the list is stale and F empty
+    (the list is rebuilt). On the selfCollision scene (2700 steps after its first frame, float32) the list is
+    rebuilt 325 times with F always empty (the two largest r_i alone; twice the largest |d_i| did 372), 253, 238,
+    216 and 197 times with room for 16, 32, 64 and 128 masses in F (on sphere 202, 170, 162, 151, 140; on pinned2,
+    whose cloth swings about its pins as a whole, 180 to 171), and 139 with 128 and builds that look ahead
+    (kernels/neighbour_list.py; sphere 94, pinned2 111). This loop costs about 0.3 us more than with the two
+    largest r_i alone (4.4 us at 50 x 50, taking two masses a round).
 
     ``fast``: F's masses (``fast_count`` of them), kept from the last check, whose flags ``is_fast`` (1 in F)
     are cleared first; ``centre[2]``: this check's c.
     """
     vec3 = vector_type(dtype)
-
-    # Minimum and maximum by comparison: wp.min and wp.max also sort out NaNs, which doubled this loop's cost. A NaN
-    # displacement is skipped here, as it is there.
-    @wp.func
-    def lower(a: vec3, b: vec3):
-        return vec3(wp.where(b[0] < a[0], b[0], a[0]), wp.where(b[1] < a[1], b[1], a[1]),
-                    wp.where(b[2] < a[2], b[2], a[2]))
+    lower, upper = box_funcs(dtype)  # a NaN displacement is skipped
 
     @wp.func
-    def upper(a: vec3, b: vec3):
-        return vec3(wp.where(b[0] > a[0], b[0], a[0]), wp.where(b[1] > a[1], b[1], a[1]),
-                    wp.where(b[2] > a[2], b[2], a[2]))
+    def add_fast(fast: wp.array(dtype=wp.int32), i: int, q: dtype, count: int, least: dtype, least_at: int):
+        # Mass i, with r^2 = q >= skin^2 / 4, into F while there is room (fast_capacity + 1 slots: one for the
+        # bound's m - 1); returns F's new size and its smallest r^2 and where that is.
+        if count <= wp.static(fast_capacity):
+            fast[count] = i
+            if q < least:
+                least = q
+                least_at = count
+        return count + 1, least, least_at
 
     @wp.kernel(module="unique")
     def stale_list(
@@ -306,7 +342,7 @@ def stale_list_kernel(dtype, fast_capacity: int):
         # State in:
         x_built: wp.array(dtype=vec3),
         x_in: wp.array(dtype=vec3),
-        # Carried from check to check (zeroed at each build): the box centres of the last two checks; out: c.
+        # Carried from check to check (set at each build): the box centres of the last two checks; out: c.
         centre: wp.array(dtype=vec3),
         # Carried from check to check: F (fast_capacity + 1 slots), its size, and a flag per mass.
         fast: wp.array(dtype=wp.int32),
@@ -327,21 +363,43 @@ def stale_list_kernel(dtype, fast_capacity: int):
         least = dtype(wp.inf)  # the smallest r^2 of the masses in F, at fast[least_at]
         least_at = int(0)
         count = int(0)
-        for i in range(x_in.shape[0]):
+        # Two masses a round, each into its own box and largest r^2 (merged after the loop): each minimum and maximum
+        # waits for the one before it, and two chains of them overlap (6.8 -> 4.4 us at 50 x 50). F keeps the
+        # masses' index order.
+        lo2 = lo
+        hi2 = hi
+        slow2 = dtype(0.0)
+        masses = x_in.shape[0]
+        i = int(0)
+        while i < masses:
+            i2 = wp.min(i + 1, masses - 1)  # past the end: the last mass again, which changes no bound below
             d = x_in[i] - x_built[i]
+            d2 = x_in[i2] - x_built[i2]
             lo = lower(lo, d)
             hi = upper(hi, d)
+            lo2 = lower(lo2, d2)
+            hi2 = upper(hi2, d2)
             e = d - c
             q = wp.dot(e, e)
-            if q >= half_sq:  # rare: a branch that is predicted
-                if count <= wp.static(fast_capacity):
-                    fast[count] = i
-                    if q < least:
-                        least = q
-                        least_at = count
-                count += 1
+            e2 = d2 - c
+            q2 = wp.dot(e2, e2)
+            if q >= half_sq or q2 >= half_sq:  # rare: a branch that is predicted
+                if q >= half_sq:
+                    count, least, least_at = add_fast(fast, i, q, count, least, least_at)
+                else:
+                    slow = wp.where(q > slow, q, slow)
+                if i2 > i:
+                    if q2 >= half_sq:
+                        count, least, least_at = add_fast(fast, i2, q2, count, least, least_at)
+                    else:
+                        slow2 = wp.where(q2 > slow2, q2, slow2)
             else:
                 slow = wp.where(q > slow, q, slow)
+                slow2 = wp.where(q2 > slow2, q2, slow2)
+            i += 2
+        lo = lower(lo, lo2)
+        hi = upper(hi, hi2)
+        slow = wp.where(slow2 > slow, slow2, slow)
         centre[1] = centre[0]
         centre[0] = dtype(0.5) * (lo + hi)
         centre[2] = c
@@ -376,12 +434,14 @@ def fast_pairs_kernel(dtype, has_pins: bool = True):
     |(p_i - c) - x_built_j| <= |p_i - p_j| + |d_j - c| < reach + skin, within the build's radius, so x_built_j lies
     in the 3 x 3 rows around the cell of (p_i - c) and within two (half-width) cells of it along x
     (kernels/neighbour_list.py; clamping x to the grid keeps that). The stencil pairs (x + 1, y), (x, y + 1) are
-    left to the row kernel, as for the other masses. About 0.2 us per mass in F on the crumpled selfCollision cloth
-    (6 us for 32, 38 for 128, the pairs of F among themselves included), 0.2 us with F empty.
+    left to the row kernel, as for the other masses. About 0.15 us per mass in F on the crumpled selfCollision cloth
+    (13 us for 94, the pairs of F among themselves included; 19 us before the distance test came first in each
+    pair), 0.2 us with F empty.
     """
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)
     push = push_func(dtype)
+    near = near_func(dtype)
     add_pair = add_pair_func(dtype, has_pins)
     cell_of = cell_func(dtype)
 
@@ -424,8 +484,10 @@ def fast_pairs_kernel(dtype, has_pins: bool = True):
             b = a + 1
             while b < count:
                 j = int(fast[b])
-                if j >= first and j < first + n and not_stencil(i, j, nw):  # the same copy, without a division
-                    add_pair(pinned, first, i, j, push(p, x_in[j], reach), acc)
+                q = x_in[j]
+                if near(p, q, reach):
+                    if j >= first and j < first + n and not_stencil(i, j, nw):  # the same copy, without a division
+                        add_pair(pinned, first, i, j, push(p, q, reach), acc)
                 b += 1
             cq = cell_of(p - centre[2], lo[0], inv_width, gx, copy)
             for r in range(9):
@@ -433,8 +495,10 @@ def fast_pairs_kernel(dtype, has_pins: bool = True):
                 m = span[0]
                 while m < span[1]:
                     j = cell_sorted[m]
-                    if is_fast[j] == 0 and not_stencil(i, j, nw):  # F masses (i too) done above
-                        add_pair(pinned, first, i, j, push(p, x_in[j], reach), acc)
+                    q = x_in[j]
+                    if near(p, q, reach):
+                        if is_fast[j] == 0 and not_stencil(i, j, nw):  # F masses (i too) done above
+                            add_pair(pinned, first, i, j, push(p, q, reach), acc)
                     m += 1
             a += 1
 

@@ -37,3 +37,25 @@ def pinned_func(has_pins: bool):
         return 0
 
     return is_pinned
+
+
+@functools.cache
+def box_funcs(dtype):
+    """``(lower, upper)``: the componentwise minimum and maximum of two vectors, for growing a bounding box.
+
+    By comparison, from +-inf: a NaN coordinate is skipped, as with ``wp.min`` and ``wp.max``, which also sort out
+    NaNs and cost twice as much in the CPU's box loops.
+    """
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def lower(a: vec3, b: vec3):
+        return vec3(wp.where(b[0] < a[0], b[0], a[0]), wp.where(b[1] < a[1], b[1], a[1]),
+                    wp.where(b[2] < a[2], b[2], a[2]))
+
+    @wp.func
+    def upper(a: vec3, b: vec3):
+        return vec3(wp.where(b[0] > a[0], b[0], a[0]), wp.where(b[1] > a[1], b[1], a[1]),
+                    wp.where(b[2] > a[2], b[2], a[2]))
+
+    return lower, upper

@@ -104,6 +104,55 @@ def test_a_rebuild_matches_a_fresh_build():
     assert _listed(nl) == _within(y, float(nl.radius), nl.nw)
 
 
+@pytest.mark.parametrize("spread", [0.01, 1.0])
+def test_a_build_given_displacements_lists_the_pairs_where_the_masses_will_be(spread):
+    # Displacements per step: a common one and ``spread`` skins of scatter. The build looks LEAD steps ahead, or less
+    # where the masses would move more than LEAD_SHARE skins apart on the way; the check's centres are those of a
+    # cloth moving at the centre of the displacements' box.
+    scene = variant("selfCollision:small14")
+    solver = Solver(scene, device="cpu", precision="float64")
+    nl = _stage(solver).list
+    skin = self_collision.SKIN * 2.0 * scene.cloth.thickness
+    x, _ = perturbed_start(scene)
+    rng = np.random.default_rng(5)
+    v = np.array([0.3, -0.2, 0.1]) * skin + rng.uniform(-0.5, 0.5, x.shape) * spread * skin
+    nl.build(wp.array(x, dtype=solver.vec3, device=solver.device), wp.array(v, dtype=solver.vec3, device=solver.device))
+    centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    h = min(self_collision.LEAD, self_collision.LEAD_SHARE * skin / (2.0 * np.linalg.norm(v - centre, axis=1).max()))
+    assert (h == self_collision.LEAD) == (spread < 0.1)
+    ahead = x + h * v
+    np.testing.assert_allclose(nl.x_built.numpy(), ahead, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(nl.centre.numpy()[:2], [-h * centre, -(h + 1) * centre], rtol=0, atol=1e-15)
+    assert _listed(nl) == _within(nl.x_built.numpy(), float(nl.radius), nl.nw)
+    # Every pair within reach now is listed: looking ahead moved no two masses a skin apart.
+    assert _within(x, 2.0 * scene.cloth.thickness, nl.nw) <= _listed(nl)
+
+
+def test_a_list_built_ahead_gives_the_oracles_pushes_and_lasts_longer(monkeypatch):
+    # The crumpled cloth's masses move steadily (a common displacement per step and a scatter of 0.08 skin about it).
+    # The stage must give the oracle's pushes at every step, from lists built ahead as from lists built where the
+    # masses are (LEAD 0), and build fewer of them.
+    scene = variant("selfCollision:small14")
+    skin = self_collision.SKIN * 2.0 * scene.cloth.thickness
+    x, x_last = perturbed_start(scene)
+    rng = np.random.default_rng(9)
+    v = np.array([0.2, 0.1, 0.0]) * skin + rng.uniform(-0.04, 0.04, x.shape) * skin
+    builds, ahead = {}, self_collision.LEAD
+    for lead in (ahead, 0.0):
+        monkeypatch.setattr(self_collision, "LEAD", lead)
+        solver = Solver(scene, device="cpu", precision="float64")
+        name, stage = next((name, run) for name, run in solver._stages if name.startswith("self_collision"))
+        mat = solver.material()
+        for k in range(80):
+            positions = x + k * v
+            dst = solver.new_state()
+            stage(mat, state_of(solver, x_last + k * v, v), state_of(solver, positions, v), dst)
+            want = oracle_stage(scene, name, x_last + k * v, positions, None)
+            np.testing.assert_allclose(dst.x.numpy(), want, rtol=0, atol=F64_ATOL)
+        builds[lead] = stage.rebuilds
+    assert builds[ahead] < builds[0.0]
+
+
 @pytest.mark.parametrize("capacity", [1, FLAT_SLOTS - 1, 16])
 def test_flat_layout_lists_each_mass_pairs_or_sends_it_to_the_cells(capacity):
     # Capacity 1: most masses overflow; FLAT_SLOTS - 1: fewer slots than the copies made without a branch; 16:

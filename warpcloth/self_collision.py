@@ -3,13 +3,14 @@
 - Differentiable solver: candidate pairs off the tape, pushes on it (warpcloth/diff/self_collision_pairs.py).
 - CUDA: a ``wp.HashGrid`` built every step and one query kernel; the step stays a fixed list of launches that a
   CUDA graph replays.
-- CPU: a neighbour list with a skin (kernels/neighbour_list.py), rebuilt only when the masses have moved so much
-  since the last build that it may miss a pair (see ``stale_list_kernel``), but for up to ``FAST_CAPACITY`` fast
-  masses that the check exempts, whose pairs are looked up in the build's cells each step instead. At 50 x 50 the
-  hash grid costs about 0.6 ms per step on one CPU core (its build alone 0.1 ms); the list costs 45 us per step
-  (check and pushes, on the crumpled selfCollision cloth; the exemption adds about 1 us to the check and pushes
-  and 1.5 us on average for the fast masses' pairs), and a rebuild (0.17 ms on a flat cloth, 0.35 ms
-  crumpled, over frames 40-90 of selfCollision) every 12.5 steps there (every 8.3 without the exemption), every 15.5 on pinned2, 18 on sphere.
+- CPU: a neighbour list with a skin (kernels/neighbour_list.py), built a few steps ahead of the masses and rebuilt
+  only when they have moved so much from the build's positions that it may miss a pair (see ``stale_list_kernel``),
+  but for up to ``FAST_CAPACITY`` fast masses that the check exempts, whose pairs are looked up in the build's
+  cells each step instead. At 50 x 50 the hash grid costs about 0.6 ms per step on one CPU core (its build alone
+  0.1 ms); the list costs about 40 us per step (check 4.4 us and pushes 35 us, on the crumpled selfCollision cloth,
+  replayed in a graph; the fast masses' pairs about 1.5 us on average), and a rebuild (0.13 ms on a flat cloth,
+  0.3 ms crumpled, over frames 40-90 of selfCollision) every 19 steps there (every 13.6 building where the masses
+  are, every 8.3 without the exemption either), every 24 on pinned2, 29 on sphere.
 
 All three compute the same pushes (every other mass of the copy within ``2 * thickness``); they differ only in
 which pairs they look at and in the order of the sums.
@@ -40,13 +41,21 @@ from .kernels.self_collision import (
 )
 
 # Of the reach: the list holds pairs within 1.5 * reach and lasts until two masses may have come 0.5 * reach closer.
-# 0.4, 0.65 and 0.8 were 2-5% slower on selfCollision (more builds, or more listed pairs and candidates).
+# 0.4, 0.65 and 0.8 were 2-5% slower on selfCollision (more builds, or more listed pairs and candidates; 0.65 and 0.8
+# again once the pair tests had become cheaper).
 SKIN = 0.5
+# A build lists the pairs near each other where the masses will be up to LEAD steps on at their present displacement
+# per step, as far ahead as moves no two of them more than LEAD_SHARE of the skin apart (see sort_cells_kernel).
+# selfCollision's builds in 2700 steps: 198 without, 139 with these (replayed on its recorded trajectory: 145 and 138
+# with LEAD_SHARE 0.75 and 0.9, LEAD 12 the same as 8); at most 0.9 leaves a margin for rounding below the skin.
+LEAD = 8.0
+LEAD_SHARE = 0.9
 LIST_CAPACITY = 16  # listed neighbours j > i per mass; a mass with more looks them up in the cells instead
 # Masses the staleness check may exempt from the list's bound (their pairs then found in the build's cells, about
-# 0.2 us each). List builds in selfCollision's 2700 steps: 325 without, 253, 238, 216 and 197 with 16, 32, 64 and 128;
+# 0.15 us each). List builds in selfCollision's 2700 steps: 325 without, 253, 238, 216 and 197 with 16, 32, 64 and 128;
 # 64 and 128 about equally fast (the rebuilds saved against the cost of more fast masses per step; selfCollision
-# in graph mode 0.170-0.181 ms/step with 128, against 0.173-0.213 without, the two alternated on a noisy machine).
+# in graph mode 0.170-0.181 ms/step with 128, against 0.173-0.213 without, the two alternated on a noisy machine;
+# with the builds looking ahead, 64 and 128 again the same within the noise, 0.146-0.154 ms/step).
 FAST_CAPACITY = 128
 
 
@@ -98,8 +107,12 @@ def _hash_grid_stage(solver) -> Callable:
 class NeighbourList:
     """The pairs within ``radius`` of each other at the last build, and the cells they were found in.
 
+    ``skin``: the list's skin (``radius`` less the reach); a build given the masses' displacements lists them ahead
+    of the masses by as much as moves no two of them more than ``LEAD_SHARE * skin`` apart (0: never ahead).
+
     Attributes:
-        x_built: (K * N,) vec3 positions at the build.
+        x_built: (K * N,) vec3 the positions the pairs were listed at (a few steps ahead of the masses: see
+            kernels/neighbour_list.py's ``sort_cells_kernel``).
         lo: (1,) vec3 lower bound of ``x_built`` that the cells are counted from.
         neighbours: (K * N, capacity) int32: the first of the masses listed at each mass (each pair at its lower
             index; grid neighbours (x + 1, y) and (x, y + 1) left out), ``neighbour_count`` of them, which may
@@ -108,10 +121,12 @@ class NeighbourList:
             1]]`` for the row r of their lower mass i; (i, -1) for a mass with more pairs than the capacity.
         cell, cell_start, cell_sorted: the build's cells (see kernels/neighbour_list.py), where a mass with more
             neighbours than the capacity finds them.
+        centre: (3,) vec3 the staleness check's box centres of the displacements since the build at its last two
+            checks, and its extrapolated centre (kernels/self_collision.py); each build sets the first two.
         builds: builds so far, counted on the host (launches made directly; a graph replay is not counted).
     """
 
-    def __init__(self, solver, radius: float, capacity: int):
+    def __init__(self, solver, radius: float, capacity: int, skin: float = 0.0):
         dtype, dev = solver.dtype, solver.device
         grid = solver.grid
         self.masses = solver.copies * solver.num_points
@@ -127,6 +142,7 @@ class NeighbourList:
         self.gx = 2 * rows_across
         self.cell_rows = cell_row_count(self.gx, self.n)
         buckets = solver.copies * self.cell_rows * self.gx
+        self.dtype = dtype
         self.radius = dtype(radius)
 
         def new(shape, t):
@@ -147,18 +163,25 @@ class NeighbourList:
         self.cell_start = new(buckets + 1, int)  # the last entry: K * N
         self.cell_sorted = new(self.masses, int)
         self.x_sorted = new(self.masses, solver.vec3)
+        self.centre = new(3, solver.vec3)
         self.builds = 0
+        self.lead = dtype(LEAD if skin > 0.0 else 0.0)  # without a skin no room to look ahead
+        self.spread_limit = dtype(LEAD_SHARE * skin)
+        self._no_motion = new(self.masses, solver.vec3)
 
         self._sort = CachedLaunch(sort_cells_kernel(dtype), 1, dev)
         self._list = CachedLaunch(build_list_kernel(dtype, capacity), self.masses, dev)
         self._flatten = CachedLaunch(flatten_list_kernel(capacity), 1, dev)
 
-    def build(self, x: wp.array) -> None:
-        """Lists the pairs within ``radius`` of each other at positions ``x``."""
+    def build(self, x: wp.array, v: wp.array | None = None) -> None:
+        """Lists the pairs within ``radius`` of each other at positions ``x``, or, given each mass's displacement per
+        step ``v``, at ``x + h * v`` for the h that kernels/neighbour_list.py's sort chooses."""
         self.builds += 1
-        # Three launches: the sort also keeps x_built and clears neighbour_count (each launch or array operation
-        # saved is about 3 us).
-        self._sort(self.n, self.gx, self.cell_rows, self.inv_width, x, self.count, self.bucket, self.x_built, self.lo,
+        lead = self.lead if v is not None else self.dtype(0.0)
+        # Three launches: the sort also keeps x_built and the check's centres and clears neighbour_count (each
+        # launch or array operation saved is about 3 us).
+        self._sort(self.n, self.gx, self.cell_rows, self.inv_width, lead, self.spread_limit, x,
+                   self._no_motion if v is None else v, self.count, self.bucket, self.x_built, self.lo, self.centre,
                    self.cell, self.cell_start, self.cell_sorted, self.x_sorted, self.neighbour_count)
         self._list(self.nw, self.gx, self.cell_rows, self.radius, self.cell, self.cell_start, self.cell_sorted,
                    self.x_sorted, self.neighbours, self.neighbour_count)
@@ -169,11 +192,11 @@ class NeighbourListStage:
     """``run(material, last, src, dst)``: self-collision over a :class:`NeighbourList` kept across steps (CPU).
 
     Each call first checks that the list still holds every pair in reach but for those of a few fast masses (at
-    most ``FAST_CAPACITY``) and, if not, rebuilds it from ``src`` (``wp.capture_if``: a host decision when launching
-    directly, a conditional node when the step is captured as a graph), then adds the pushes of the fast masses'
-    pairs, found in the build's cells (one thread), and moves the masses by these and the pushes of the other
-    listed pairs. The first call always builds, also when it is
-    captured. ``collide``: the same pass then resolves the scene's plane and sphere (the stages CS184 runs next).
+    most ``FAST_CAPACITY``) and, if not, rebuilds it from ``src``'s positions and displacements (``wp.capture_if``:
+    a host decision when launching directly, a conditional node when the step is captured as a graph), then adds
+    the pushes of the fast masses' pairs, found in the build's cells (one thread), and moves the masses by these and
+    the pushes of the other listed pairs. The first call always builds, also when it is captured. ``collide``: the
+    same pass then resolves the scene's plane and sphere (the stages CS184 runs next).
 
     Attributes:
         fast, fast_count: (FAST_CAPACITY + 1,) and (1,) int32: the masses the last check exempted, ``fast_count``
@@ -186,14 +209,14 @@ class NeighbourListStage:
         reach = 2.0 * scene.cloth.thickness
         skin = SKIN * reach
         # The build keeps a hair more than reach + skin, so that rounding never loses a pair the bound promises.
-        self.list = NeighbourList(solver, (reach + skin) * (1.0 + 1e-5), LIST_CAPACITY)
+        self.list = NeighbourList(solver, (reach + skin) * (1.0 + 1e-5), LIST_CAPACITY, skin)
         self.rows = solver.copies * solver.grid.nh  # the pushes run one thread per grid row
         self.pinned = solver.pinned
         self.thickness = dtype(scene.cloth.thickness)
         self.skin = dtype(skin)
         self.inv_substeps = dtype(1.0 / scene.simulation.simulation_steps)
         self.acc = wp.zeros(self.list.masses, dtype=wp.types.vector(4, dtype), device=dev)
-        self.centre = wp.zeros(3, dtype=solver.vec3, device=dev)
+        self.centre = self.list.centre
         self.stale = wp.zeros(1, dtype=wp.int32, device=dev)
         # The masses exempted from the list's bound (see stale_list_kernel), and a flag per mass.
         self.fast = wp.zeros(FAST_CAPACITY + 1, dtype=wp.int32, device=dev)
@@ -215,7 +238,7 @@ class NeighbourListStage:
     def __call__(self, mat, last, src, dst) -> None:
         nl = self.list
         self._check(self.skin, nl.x_built, src.x, self.centre, self.fast, self.fast_count, self.is_fast, self.stale)
-        wp.capture_if(self.stale, on_true=self._rebuild, x=src.x)
+        wp.capture_if(self.stale, on_true=self.list.build, x=src.x, v=src.v)
         self._fast(nl.nw, nl.n, self.pinned, self.thickness, nl.gx, nl.cell_rows, nl.inv_width, nl.lo, nl.cell_start,
                    nl.cell_sorted, self.centre, self.fast, self.fast_count, self.is_fast, src.x, self.acc)
         (plane_point, plane_normal, plane_offset), (sphere_origin, sphere_radius) = self._colliders
@@ -224,6 +247,3 @@ class NeighbourListStage:
                    plane_offset, mat.plane_friction, sphere_origin, sphere_radius, mat.sphere_friction, last.x, src.x,
                    src.v, self.acc, dst.x, dst.v)
 
-    def _rebuild(self, x) -> None:
-        self.list.build(x)
-        self.centre.zero_()  # no displacement yet
