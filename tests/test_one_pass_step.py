@@ -1,4 +1,4 @@
-"""The one-pass grid step (kernels/grid_step.py ``grid_step_kernel``), the CUDA default without self-collision.
+"""The one-pass grid step (kernels/grid_step.py ``grid_step_kernel``), a CUDA layout for scenes without self-collision.
 
 Its blocks stage positions in shared memory and share their masses' new positions, which the CPU runs only with
 ``wp.config.enable_cpu_blocks`` (each block's threads as fibers); the arithmetic is the two passes', so a step
@@ -13,13 +13,17 @@ import warp as wp
 
 from test_kernels_vs_oracle import (F64_ATOL, copy_scenes, material_for, oracle_rollout, perturbed_start, state_of,
                                     variant)
+from warpcloth import grid_passes
 from warpcloth.grid_passes import GridPasses
 from warpcloth.simulator import Simulator
 from warpcloth.solver import Solver
 
 
 @pytest.fixture
-def cpu_blocks():
+def cpu_blocks(monkeypatch):
+    # CPU blocks on, and the one-pass step chosen where it applies (two passes are the shipped CUDA default: the
+    # one-pass form measured slower, see warpcloth/grid_passes.py).
+    monkeypatch.setattr(grid_passes, "CUDA_STEP_REGION", (16, 8))
     before = wp.config.enable_cpu_blocks
     wp.config.enable_cpu_blocks = True
     yield
@@ -72,7 +76,7 @@ def test_one_pass_step_is_the_two_passes_bit_for_bit(cpu_blocks, case, copies, r
     np.testing.assert_array_equal(got.v.numpy(), want.v.numpy())
 
 
-def test_one_pass_step_is_the_default_only_without_self_collision_between(cpu_blocks):
+def test_one_pass_step_is_chosen_only_without_self_collision_between(cpu_blocks):
     names = {case: Solver(variant(case), device="cpu", grid_passes=True).stage_names
              for case in ("sphere+plane:small12:no-self-collision", "sphere+plane:small12", "pinned2:no-self-collision")}
     assert names == {

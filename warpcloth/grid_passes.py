@@ -32,8 +32,12 @@ CUDA_TILE_ROWS = 4
 CUDA_FAST_MATH = True
 # (Positions padded to 16-byte vec4 were tried as well: slower, 0.0752 against 0.0711 ms at 1024^2,
 # docs/gpu/h100-passes-padded.log.)
-# The one-pass step's blocks (width, rows) of threads, or None for two passes (kernels/grid_step.py).
-CUDA_STEP_REGION: tuple[int, int] | None = (32, 16)
+# The one-pass step's blocks (width, rows) of threads, or None for two passes (kernels/grid_step.py). Measured on
+# an H200 (docs/gpu/h200-passes.log), ms per step at 1024^2 / 2048^2, flat cloth, fast math: two passes 0.0696 /
+# 0.2560; one pass in blocks of 32 x 16 threads 0.126 / 0.495, 32 x 8 0.164 / 0.633, 64 x 8 0.171 / 0.644, 32 x 32
+# too many registers to launch. So two passes stay the default; the one-pass form is kept for the benchmark's
+# layout search (its shared-memory staging as Warp's tiles generate it is the suspect, not yet profiled).
+CUDA_STEP_REGION: tuple[int, int] | None = None
 
 
 def uniform_rest_lengths(rest_length: np.ndarray, has_spring: np.ndarray) -> np.ndarray | None:
