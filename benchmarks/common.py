@@ -37,9 +37,9 @@ def grid_scene(base: Scene, points: int, self_collision: bool) -> Scene:
                            thickness=c.thickness * ratio).with_simulation(self_collision=self_collision)
 
 
-# warpcloth.grid_passes.CUDA_TILE_ROWS, CUDA_FAST_MATH, CUDA_STEP_REGION (None: two passes)
-LAYOUT_KEYS = ("tile_rows", "fast_math", "step_region")
-LAYOUT_DEFAULTS = (0, False, None)
+# warpcloth.grid_passes.CUDA_TILE_ROWS, CUDA_FAST_MATH, CUDA_STEP_REGION (None: two passes), CUDA_MAX_REGISTERS
+LAYOUT_KEYS = ("tile_rows", "fast_math", "step_region", "max_registers")
+LAYOUT_DEFAULTS = (0, False, None, None)
 
 
 def cuda_layout() -> dict:
@@ -48,27 +48,30 @@ def cuda_layout() -> dict:
 
     region = g.CUDA_STEP_REGION
     return {"tile_rows": g.CUDA_TILE_ROWS, "fast_math": g.CUDA_FAST_MATH,
-            "step_region": list(region) if region else None}
+            "step_region": list(region) if region else None, "max_registers": g.CUDA_MAX_REGISTERS}
 
 
-def set_cuda_layout(tile_rows: int, fast_math: bool, step_region=None) -> None:
+def set_cuda_layout(tile_rows: int, fast_math: bool, step_region=None, max_registers=None) -> None:
     from warpcloth import grid_passes as g
 
     g.CUDA_TILE_ROWS, g.CUDA_FAST_MATH = int(tile_rows), bool(fast_math)
     g.CUDA_STEP_REGION = tuple(int(k) for k in step_region) if step_region else None
+    g.CUDA_MAX_REGISTERS = int(max_registers) if max_registers else None
 
 
 def parse_layout(text: str) -> tuple:
-    """``"tile_rows,fast_math[,WxH]"`` (e.g. ``4,true`` or ``4,true,32x16``) as a layout tuple."""
-    parts = text.split(",")
+    """``"tile_rows,fast_math[,WxH|none[,registers]]"`` (e.g. ``4,true``, ``4,true,32x16`` or ``4,true,none,64``)
+    as a layout tuple."""
+    parts = [p.strip().lower() for p in text.split(",")]
     region = tuple(int(k) for k in parts[2].split("x")) if len(parts) > 2 and parts[2] != "none" else None
-    return int(parts[0]), parts[1].strip().lower() == "true", region
+    registers = int(parts[3]) if len(parts) > 3 else None
+    return int(parts[0]), parts[1] == "true", region, registers
 
 
 def layout_label(layout: tuple) -> str:
-    tile_rows, fast_math, region = layout
+    tile_rows, fast_math, region, registers = layout
     passes = f"one pass, blocks of {region[0]}x{region[1]}" if region else f"two passes, tile_rows {tile_rows}"
-    return f"{passes}, fast_math {fast_math}"
+    return f"{passes}, fast_math {fast_math}" + (f", at most {registers} registers" if registers else "")
 
 
 def load_cuda_layout(path: str | None) -> dict:

@@ -47,9 +47,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1024,2048")
     parser.add_argument("--cloths", default="plane")
-    parser.add_argument("--layouts", default="4,false;4,true;4,true,32x8;4,true,32x16;4,false,32x16;4,true,64x8",
-                        help="';'-separated tile_rows,fast_math[,WxH] layouts to time (tile_rows 0: row-major; WxH: "
-                             "one pass in blocks of W x H threads)")
+    parser.add_argument("--layouts", default="4,true;4,true,none,64;4,true,none,48;4,true,32x16;4,true,32x16,64;4,true,32x32,64",
+                        help="';'-separated tile_rows,fast_math[,WxH|none[,registers]] layouts to time (tile_rows 0: "
+                             "row-major; WxH: one pass in blocks of W x H threads; registers: a cap per thread)")
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")
     parser.add_argument("--self-collision", action="store_true",
                         help="also time the stages of the step with self-collision (first layout only)")
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
             scene = grid_scene(shipped_scene(cloth), points, self_collision=False)
             nbytes = points * points * FLOOR_BYTES_PER_MASS
             configs = [(True, layout, False) for layout in layouts]
-            configs += [(False, (0, False, None), False)] if args.staged else []
+            configs += [(False, (0, False, None, None), False)] if args.staged else []
             configs += [(True, layouts[0], True)] if args.self_collision else []
             for two_passes, layout, self_collision in configs:
                 set_cuda_layout(*layout)

@@ -181,19 +181,22 @@ def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool):
 
 @functools.cache
 def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
-                       sphere: bool, batched: bool = True, tile_rows: int = 0, fast_math: bool = False):
+                       sphere: bool, batched: bool = True, tile_rows: int = 0, fast_math: bool = False,
+                       max_registers: int | None = None):
     """Kernel: gravity and the springs of the enabled ``directions``, Verlet, then the plane and the sphere (CS184's
     order) where ``plane``/``sphere`` are set; over the masses of all copies, launched as :func:`launch_size` says.
 
     ``batched``: several copies (a division per thread finds the copy); ``fast_math``: CUDA's approximate square
-    roots and divisions (a few ulp in the float32 spring forces; no effect on the CPU or in float64).
+    roots and divisions (a few ulp in the float32 spring forces; no effect on the CPU or in float64);
+    ``max_registers``: a cap on CUDA registers per thread (more threads resident per SM; the compiler's choice if
+    None), see :data:`REGISTERS`.
     """
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
     mass_of = mass_of_thread_func(tile_rows, batched)
     advance = advance_func(dtype, directions, uniform_rest, plane, sphere)
 
-    @wp.kernel(module="unique", module_options={"fast_math": fast_math})
+    @wp.kernel(module="unique", module_options={"fast_math": fast_math}, cuda_max_registers=max_registers)
     def grid_verlet(
         # Model:
         nw: int,
@@ -245,7 +248,7 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
 
 @functools.cache
 def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool = True, tile_rows: int = 0,
-                       fast_math: bool = False):
+                       fast_math: bool = False, max_registers: int | None = None):
     """Kernel: Provot's constraint on every spring (enabled or not), each free mass moved by the mean correction.
 
     Arguments as for :func:`grid_verlet_kernel`.
@@ -255,7 +258,7 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
     mass_of = mass_of_thread_func(tile_rows, batched)
     provot_mean = provot_mean_func(dtype, uniform_rest, has_pins)
 
-    @wp.kernel(module="unique", module_options={"fast_math": fast_math})
+    @wp.kernel(module="unique", module_options={"fast_math": fast_math}, cuda_max_registers=max_registers)
     def grid_provot(
         # Model:
         nw: int,
@@ -308,6 +311,16 @@ def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, int]) -> 
     return copies * tiles_per_copy * block, tiles_x, tiles_per_copy
 
 
+# Registers per thread as ptxas (CUDA 13.0, sm_90) allots them to the float32 fast-math kernels of a flat cloth
+# without pins, uncapped: the Verlet pass 40, the Provot pass 80, the one-pass step (blocks of 32 x 16) 95. An SM
+# holds 65536 registers and 2048 threads, so only 32 or fewer let every thread slot fill: the Provot pass runs at
+# most 768 threads an SM (3 blocks of 256), the one-pass step 512 (one block), which may be why both are slow
+# (see docs/benchmarks.md). ``max_registers`` caps them (warpcloth.grid_passes.CUDA_MAX_REGISTERS), at the price of
+# spills: capped at 64, Provot spills 40 bytes a thread and the one-pass step 52; at 48, 128 and 116. Not yet timed
+# on a GPU.
+REGISTERS = {"verlet": 40, "provot": 80, "step": 95}
+
+
 # How far the stencil reaches (bending springs: two masses). Provot at a mass needs its neighbours' new positions,
 # and their new positions need their neighbours' old ones: a block writing a tile of masses updates a ring of
 # STEP_HALO masses more around it and reads a ring of 2 * STEP_HALO.
@@ -316,7 +329,8 @@ STEP_HALO = 2
 
 @functools.cache
 def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
-                     sphere: bool, batched: bool = True, region: tuple[int, int] = (32, 16), fast_math: bool = False):
+                     sphere: bool, batched: bool = True, region: tuple[int, int] = (32, 16), fast_math: bool = False,
+                     max_registers: int | None = None):
     """Kernel: a whole step in one pass, :func:`grid_verlet_kernel` then :func:`grid_provot_kernel`, for scenes with
     no self-collision between them.
 
@@ -339,7 +353,7 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
     rounds = -(-staged // block)  # staging writes per thread
     halo = STEP_HALO
 
-    @wp.kernel(module="unique", module_options={"fast_math": fast_math})
+    @wp.kernel(module="unique", module_options={"fast_math": fast_math}, cuda_max_registers=max_registers)
     def grid_step(
         # Model:
         nw: int,

@@ -38,6 +38,9 @@ CUDA_FAST_MATH = True
 # too many registers to launch. So two passes stay the default; the one-pass form is kept for the benchmark's
 # layout search (its shared-memory staging as Warp's tiles generate it is the suspect, not yet profiled).
 CUDA_STEP_REGION: tuple[int, int] | None = None
+# A cap on registers per thread for the forward CUDA kernels, or None for the compiler's choice (kernels/grid_step.py
+# REGISTERS: what they take uncapped and what a cap spills). Not yet timed on a GPU, so not capped.
+CUDA_MAX_REGISTERS: int | None = None
 
 
 def uniform_rest_lengths(rest_length: np.ndarray, has_spring: np.ndarray) -> np.ndarray | None:
@@ -89,7 +92,9 @@ class GridPasses:
         self.fast_math = (CUDA_FAST_MATH and forward_cuda) if fast_math is None else fast_math
         dim, self.tiles_x, self.tiles_per_copy = launch_size(g.nw, g.nh, solver.copies, self.tile_rows)
         directions = enabled_directions(structural, shearing, bending)
-        layout = dict(batched=solver.copies > 1, tile_rows=self.tile_rows, fast_math=self.fast_math)
+        self.max_registers = CUDA_MAX_REGISTERS if forward_cuda else None
+        layout = dict(batched=solver.copies > 1, tile_rows=self.tile_rows, fast_math=self.fast_math,
+                      max_registers=self.max_registers)
         self._verlet = PlainLaunch(
             grid_verlet_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere, **layout),
             dim, dev, block_dim=TILE)
@@ -112,7 +117,8 @@ class GridPasses:
             dim, self.step_tiles_x, self.step_tiles_per_copy = step_launch_size(g.nw, g.nh, solver.copies, region)
             self._step = PlainLaunch(
                 grid_step_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere,
-                                 batched=solver.copies > 1, region=region, fast_math=self.fast_math),
+                                 batched=solver.copies > 1, region=region, fast_math=self.fast_math,
+                                 max_registers=self.max_registers),
                 dim, dev, block_dim=step_block(region)[0])
 
     def run_verlet(self, mat, last, src, dst) -> None:
