@@ -60,8 +60,8 @@ def set_cuda_layout(tile_rows: int, fast_math: bool, step_region=None, max_regis
 
 
 def parse_layout(text: str) -> tuple:
-    """``"tile_rows,fast_math[,WxH|none[,registers]]"`` (e.g. ``4,true``, ``4,true,32x16`` or ``4,true,none,64``)
-    as a layout tuple."""
+    """``"tile_rows,fast_math[,WxH[xM]|none[,registers]]"`` (e.g. ``4,true``, ``4,true,32x16``, ``4,true,32x32x4``
+    or ``4,true,none,64``) as a layout tuple."""
     parts = [p.strip().lower() for p in text.split(",")]
     region = tuple(int(k) for k in parts[2].split("x")) if len(parts) > 2 and parts[2] != "none" else None
     registers = int(parts[3]) if len(parts) > 3 else None
@@ -70,7 +70,9 @@ def parse_layout(text: str) -> tuple:
 
 def layout_label(layout: tuple) -> str:
     tile_rows, fast_math, region, registers = layout
-    passes = f"one pass, blocks of {region[0]}x{region[1]}" if region else f"two passes, tile_rows {tile_rows}"
+    per_thread = f" masses, {region[2]} a thread" if region and len(region) > 2 else ""
+    passes = (f"one pass, blocks of {region[0]}x{region[1]}{per_thread}" if region
+              else f"two passes, tile_rows {tile_rows}")
     return f"{passes}, fast_math {fast_math}" + (f", at most {registers} registers" if registers else "")
 
 

@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1024,2048")
     parser.add_argument("--cloths", default="plane")
-    parser.add_argument("--layouts", default="4,true;4,true,none,64;4,true,none,48;4,true,32x16;4,true,32x16,64;4,true,32x32,64",
+    parser.add_argument("--layouts", default="4,true;4,true,none,64;4,true,none,48;4,true,32x16;4,true,32x32x4;4,true,32x32x4,64;4,true,64x16x4;4,true,32x16x2",
                         help="';'-separated tile_rows,fast_math[,WxH|none[,registers]] layouts to time (tile_rows 0: "
                              "row-major; WxH: one pass in blocks of W x H threads; registers: a cap per thread)")
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")

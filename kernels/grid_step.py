@@ -293,17 +293,21 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
     return grid_provot
 
 
-def step_block(region: tuple[int, int]) -> tuple[int, int, int, int]:
-    """``(block_dim, out_width, out_rows, staged)`` of the one-pass step's blocks of ``region = (width, rows)``
-    threads: the masses each block writes, and the size of the shared tile of input positions it stages."""
-    width, rows = region
+def step_block(region: tuple[int, ...]) -> tuple[int, int, int, int]:
+    """``(block_dim, out_width, out_rows, staged)`` of the one-pass step's blocks over ``region = (width, rows)``
+    masses, or ``(width, rows, per_thread)`` with each thread advancing ``per_thread`` masses of a column: the
+    threads of a block, the masses each block writes, and the size of the shared tile of input positions it stages.
+    """
+    width, rows, per_thread = (*region, 1)[:3]
     if width <= 2 * STEP_HALO or rows <= 2 * STEP_HALO:
         raise ValueError(f"a step region must be wider and taller than {2 * STEP_HALO} masses, got {region}")
+    if per_thread < 1 or rows % per_thread:
+        raise ValueError(f"a step region's rows ({rows}) must be a multiple of its masses per thread ({per_thread})")
     staged = (width + 2 * STEP_HALO) * (rows + 2 * STEP_HALO)
-    return width * rows, width - 2 * STEP_HALO, rows - 2 * STEP_HALO, staged
+    return width * rows // per_thread, width - 2 * STEP_HALO, rows - 2 * STEP_HALO, staged
 
 
-def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, int]) -> tuple[int, int, int]:
+def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, ...]) -> tuple[int, int, int]:
     """``(threads, tiles_x, tiles_per_copy)`` of a one-pass step launch over ``copies`` grids."""
     block, out_w, out_h, _ = step_block(region)
     tiles_x = -(-nw // out_w)
@@ -318,7 +322,9 @@ def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, int]) -> 
 # (see docs/benchmarks.md). ``max_registers`` caps them (warpcloth.grid_passes.CUDA_MAX_REGISTERS), at the price of
 # spills: capped at 64, Provot spills 40 bytes a thread and the one-pass step 52; at 48, 128 and 116. Not yet timed
 # on a GPU.
-REGISTERS = {"verlet": 40, "provot": 80, "step": 95}
+# With each thread taking 2 or 4 masses of a column (blocks of 256 threads over 32 x 32 masses, say) the one-pass
+# step takes 94, so two blocks, 1568 masses written, fit an SM instead of one block and 336 masses.
+REGISTERS = {"verlet": 40, "provot": 80, "step": 95, "step, several masses a thread": 94}
 
 
 # How far the stencil reaches (bending springs: two masses). Provot at a mass needs its neighbours' new positions,
@@ -329,16 +335,18 @@ STEP_HALO = 2
 
 @functools.cache
 def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
-                     sphere: bool, batched: bool = True, region: tuple[int, int] = (32, 16), fast_math: bool = False,
+                     sphere: bool, batched: bool = True, region: tuple[int, ...] = (32, 16), fast_math: bool = False,
                      max_registers: int | None = None):
     """Kernel: a whole step in one pass, :func:`grid_verlet_kernel` then :func:`grid_provot_kernel`, for scenes with
     no self-collision between them.
 
-    Each CUDA block of ``region = (width, rows)`` threads (launched with ``block_dim = width * rows``, over
-    :func:`step_launch_size` threads) stages the old positions of a (width + 8) x (rows + 8) patch in shared memory,
-    advances the (width x rows) masses inside it (a ring of two around the masses it writes, which the neighbouring
-    blocks advance too: the price of one pass), shares their new positions, and applies Provot to the
-    (width - 4) x (rows - 4) masses at its centre. A step then reads x and v and writes them once (48 bytes a mass in
+    Each CUDA block over ``region = (width, rows[, per_thread])`` masses (``width * rows / per_thread`` threads,
+    :func:`step_block`, launched over :func:`step_launch_size` threads) stages the old positions of a
+    (width + 8) x (rows + 8) patch in shared memory, advances the (width x rows) masses inside it (a ring of two
+    around the masses it writes, which the neighbouring blocks advance too: the price of one pass; each thread takes
+    ``per_thread`` masses of its column, so a larger patch, and a thinner ring for the masses written, fits the
+    same threads), shares their new positions and displacements, and applies Provot to the (width - 4) x (rows - 4)
+    masses at its centre. A step then reads x and v and writes them once (48 bytes a mass in
     float32 against 96 for the two passes), the stencil's reads coming from shared memory instead of the cache.
     Every thread of a block must reach its barriers (the tile writes), so none returns early. On the CPU it needs
     ``wp.config.enable_cpu_blocks`` (the blocks' threads as fibers); the results are the two passes', bit for bit.
@@ -348,7 +356,7 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
     advance = advance_func(dtype, directions, uniform_rest, plane, sphere)
     provot_mean = provot_mean_func(dtype, uniform_rest, has_pins)
     block, out_w, out_h, staged = step_block(region)
-    width, rows = region
+    width, rows, per_thread = (*region, 1)[:3]
     staged_w = width + 2 * STEP_HALO
     rounds = -(-staged // block)  # staging writes per thread
     halo = STEP_HALO
@@ -409,33 +417,52 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
                 value = x_in[base + (oy + qy) * nw + ox + qx]
             old[k] = value
 
-        # Advance the region's masses (from the staged positions; their own v from global memory).
-        ly = lane // wp.static(width)
-        lx = lane - ly * wp.static(width)
+        # Advance the region's masses (from the staged positions; their own v from global memory), each thread
+        # ``per_thread`` of them, one in each band of ``rows / per_thread`` rows; share x and v.
+        new = wp.tile_empty(shape=(wp.static(width * rows),), dtype=vec3, storage="shared")
+        new_v = wp.tile_empty(shape=(wp.static(width * rows),), dtype=vec3, storage="shared")
+        band = lane // wp.static(width)
+        lx = lane - band * wp.static(width)
         px = ox + halo + lx
-        py = oy + halo + ly
-        inside = in_grid(px, py, nw, nh)
-        i = py * nw + px
-        x = vec3(dtype(0.0))
-        v = vec3(dtype(0.0))
-        if inside:
-            c = (ly + halo) * wp.static(staged_w) + lx + halo
-            x = old[c]
-            if is_pinned(pinned, i) == 0:
-                x, v = advance(old, c, wp.static(staged_w), x, v_in[base + i], px, py, nw, nh, i, copy, rest_length,
-                               rest_uniform, ks, damping, mass, gravity, dt, plane_point, plane_normal, plane_offset,
-                               plane_friction, sphere_origin, sphere_radius, sphere_friction)
-        new = wp.tile_empty(shape=(wp.static(block),), dtype=vec3, storage="shared")
-        new[lane] = x
+        # While loops, which Warp does not unroll: unrolled, the masses' steps overlap and a thread takes 125
+        # registers for two masses and 222 for four (ptxas, sm_90), against 95 for one.
+        m = int(0)
+        while m < wp.static(per_thread):
+            ly = band + m * wp.static(rows // per_thread)
+            py = oy + halo + ly
+            i = py * nw + px
+            x = vec3(dtype(0.0))
+            v = vec3(dtype(0.0))
+            if in_grid(px, py, nw, nh):
+                c = (ly + halo) * wp.static(staged_w) + lx + halo
+                x = old[c]
+                if is_pinned(pinned, i) == 0:
+                    x, v = advance(old, c, wp.static(staged_w), x, v_in[base + i], px, py, nw, nh, i, copy,
+                                   rest_length, rest_uniform, ks, damping, mass, gravity, dt, plane_point,
+                                   plane_normal, plane_offset, plane_friction, sphere_origin, sphere_radius,
+                                   sphere_friction)
+            new[ly * wp.static(width) + lx] = x
+            new_v[ly * wp.static(width) + lx] = v
+            m += 1
 
         # Provot on the masses at the centre, which see all their neighbours' new positions.
-        if inside and lx >= halo and lx < wp.static(width - halo) and ly >= halo and ly < wp.static(rows - halo):
-            if is_pinned(pinned, i) == 0:
-                delta = provot_mean(new, lane, wp.static(width), x, px, py, nw, nh, i, rest_length, rest_uniform,
-                                    pinned)
-                x = x + delta
-                v = v + delta
-            x_out[base + i] = x
-            v_out[base + i] = v
+        if lx >= halo and lx < wp.static(width - halo):
+            m = int(0)
+            while m < wp.static(per_thread):
+                ly = band + m * wp.static(rows // per_thread)
+                py = oy + halo + ly
+                if in_grid(px, py, nw, nh) and ly >= halo and ly < wp.static(rows - halo):
+                    i = py * nw + px
+                    k = ly * wp.static(width) + lx
+                    x = new[k]
+                    v = new_v[k]
+                    if is_pinned(pinned, i) == 0:
+                        delta = provot_mean(new, k, wp.static(width), x, px, py, nw, nh, i, rest_length,
+                                            rest_uniform, pinned)
+                        x = x + delta
+                        v = v + delta
+                    x_out[base + i] = x
+                    v_out[base + i] = v
+                m += 1
 
     return grid_step

@@ -38,7 +38,7 @@ def passes_of(solver: Solver, scene, region) -> GridPasses:
 
 # Pins or none, the plane and the sphere, uniform rest lengths or read per spring (the vertical selfCollision
 # cloth), a batch of three materials, a grid wider than any block; blocks of 8 x 8 (4 x 4 masses written each), 16 x 8
-# and 32 x 16 threads.
+# and 32 x 16 threads, and blocks whose threads take two or four masses each.
 ONE_PASS_CASES = [
     ("sphere+plane:small12:no-self-collision", 3, (8, 8)),
     ("sphere+plane:small12:no-self-collision", 1, (16, 8)),
@@ -46,6 +46,10 @@ ONE_PASS_CASES = [
     ("selfCollision:small14:no-self-collision", 1, (16, 8)),
     ("plane:small24:pins:no-self-collision", 2, (32, 16)),
     ("pinned2:wide70x9:no-self-collision", 1, (32, 16)),
+    # Several masses per thread, one in each band of rows: 8 x 12 masses by 8 x 6 threads, 16 x 16 by 16 x 4.
+    ("sphere+plane:small12:no-self-collision", 2, (8, 12, 2)),
+    ("pinned4:small16:pins:no-self-collision", 1, (16, 16, 4)),
+    ("selfCollision:small14:no-self-collision", 1, (16, 16, 4)),
 ]
 
 

@@ -32,12 +32,12 @@ CUDA_TILE_ROWS = 4
 CUDA_FAST_MATH = True
 # (Positions padded to 16-byte vec4 were tried as well: slower, 0.0752 against 0.0711 ms at 1024^2,
 # docs/gpu/h100-passes-padded.log.)
-# The one-pass step's blocks (width, rows) of threads, or None for two passes (kernels/grid_step.py). Measured on
+# The one-pass step's blocks, (width, rows[, masses per thread]) masses, or None for two passes (kernels/grid_step.py). Measured on
 # an H200 (docs/gpu/h200-passes.log), ms per step at 1024^2 / 2048^2, flat cloth, fast math: two passes 0.0696 /
 # 0.2560; one pass in blocks of 32 x 16 threads 0.126 / 0.495, 32 x 8 0.164 / 0.633, 64 x 8 0.171 / 0.644, 32 x 32
 # too many registers to launch. So two passes stay the default; the one-pass form is kept for the benchmark's
 # layout search (its shared-memory staging as Warp's tiles generate it is the suspect, not yet profiled).
-CUDA_STEP_REGION: tuple[int, int] | None = None
+CUDA_STEP_REGION: tuple[int, ...] | None = None
 # A cap on registers per thread for the forward CUDA kernels, or None for the compiler's choice (kernels/grid_step.py
 # REGISTERS: what they take uncapped and what a cap spills). Not yet timed on a GPU, so not capped.
 CUDA_MAX_REGISTERS: int | None = None
@@ -66,7 +66,8 @@ class GridPasses:
         collide: resolve the plane and the sphere in the Verlet pass (when no self-collision comes between).
         tile_rows, fast_math: the layout and compilation of kernels/grid_step.py; ``None``: ``CUDA_TILE_ROWS`` and
             ``CUDA_FAST_MATH`` for the forward CUDA solver, row-major and exact otherwise.
-        step_region: ``(width, rows)`` threads per block of the one-pass step, used where ``collide`` is set (no
+        step_region: ``(width, rows)`` masses (and threads) per block of the one-pass step, or ``(width, rows,
+            per_thread)`` with each thread taking ``per_thread`` masses of a column; used where ``collide`` is set (no
             self-collision between the passes); ``None``: ``CUDA_STEP_REGION`` for the forward CUDA solver (and on
             the CPU with ``wp.config.enable_cpu_blocks``), two passes otherwise; ``False``: two passes.
 
@@ -77,7 +78,7 @@ class GridPasses:
 
     def __init__(self, solver, structural: bool, shearing: bool, bending: bool, collide: bool,
                  tile_rows: int | None = None, fast_math: bool | None = None,
-                 step_region: tuple[int, int] | bool | None = None):
+                 step_region: tuple[int, ...] | bool | None = None):
         g, s, dtype, dev = solver.grid, solver.scene, solver.dtype, solver.device
         self.solver = solver
         uniform = uniform_rest_lengths(g.rest_length, g.has_spring)
