@@ -30,6 +30,7 @@ from .stencil import box_funcs, pinned_func, vector_type
 @functools.cache
 def self_collision_kernel(dtype):
     vec3 = vector_type(dtype)
+    apply_pushes = apply_pushes_func(dtype)
 
     @wp.kernel(module="unique")
     def self_collide(
@@ -64,15 +65,27 @@ def self_collision_kernel(dtype):
                     if dist < reach and dist > dtype(0.0):
                         total += offset * ((reach - dist) / dist)
                         count += 1
-        if count > 0:
-            delta = total * (inv_substeps / dtype(count))
-            x_out[tid] = p + delta
-            v_out[tid] = v_in[tid] + delta
-        else:
-            x_out[tid] = p
-            v_out[tid] = v_in[tid]
+        x, v = apply_pushes(p, v_in[tid], total, count, inv_substeps)
+        x_out[tid] = x
+        v_out[tid] = v
 
     return self_collide
+
+
+@functools.cache
+def apply_pushes_func(dtype):
+    """``apply_pushes(p, v, total, count, inv_substeps) -> (x, v)``: p and v moved by the mean of ``count`` pushes
+    summed in ``total``, divided by the substeps (unmoved without pushes)."""
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def apply_pushes(p: vec3, v: vec3, total: vec3, count: int, inv_substeps: dtype):
+        if count > 0:
+            delta = total * (inv_substeps / dtype(count))
+            return p + delta, v + delta
+        return p, v
+
+    return apply_pushes
 
 
 @functools.cache

@@ -2,7 +2,8 @@
 
 - Differentiable solver: candidate pairs off the tape, pushes on it (warpcloth/diff/self_collision_pairs.py).
 - CUDA: a ``wp.HashGrid`` built every step and one query kernel; the step stays a fixed list of launches that a
-  CUDA graph replays.
+  CUDA graph replays. With ``CUDA_KEEP_LIST``, a neighbour list built in parallel and rebuilt only when stale
+  instead (warpcloth/parallel_list.py; not yet timed on a GPU, so off).
 - CPU: a neighbour list with a skin (kernels/neighbour_list.py), built a few steps ahead of the masses and rebuilt
   only when they have moved so much from the build's positions that it may miss a pair (see ``stale_list_kernel``),
   but for up to ``FAST_CAPACITY`` fast masses that the check exempts, whose pairs are looked up in the build's
@@ -25,6 +26,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.launch import CachedLaunch
+from .parallel_list import ParallelListStage
 from .kernels.neighbour_list import (
     FLAT_SLOTS,
     build_list_kernel,
@@ -57,6 +59,9 @@ LIST_CAPACITY = 16  # listed neighbours j > i per mass; a mass with more looks t
 # in graph mode 0.170-0.181 ms/step with 128, against 0.173-0.213 without, the two alternated on a noisy machine;
 # with the builds looking ahead, 64 and 128 again the same within the noise, 0.146-0.154 ms/step).
 FAST_CAPACITY = 128
+# CUDA: a neighbour list kept over steps (warpcloth/parallel_list.py) instead of a hash grid built every step. Off:
+# not yet timed on a GPU.
+CUDA_KEEP_LIST = False
 
 
 def make_self_collision_stage(solver, differentiable: bool = False, collide: bool = False) -> Callable:
@@ -69,7 +74,7 @@ def make_self_collision_stage(solver, differentiable: bool = False, collide: boo
 
         return make_pair_stage(solver)
     if solver.device.is_cuda:
-        return _hash_grid_stage(solver)
+        return ParallelListStage(solver, SKIN) if CUDA_KEEP_LIST else _hash_grid_stage(solver)
     return NeighbourListStage(solver, collide)
 
 

@@ -1,0 +1,165 @@
+"""Self-collision over a neighbour list built in parallel and kept over many steps (a CUDA forward option).
+
+The CUDA stage of kernels/self_collision.py builds a hash grid every step, which at 1024 x 1024 costs most of the
+step (the build clears 2 x 256^3 cell bounds and sorts every point). Here the hash grid is built only when the list
+may have gone stale, and each mass lists the masses within ``radius = reach + skin`` of it at the build
+(``list_pairs_kernel``). Two masses' displacements since the build differ by at most the diagonal of the box that
+holds all the displacements, so while that diagonal stays below the skin every pair within ``reach`` is listed
+(triangle inequality), whatever the cloth as a whole does (a falling cloth moves every mass alike). A step finds the
+box (``displacement_box_kernel``: a block-wide reduction, then one atomic per block and bound), decides
+(``stale_kernel``), rebuilds if stale (``wp.capture_if``: a conditional node in a CUDA graph), and pushes over the
+lists (``listed_push_kernel``). A mass with more neighbours than its list holds queries the build's hash grid every
+step instead, with the list's radius about its position at the build.
+
+Each mass gathers its own pushes (no atomics): the pushes of the per-step hash grid, summed in another order.
+"""
+
+
+import functools
+
+import warp as wp
+
+from .self_collision import apply_pushes_func, push_func
+from .stencil import box_funcs, vector_type
+
+BOX_BLOCK = 256  # threads of a block of displacement_box_kernel (one atomic per bound and block)
+
+
+@functools.cache
+def list_pairs_kernel(dtype, max_pairs: int):
+    vec3 = vector_type(dtype)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def list_pairs(
+        n: int,
+        grid: wp.uint64,
+        pinned: wp.array(dtype=wp.int32),
+        radius: dtype,
+        x_query: wp.array(dtype=wp.vec3),  # float32 positions the grid was built from
+        x_in: wp.array(dtype=vec3),
+        # Out:
+        pairs: wp.array2d(dtype=wp.int32),  # (copies * N, max_pairs): the first neighbours found
+        found: wp.array(dtype=wp.int32),  # (copies * N,): all neighbours found, may exceed max_pairs
+        x_built: wp.array(dtype=vec3),
+    ):
+        tid = wp.tid()
+        copy = tid // n
+        p = x_in[tid]
+        x_built[tid] = p
+        count = int(0)
+        if pinned[tid - copy * n] == 0:  # pushes never move a pinned mass
+            query = wp.hash_grid_query(grid, x_query[tid], float(radius) * float(1.001) + float(1.0e-7))
+            j = int(0)
+            while wp.hash_grid_query_next(query, j):
+                # Coincident masses too: they push each other once they part.
+                if j != tid and j // n == copy and wp.length(p - x_in[j]) < radius:
+                    if count < max_pairs:
+                        pairs[tid, count] = j
+                    count += 1
+        found[tid] = count
+
+    return list_pairs
+
+
+@functools.cache
+def displacement_box_kernel(dtype):
+    vec3 = vector_type(dtype)
+    lower, upper = box_funcs(dtype)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def displacement_box(
+        masses: int,
+        x_built: wp.array(dtype=vec3),
+        x_in: wp.array(dtype=vec3),
+        box: wp.array(dtype=vec3),  # (2,): lower and upper bounds of the displacements, grown here
+    ):
+        # Launched over whole blocks: the surplus threads repeat mass 0, which moves no bound. Every thread reaches
+        # the block-wide reductions.
+        tid = wp.tid()
+        k = wp.where(tid < masses, tid, 0)
+        d = x_in[k] - x_built[k]  # NaN until the first build, which no bound takes: the box stays empty, stale
+        t = wp.tile(d, preserve_type=True)  # a tile of vectors, not of their components
+        lo = wp.tile_reduce(lower, t)
+        hi = wp.tile_reduce(upper, t)
+        if tid % wp.block_dim() == 0:
+            wp.atomic_min(box, 0, wp.tile_extract(lo, 0))  # componentwise
+            wp.atomic_max(box, 1, wp.tile_extract(hi, 0))
+
+    return displacement_box
+
+
+@functools.cache
+def stale_kernel(dtype):
+    vec3 = vector_type(dtype)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def stale_list(skin: dtype, box: wp.array(dtype=vec3), stale: wp.array(dtype=wp.int32)):
+        # An empty box (no finite displacement: before the first build) has a negative extent, infinite squared.
+        extent = box[1] - box[0]
+        if wp.dot(extent, extent) >= skin * skin:
+            stale[0] = 1
+        else:
+            stale[0] = 0
+        box[0] = vec3(dtype(wp.inf))
+        box[1] = vec3(dtype(-wp.inf))
+
+    return stale_list
+
+
+@functools.cache
+def listed_push_kernel(dtype, max_pairs: int):
+    vec3 = vector_type(dtype)
+    apply_pushes = apply_pushes_func(dtype)
+    push_of = push_func(dtype)
+
+    @wp.func
+    def push(p: vec3, q: vec3, reach: dtype):
+        # The push and whether there is one (nonzero exactly when 0 < |p - q| < reach).
+        c = push_of(p, q, reach)
+        return c, wp.where(wp.length_sq(c) > dtype(0.0), 1, 0)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def listed_push(
+        n: int,
+        grid: wp.uint64,
+        pinned: wp.array(dtype=wp.int32),
+        thickness: dtype,
+        inv_substeps: dtype,
+        radius: dtype,
+        x_query: wp.array(dtype=wp.vec3),  # float32 positions at the build (the grid's)
+        pairs: wp.array2d(dtype=wp.int32),
+        found: wp.array(dtype=wp.int32),
+        # State in:
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        # Out:
+        x_out: wp.array(dtype=vec3),
+        v_out: wp.array(dtype=vec3),
+    ):
+        tid = wp.tid()
+        copy = tid // n
+        p = x_in[tid]
+        reach = dtype(2.0) * thickness
+        total = vec3(dtype(0.0))
+        count = int(0)
+        listed = found[tid]
+        if listed <= max_pairs:
+            for k in range(listed):
+                c, hit = push(p, x_in[pairs[tid, k]], reach)
+                total += c
+                count += hit
+        else:  # more than the list holds: the build's cells, with the list's radius about the build's position
+            query = wp.hash_grid_query(grid, x_query[tid], float(radius) * float(1.001) + float(1.0e-7))
+            j = int(0)
+            while wp.hash_grid_query_next(query, j):
+                if j != tid and j // n == copy:
+                    c, hit = push(p, x_in[j], reach)
+                    total += c
+                    count += hit
+        if pinned[tid - copy * n] != 0:
+            count = 0
+        x, v = apply_pushes(p, v_in[tid], total, count, inv_substeps)
+        x_out[tid] = x
+        v_out[tid] = v
+
+    return listed_push

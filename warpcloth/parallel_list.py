@@ -1,0 +1,84 @@
+"""The self-collision stage over a neighbour list built in parallel and kept over many steps
+(kernels/self_collision_list.py): an option for the CUDA forward solver (``warpcloth.self_collision.CUDA_KEEP_LIST``),
+off until it is timed on a GPU; it runs on the CPU too (tests)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from .kernels.self_collision import to_float32_kernel
+from .kernels.self_collision_list import (BOX_BLOCK, displacement_box_kernel, list_pairs_kernel, listed_push_kernel,
+                                          stale_kernel)
+
+# Listed neighbours per mass; a mass with more queries the build's hash grid every step instead. At the CS184 ratio
+# of thickness to spacing a flat cloth has its four nearest grid neighbours within reach + skin (1.5 * 0.019 against
+# a spacing of 0.0204), the crumpled small selfCollision cloth of the tests at most 7.
+LIST_PAIRS = 32
+
+
+class ParallelListStage:
+    """``run(material, last, src, dst)``: the self-collision over a list rebuilt only when it may miss a pair.
+
+    Each call bounds the masses' displacements since the build, rebuilds the list from ``src`` if two masses may
+    have come closer by the skin (``wp.capture_if``: a host decision when launching directly, a conditional node
+    in a CUDA graph; the first call always builds), then pushes over the lists.
+
+    Args:
+        solver: the :class:`~warpcloth.solver.Solver`.
+        skin: of the reach, as ``warpcloth.self_collision.SKIN``.
+    """
+
+    def __init__(self, solver, skin: float):
+        scene, dtype, dev = solver.scene, solver.dtype, solver.device
+        self.n = solver.num_points
+        self.dim = solver.copies * self.n
+        self.pinned = solver.pinned
+        reach = 2.0 * scene.cloth.thickness
+        self.thickness = dtype(scene.cloth.thickness)
+        self.inv_substeps = dtype(1.0 / scene.simulation.simulation_steps)
+        self.skin = dtype(skin * reach)
+        # A hair more than reach + skin, so that rounding never loses a pair the bound promises.
+        self.radius = dtype((reach + skin * reach) * (1.0 + 1e-5))
+        # Cells twice the radius wide (a query spans at most 2 x 2 x 2), spanning the cloth as the per-step hash
+        # grid's do (warpcloth/self_collision.py), at most 256^3.
+        span = max(scene.cloth.width, scene.cloth.height) / (2.0 * float(self.radius))
+        cells = int(min(256, max(32, math.ceil(span) + 2)))
+        self.grid = wp.HashGrid(cells, cells, cells, device=dev)
+        self.grid.reserve(self.dim)
+        self.points32 = wp.empty(self.dim, dtype=wp.vec3, device=dev)
+        # NaN until the first build: no displacement bounds the box, so the first check finds the list stale.
+        self.x_built = wp.array(np.full((self.dim, 3), np.nan), dtype=solver.vec3, device=dev)
+        self.pairs = wp.zeros((self.dim, LIST_PAIRS), dtype=wp.int32, device=dev)
+        self.found = wp.zeros(self.dim, dtype=wp.int32, device=dev)
+        self.box = wp.array(np.array([[np.inf] * 3, [-np.inf] * 3]), dtype=solver.vec3, device=dev)
+        self.stale = wp.ones(1, dtype=wp.int32, device=dev)
+        self.builds = 0  # counted on the host: launches made directly (a graph replay is not counted)
+        self._box_threads = -(-self.dim // BOX_BLOCK) * BOX_BLOCK
+        self._to32 = to_float32_kernel(dtype)
+        self._list = list_pairs_kernel(dtype, LIST_PAIRS)
+        self._moved = displacement_box_kernel(dtype)
+        self._check = stale_kernel(dtype)
+        self._push = listed_push_kernel(dtype, LIST_PAIRS)
+
+    def _rebuild(self, x) -> None:
+        self.builds += 1
+        dev = self.grid.device
+        wp.launch(self._to32, self.dim, inputs=[x], outputs=[self.points32], device=dev)
+        self.grid.build(self.points32, 2.0 * float(self.radius))
+        wp.launch(self._list, self.dim, device=dev,
+                  inputs=[self.n, self.grid.id, self.pinned, self.radius, self.points32, x],
+                  outputs=[self.pairs, self.found, self.x_built])
+
+    def __call__(self, mat, last, src, dst) -> None:
+        dev = self.grid.device
+        wp.launch(self._moved, self._box_threads, inputs=[self.dim, self.x_built, src.x, self.box], device=dev,
+                  block_dim=BOX_BLOCK)
+        wp.launch(self._check, 1, inputs=[self.skin, self.box, self.stale], device=dev)
+        wp.capture_if(self.stale, on_true=self._rebuild, x=src.x)
+        wp.launch(self._push, self.dim, device=dev,
+                  inputs=[self.n, self.grid.id, self.pinned, self.thickness, self.inv_substeps, self.radius,
+                          self.points32, self.pairs, self.found, src.x, src.v],
+                  outputs=[dst.x, dst.v])
