@@ -30,8 +30,8 @@ def main(argv=None) -> int:
     fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.6))
     series = {}
     for row in speed["grids"]:
-        kind = ("with self-collision" if row["self_collision"] else
-                "two passes" if row["grid_passes"] else "one kernel per stage")
+        kind = (("with self-collision, kept list" if row.get("keep_list") else "with self-collision")
+                if row["self_collision"] else "two passes" if row["grid_passes"] else "one kernel per stage")
         series.setdefault((row["cloth"], kind), []).append((row["grid"] ** 2, row["ms_per_step"], row["floor_ms"]))
     for (cloth, kind), points in sorted(series.items()):
         points.sort()
@@ -43,8 +43,11 @@ def main(argv=None) -> int:
     left.set(xscale="log", yscale="log", xlabel="masses", ylabel="ms per step",
              title=f"{speed['gpu']}, copy bandwidth {speed['copy_bandwidth_gbs']:.0f} GB/s")
     left.legend(fontsize=7)
-    ours = {(r["grid"], r["self_collision"]): r["sim_s_per_wall_s"] for r in peers["grids"]
-            if r["cloth"] == "plane" and (r["grid_passes"] or r["self_collision"])}
+    ours = {}  # the fastest of our forms on each grid, with and without self-collision
+    for r in peers["grids"]:
+        if r["cloth"] == "plane" and (r["grid_passes"] or r["self_collision"]):
+            key = (r["grid"], r["self_collision"])
+            ours[key] = max(ours.get(key, 0.0), r["sim_s_per_wall_s"])
     labels, values, colours = [], [], []
     for r in peers["newton"]:
         if "error" in r:

@@ -16,6 +16,7 @@ import numpy as np
 import warp as wp
 
 from warpcloth import Simulator
+from warpcloth import self_collision as sc
 
 from .common import gpu_name, grid_scene, load_cuda_layout, shipped_scene
 
@@ -65,15 +66,27 @@ def our_grids(sizes, device, bandwidth, modes=(False, True), cloths=("plane",)):
         for points in sizes:
             for self_collision in modes:
                 scene = grid_scene(base, points, self_collision)
-                for grid_passes in ((True, False) if not self_collision else (True,)):
-                    sim = Simulator(scene, device=device, graph=True, grid_passes=grid_passes)
-                    per_step = time_simulator(sim, frames_for(points))
+                # Without self-collision: the shipped step and one kernel per stage (the in-run baseline); with
+                # it: the hash grid built every step (the default) and the kept neighbour list (CUDA_KEEP_LIST).
+                forms = [(True, False), (False, False)] if not self_collision else [(True, False), (True, True)]
+                for grid_passes, keep_list in forms:
+                    sc.CUDA_KEEP_LIST = keep_list
+                    try:
+                        sim = Simulator(scene, device=device, graph=True, grid_passes=grid_passes)
+                        per_step = time_simulator(sim, frames_for(points))
+                    except Exception as e:  # a form that cannot run here is a result too
+                        print(f"  warpcloth {cloth} {points}x{points} self_collision={self_collision} "
+                              f"keep_list={keep_list}: failed ({type(e).__name__}: {e})", flush=True)
+                        continue
+                    finally:
+                        sc.CUDA_KEEP_LIST = False
                     floor = points * points * FLOOR_BYTES_PER_MASS / (bandwidth * 1e9)
                     rows.append({"cloth": cloth, "grid": points, "self_collision": self_collision,
-                                 "grid_passes": grid_passes, "stages": sim.solver.stage_names,
+                                 "grid_passes": grid_passes, "keep_list": keep_list, "stages": sim.solver.stage_names,
                                  "ms_per_step": per_step * 1e3, "floor_ms": floor * 1e3, "x_floor": per_step / floor,
                                  "sim_s_per_wall_s": scene.simulation.dt / per_step})
-                    print(f"  warpcloth {cloth} {points}x{points} self_collision={self_collision} "
+                    print(f"  warpcloth {cloth} {points}x{points} self_collision={self_collision}"
+                          f"{' (kept list)' if keep_list else ''} "
                           f"{' | '.join(sim.solver.stage_names)}: {per_step * 1e3:.4f} ms/step, "
                           f"{per_step / floor:.1f}x the bandwidth floor", flush=True)
     return rows
