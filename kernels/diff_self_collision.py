@@ -1,8 +1,9 @@
 """Self-collision in two passes for the differentiable path: candidate pairs, then pushes over the listed pairs.
 
-``candidate_pairs_kernel`` queries the hash grid and lists, per mass, the other masses of its copy within
-``2 * thickness`` (in the grid's query order). It runs outside the tape: the neighbour search is not
-differentiated. ``pair_push_kernel`` then applies the pushes of kernels/self_collision.py over the listed pairs;
+``candidate_pairs_kernel`` queries the hash grid and lists, per mass, the other masses of its copy within a radius
+(``2 * thickness`` here; the reach and a skin for the CUDA list kept over steps, warpcloth/parallel_list.py), in the
+grid's query order, coincident masses included (they push each other once they part). It runs outside the tape:
+the neighbour search is not differentiated. ``pair_push_kernel`` then applies the pushes of kernels/self_collision.py over the listed pairs;
 the tape differentiates it, with the pair set held fixed. Summed in the same order as the one-pass kernel, the
 pushes are bitwise the same.
 
@@ -30,7 +31,7 @@ def candidate_pairs_kernel(dtype, max_pairs: int):
         n: int,
         grid: wp.uint64,
         pinned: wp.array(dtype=wp.int32),
-        thickness: dtype,
+        radius: dtype,
         # State in:
         x_query: wp.array(dtype=wp.vec3),  # float32 copy of x_in the grid was built from
         x_in: wp.array(dtype=vec3),
@@ -42,16 +43,14 @@ def candidate_pairs_kernel(dtype, max_pairs: int):
         tid = wp.tid()
         copy = tid // n
         p = x_in[tid]
-        reach = dtype(2.0) * thickness
         count = int(0)
-        if pinned[tid - copy * n] == 0:
+        if pinned[tid - copy * n] == 0:  # pushes never move a pinned mass
             # Same query as the one-pass kernel, so the pairs come in the same order.
-            query = wp.hash_grid_query(grid, x_query[tid], float(reach) * float(1.001) + float(1.0e-7))
+            query = wp.hash_grid_query(grid, x_query[tid], float(radius) * float(1.001) + float(1.0e-7))
             j = int(0)
             while wp.hash_grid_query_next(query, j):
                 if j != tid and j // n == copy:
-                    dist = wp.length(p - x_in[j])
-                    if dist < reach and dist > dtype(0.0):
+                    if wp.length(p - x_in[j]) < radius:
                         if count < max_pairs:
                             pairs[tid, count] = j
                         count += 1

@@ -189,7 +189,7 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
     ``batched``: several copies (a division per thread finds the copy); ``fast_math``: CUDA's approximate square
     roots and divisions (a few ulp in the float32 spring forces; no effect on the CPU or in float64);
     ``max_registers``: a cap on CUDA registers per thread (more threads resident per SM; the compiler's choice if
-    None), see :data:`REGISTERS`.
+    None), see the register note above :func:`grid_step_kernel`.
     """
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
@@ -315,16 +315,14 @@ def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, ...]) -> 
     return copies * tiles_per_copy * block, tiles_x, tiles_per_copy
 
 
-# Registers per thread as ptxas (CUDA 13.0, sm_90) allots them to the float32 fast-math kernels of a flat cloth
-# without pins, uncapped: the Verlet pass 40, the Provot pass 80, the one-pass step (blocks of 32 x 16) 95. An SM
-# holds 65536 registers and 2048 threads, so only 32 or fewer let every thread slot fill: the Provot pass runs at
-# most 768 threads an SM (3 blocks of 256), the one-pass step 512 (one block), which may be why both are slow
-# (see docs/benchmarks.md). ``max_registers`` caps them (warpcloth.grid_passes.CUDA_MAX_REGISTERS), at the price of
-# spills: capped at 64, Provot spills 40 bytes a thread and the one-pass step 52; at 48, 128 and 116. Not yet timed
-# on a GPU.
-# With each thread taking 2 or 4 masses of a column (blocks of 256 threads over 32 x 32 masses, say) the one-pass
-# step takes 94, so two blocks, 1568 masses written, fit an SM instead of one block and 336 masses.
-REGISTERS = {"verlet": 40, "provot": 80, "step": 95, "step, several masses a thread": 94}
+# Register note: registers per thread as ptxas (CUDA 13.0, sm_90) allots them to the float32 fast-math kernels of a
+# flat cloth without pins, uncapped: the Verlet pass 40, the Provot pass 80, the one-pass step (blocks of 32 x 16)
+# 95, or 94 with each thread taking 2 or 4 masses of a column. An SM holds 65536 registers and 2048 threads, so only
+# 32 or fewer let every thread slot fill: the Provot pass runs at most 768 threads an SM (3 blocks of 256), the
+# one-pass step 512 (one block of 32 x 16; two blocks of 256 threads over 32 x 32 masses, 1568 masses written,
+# with 4 a thread), which may be why both are slow (see docs/benchmarks.md). ``max_registers`` caps them
+# (warpcloth.grid_passes.CUDA_MAX_REGISTERS), at the price of spills: capped at 64, Provot spills 40 bytes a thread
+# and the one-pass step 52; at 48, 128 and 116. Not yet timed on a GPU.
 
 
 # How far the stencil reaches (bending springs: two masses). Provot at a mass needs its neighbours' new positions,

@@ -31,6 +31,7 @@ from .stencil import box_funcs, pinned_func, vector_type
 def self_collision_kernel(dtype):
     vec3 = vector_type(dtype)
     apply_pushes = apply_pushes_func(dtype)
+    grid_pushes = grid_pushes_func(dtype)
 
     @wp.kernel(module="unique")
     def self_collide(
@@ -49,27 +50,58 @@ def self_collision_kernel(dtype):
         v_out: wp.array(dtype=vec3),
     ):
         tid = wp.tid()
-        copy = tid // n
         p = x_in[tid]
         reach = dtype(2.0) * thickness
         total = vec3(dtype(0.0))
         count = int(0)
-        if pinned[tid - copy * n] == 0:
-            # The grid holds float32 points; widen the query a little so a float64 neighbour at the edge is kept.
-            query = wp.hash_grid_query(grid, x_query[tid], float(reach) * float(1.001) + float(1.0e-7))
-            j = int(0)
-            while wp.hash_grid_query_next(query, j):
-                if j != tid and j // n == copy:
-                    offset = p - x_in[j]
-                    dist = wp.length(offset)
-                    if dist < reach and dist > dtype(0.0):
-                        total += offset * ((reach - dist) / dist)
-                        count += 1
+        if pinned[tid - (tid // n) * n] == 0:
+            total, count = grid_pushes(grid, x_query[tid], reach, n, tid, p, x_in, reach)
         x, v = apply_pushes(p, v_in[tid], total, count, inv_substeps)
         x_out[tid] = x
         v_out[tid] = v
 
     return self_collide
+
+
+@functools.cache
+def add_push_func(dtype):
+    """``add_push(total, count, p, q, reach) -> (total, count)``: q's push on p and one more count, where q is in
+    reach (and not at p itself)."""
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def add_push(total: vec3, count: int, p: vec3, q: vec3, reach: dtype):
+        offset = p - q
+        dist = wp.length(offset)
+        if dist < reach and dist > dtype(0.0):
+            return total + offset * ((reach - dist) / dist), count + 1
+        return total, count
+
+    return add_push
+
+
+@functools.cache
+def grid_pushes_func(dtype):
+    """``grid_pushes(grid, at, radius, n, tid, p, x_in, reach) -> (total, count)``: the pushes on mass ``tid`` (at
+    ``p``) of the masses of its copy that a hash grid query of ``radius`` about ``at`` returns, summed in the query's
+    order."""
+    vec3 = vector_type(dtype)
+    add_push = add_push_func(dtype)
+
+    @wp.func
+    def grid_pushes(grid: wp.uint64, at: wp.vec3, radius: dtype, n: int, tid: int, p: vec3,
+                    x_in: wp.array(dtype=vec3), reach: dtype):
+        total = vec3(dtype(0.0))
+        count = int(0)
+        # The grid holds float32 points; widen the query a little so a float64 neighbour at the edge is kept.
+        query = wp.hash_grid_query(grid, at, float(radius) * float(1.001) + float(1.0e-7))
+        j = int(0)
+        while wp.hash_grid_query_next(query, j):
+            if j != tid and j // n == tid // n:
+                total, count = add_push(total, count, p, x_in[j], reach)
+        return total, count
+
+    return grid_pushes
 
 
 @functools.cache

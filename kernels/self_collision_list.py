@@ -3,10 +3,10 @@
 The CUDA stage of kernels/self_collision.py builds a hash grid every step, which at 1024 x 1024 costs most of the
 step (the build clears 2 x 256^3 cell bounds and sorts every point). Here the hash grid is built only when the list
 may have gone stale, and each mass lists the masses within ``radius = reach + skin`` of it at the build
-(``list_pairs_kernel``). Two masses' displacements since the build differ by at most the diagonal of the box that
-holds all the displacements, so while that diagonal stays below the skin every pair within ``reach`` is listed
-(triangle inequality), whatever the cloth as a whole does (a falling cloth moves every mass alike). A step finds the
-box (``displacement_box_kernel``: a block-wide reduction, then one atomic per block and bound), decides
+(kernels/diff_self_collision.py's ``candidate_pairs_kernel`` with that radius). Two masses' displacements since the
+build differ by at most the diagonal of the box that holds all the displacements, so while that diagonal stays
+below the skin every pair within ``reach`` is listed (triangle inequality), whatever the cloth as a whole does (a
+falling cloth moves every mass alike). A step finds the box (``displacement_box_kernel``: a block-wide reduction, then one atomic per block and bound), decides
 (``stale_kernel``), rebuilds if stale (``wp.capture_if``: a conditional node in a CUDA graph), and pushes over the
 lists (``listed_push_kernel``). A mass with more neighbours than its list holds queries the build's hash grid every
 step instead, with the list's radius about its position at the build.
@@ -19,46 +19,10 @@ import functools
 
 import warp as wp
 
-from .self_collision import apply_pushes_func, push_func
+from .self_collision import add_push_func, apply_pushes_func, grid_pushes_func
 from .stencil import box_funcs, vector_type
 
 BOX_BLOCK = 256  # threads of a block of displacement_box_kernel (one atomic per bound and block)
-
-
-@functools.cache
-def list_pairs_kernel(dtype, max_pairs: int):
-    vec3 = vector_type(dtype)
-
-    @wp.kernel(module="unique", enable_backward=False)
-    def list_pairs(
-        n: int,
-        grid: wp.uint64,
-        pinned: wp.array(dtype=wp.int32),
-        radius: dtype,
-        x_query: wp.array(dtype=wp.vec3),  # float32 positions the grid was built from
-        x_in: wp.array(dtype=vec3),
-        # Out:
-        pairs: wp.array2d(dtype=wp.int32),  # (copies * N, max_pairs): the first neighbours found
-        found: wp.array(dtype=wp.int32),  # (copies * N,): all neighbours found, may exceed max_pairs
-        x_built: wp.array(dtype=vec3),
-    ):
-        tid = wp.tid()
-        copy = tid // n
-        p = x_in[tid]
-        x_built[tid] = p
-        count = int(0)
-        if pinned[tid - copy * n] == 0:  # pushes never move a pinned mass
-            query = wp.hash_grid_query(grid, x_query[tid], float(radius) * float(1.001) + float(1.0e-7))
-            j = int(0)
-            while wp.hash_grid_query_next(query, j):
-                # Coincident masses too: they push each other once they part.
-                if j != tid and j // n == copy and wp.length(p - x_in[j]) < radius:
-                    if count < max_pairs:
-                        pairs[tid, count] = j
-                    count += 1
-        found[tid] = count
-
-    return list_pairs
 
 
 @functools.cache
@@ -109,14 +73,9 @@ def stale_kernel(dtype):
 @functools.cache
 def listed_push_kernel(dtype, max_pairs: int):
     vec3 = vector_type(dtype)
+    add_push = add_push_func(dtype)
     apply_pushes = apply_pushes_func(dtype)
-    push_of = push_func(dtype)
-
-    @wp.func
-    def push(p: vec3, q: vec3, reach: dtype):
-        # The push and whether there is one (nonzero exactly when 0 < |p - q| < reach).
-        c = push_of(p, q, reach)
-        return c, wp.where(wp.length_sq(c) > dtype(0.0), 1, 0)
+    grid_pushes = grid_pushes_func(dtype)
 
     @wp.kernel(module="unique", enable_backward=False)
     def listed_push(
@@ -137,26 +96,17 @@ def listed_push_kernel(dtype, max_pairs: int):
         v_out: wp.array(dtype=vec3),
     ):
         tid = wp.tid()
-        copy = tid // n
         p = x_in[tid]
         reach = dtype(2.0) * thickness
         total = vec3(dtype(0.0))
         count = int(0)
-        listed = found[tid]
+        listed = found[tid]  # 0 for a pinned mass
         if listed <= max_pairs:
             for k in range(listed):
-                c, hit = push(p, x_in[pairs[tid, k]], reach)
-                total += c
-                count += hit
+                total, count = add_push(total, count, p, x_in[pairs[tid, k]], reach)
         else:  # more than the list holds: the build's cells, with the list's radius about the build's position
-            query = wp.hash_grid_query(grid, x_query[tid], float(radius) * float(1.001) + float(1.0e-7))
-            j = int(0)
-            while wp.hash_grid_query_next(query, j):
-                if j != tid and j // n == copy:
-                    c, hit = push(p, x_in[j], reach)
-                    total += c
-                    count += hit
-        if pinned[tid - copy * n] != 0:
+            total, count = grid_pushes(grid, x_query[tid], radius, n, tid, p, x_in, reach)
+        if pinned[tid - (tid // n) * n] != 0:
             count = 0
         x, v = apply_pushes(p, v_in[tid], total, count, inv_substeps)
         x_out[tid] = x

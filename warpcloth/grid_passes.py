@@ -9,12 +9,11 @@ form only with ``wp.config.enable_cpu_blocks``), though there the scatter kernel
 from __future__ import annotations
 
 import numpy as np
-
-from .kernels.integrate import enabled_directions
 import warp as wp
 
 from .kernels.grid_step import (TILE, grid_provot_kernel, grid_step_kernel, grid_verlet_kernel, launch_size,
                                 step_block, step_launch_size, vec6)
+from .kernels.integrate import enabled_directions
 from .kernels.launch import PlainLaunch
 
 # Rest lengths of one direction that differ by less than this fraction of their mean are taken as equal: a flat
@@ -32,14 +31,15 @@ CUDA_TILE_ROWS = 4
 CUDA_FAST_MATH = True
 # (Positions padded to 16-byte vec4 were tried as well: slower, 0.0752 against 0.0711 ms at 1024^2,
 # docs/gpu/h100-passes-padded.log.)
-# The one-pass step's blocks, (width, rows[, masses per thread]) masses, or None for two passes (kernels/grid_step.py). Measured on
-# an H200 (docs/gpu/h200-passes.log), ms per step at 1024^2 / 2048^2, flat cloth, fast math: two passes 0.0696 /
-# 0.2560; one pass in blocks of 32 x 16 threads 0.126 / 0.495, 32 x 8 0.164 / 0.633, 64 x 8 0.171 / 0.644, 32 x 32
-# too many registers to launch. So two passes stay the default; the one-pass form is kept for the benchmark's
-# layout search (its shared-memory staging as Warp's tiles generate it is the suspect, not yet profiled).
+# The one-pass step's blocks, (width, rows[, masses per thread]) masses, or None for two passes
+# (kernels/grid_step.py). Measured on an H200 (docs/gpu/h200-passes.log), ms per step at 1024^2 / 2048^2, flat
+# cloth, fast math: two passes 0.0696 / 0.2560; one pass in blocks of 32 x 16 threads 0.126 / 0.495, 32 x 8 0.164 /
+# 0.633, 64 x 8 0.171 / 0.644, 32 x 32 too many registers to launch. So two passes stay the default; the one-pass
+# form is kept for the benchmark's layout search (the registers it takes are the suspect, see the register note in
+# kernels/grid_step.py; not profiled).
 CUDA_STEP_REGION: tuple[int, ...] | None = None
-# A cap on registers per thread for the forward CUDA kernels, or None for the compiler's choice (kernels/grid_step.py
-# REGISTERS: what they take uncapped and what a cap spills). Not yet timed on a GPU, so not capped.
+# A cap on registers per thread for the forward CUDA kernels, or None for the compiler's choice (the register note
+# in kernels/grid_step.py: what they take uncapped and what a cap spills). Not yet timed on a GPU, so not capped.
 CUDA_MAX_REGISTERS: int | None = None
 
 
@@ -122,18 +122,22 @@ class GridPasses:
                                  max_registers=self.max_registers),
                 dim, dev, block_dim=step_block(region)[0])
 
+    def _advance_arguments(self, mat, src, dst) -> tuple:
+        """What the Verlet pass and the one-pass step take after the grid and its tiles, in kernel order."""
+        sv = self.solver
+        return (sv.rest_length, self.rest_uniform, sv.pinned, mat.ks, mat.damping, mat.mass, sv.gravity, self._dt,
+                *self._plane_args, mat.plane_friction, *self._sphere_args, mat.sphere_friction,
+                src.x, src.v, dst.x, dst.v)
+
     def run_verlet(self, mat, last, src, dst) -> None:
-        sv, g = self.solver, self.solver.grid
-        self._verlet(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, sv.rest_length, self.rest_uniform, sv.pinned, mat.ks, mat.damping, mat.mass,
-                     sv.gravity, self._dt, *self._plane_args, mat.plane_friction, *self._sphere_args,
-                     mat.sphere_friction, src.x, src.v, dst.x, dst.v)
+        g = self.solver.grid
+        self._verlet(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, *self._advance_arguments(mat, src, dst))
 
     def run_provot(self, mat, last, src, dst) -> None:
         sv, g = self.solver, self.solver.grid
-        self._provot(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, sv.rest_length, self.rest_uniform, sv.pinned, src.x, src.v, dst.x, dst.v)
+        self._provot(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, sv.rest_length, self.rest_uniform, sv.pinned,
+                     src.x, src.v, dst.x, dst.v)
 
     def run_step(self, mat, last, src, dst) -> None:
-        sv, g = self.solver, self.solver.grid
-        self._step(g.nw, g.nh, self.step_tiles_x, self.step_tiles_per_copy, sv.rest_length, self.rest_uniform,
-                   sv.pinned, mat.ks, mat.damping, mat.mass, sv.gravity, self._dt, *self._plane_args,
-                   mat.plane_friction, *self._sphere_args, mat.sphere_friction, src.x, src.v, dst.x, dst.v)
+        g = self.solver.grid
+        self._step(g.nw, g.nh, self.step_tiles_x, self.step_tiles_per_copy, *self._advance_arguments(mat, src, dst))

@@ -1,6 +1,6 @@
 """The self-collision stage over a neighbour list built in parallel and kept over many steps
 (kernels/self_collision_list.py): an option for the CUDA forward solver (``warpcloth.self_collision.CUDA_KEEP_LIST``),
-off until it is timed on a GPU; it runs on the CPU too (tests)."""
+off until it is timed on a GPU; it runs on the CPU too (tests). Also the sizing of the CUDA hash grids."""
 
 from __future__ import annotations
 
@@ -9,14 +9,29 @@ import math
 import numpy as np
 import warp as wp
 
+from .kernels.diff_self_collision import candidate_pairs_kernel
 from .kernels.self_collision import to_float32_kernel
-from .kernels.self_collision_list import (BOX_BLOCK, displacement_box_kernel, list_pairs_kernel, listed_push_kernel,
-                                          stale_kernel)
+from .kernels.self_collision_list import BOX_BLOCK, displacement_box_kernel, listed_push_kernel, stale_kernel
 
 # Listed neighbours per mass; a mass with more queries the build's hash grid every step instead. At the CS184 ratio
 # of thickness to spacing a flat cloth has its four nearest grid neighbours within reach + skin (1.5 * 0.019 against
 # a spacing of 0.0204), the crumpled small selfCollision cloth of the tests at most 7.
 LIST_PAIRS = 32
+
+
+def spanning_hash_grid(solver, cell_width: float) -> wp.HashGrid:
+    """A hash grid of cells ``cell_width`` wide with room for the solver's masses, spanning its cloth.
+
+    The grid wraps around every ``cells`` cells, so it must span the cloth: with too few, distant parts of a large
+    cloth share cells (at 1024 x 1024, 48 cells gave ~120 times the candidates and a 9.8 ms step on an H100).
+    Capped at 256^3 cells (134 MB of cell bounds, cleared at each build).
+    """
+    cloth = solver.scene.cloth
+    span = max(cloth.width, cloth.height) / cell_width
+    cells = int(min(256, max(32, math.ceil(span) + 2)))
+    grid = wp.HashGrid(cells, cells, cells, device=solver.device)
+    grid.reserve(solver.copies * solver.num_points)
+    return grid
 
 
 class ParallelListStage:
@@ -29,6 +44,10 @@ class ParallelListStage:
     Args:
         solver: the :class:`~warpcloth.solver.Solver`.
         skin: of the reach, as ``warpcloth.self_collision.SKIN``.
+
+    Attributes:
+        found: (K * N,) int32: the neighbours each mass found at the last build (more than ``LIST_PAIRS``: it
+            queries the grid each step); ``most_found``: their largest count over all builds.
     """
 
     def __init__(self, solver, skin: float):
@@ -42,23 +61,19 @@ class ParallelListStage:
         self.skin = dtype(skin * reach)
         # A hair more than reach + skin, so that rounding never loses a pair the bound promises.
         self.radius = dtype((reach + skin * reach) * (1.0 + 1e-5))
-        # Cells twice the radius wide (a query spans at most 2 x 2 x 2), spanning the cloth as the per-step hash
-        # grid's do (warpcloth/self_collision.py), at most 256^3.
-        span = max(scene.cloth.width, scene.cloth.height) / (2.0 * float(self.radius))
-        cells = int(min(256, max(32, math.ceil(span) + 2)))
-        self.grid = wp.HashGrid(cells, cells, cells, device=dev)
-        self.grid.reserve(self.dim)
+        self.grid = spanning_hash_grid(solver, 2.0 * float(self.radius))  # a query spans at most 2 x 2 x 2 cells
         self.points32 = wp.empty(self.dim, dtype=wp.vec3, device=dev)
         # NaN until the first build: no displacement bounds the box, so the first check finds the list stale.
         self.x_built = wp.array(np.full((self.dim, 3), np.nan), dtype=solver.vec3, device=dev)
         self.pairs = wp.zeros((self.dim, LIST_PAIRS), dtype=wp.int32, device=dev)
         self.found = wp.zeros(self.dim, dtype=wp.int32, device=dev)
+        self.most_found = wp.zeros(1, dtype=wp.int32, device=dev)
         self.box = wp.array(np.array([[np.inf] * 3, [-np.inf] * 3]), dtype=solver.vec3, device=dev)
         self.stale = wp.ones(1, dtype=wp.int32, device=dev)
         self.builds = 0  # counted on the host: launches made directly (a graph replay is not counted)
         self._box_threads = -(-self.dim // BOX_BLOCK) * BOX_BLOCK
         self._to32 = to_float32_kernel(dtype)
-        self._list = list_pairs_kernel(dtype, LIST_PAIRS)
+        self._list = candidate_pairs_kernel(dtype, LIST_PAIRS)
         self._moved = displacement_box_kernel(dtype)
         self._check = stale_kernel(dtype)
         self._push = listed_push_kernel(dtype, LIST_PAIRS)
@@ -70,7 +85,8 @@ class ParallelListStage:
         self.grid.build(self.points32, 2.0 * float(self.radius))
         wp.launch(self._list, self.dim, device=dev,
                   inputs=[self.n, self.grid.id, self.pinned, self.radius, self.points32, x],
-                  outputs=[self.pairs, self.found, self.x_built])
+                  outputs=[self.pairs, self.found, self.most_found])
+        wp.copy(self.x_built, x)
 
     def __call__(self, mat, last, src, dst) -> None:
         dev = self.grid.device

@@ -26,7 +26,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.launch import CachedLaunch
-from .parallel_list import ParallelListStage
+from .parallel_list import ParallelListStage, spanning_hash_grid
 from .kernels.neighbour_list import (
     FLAT_SLOTS,
     build_list_kernel,
@@ -85,14 +85,7 @@ def _hash_grid_stage(solver) -> Callable:
     reach = 2.0 * scene.cloth.thickness
     collide_self = self_collision_kernel(dtype)
     to32 = to_float32_kernel(dtype)
-    # Cells twice the reach wide: a query of radius `reach` then spans at most 2 x 2 x 2 cells. The grid wraps
-    # around every `cells` cells, so it must span the cloth: with too few, distant parts of a large cloth share
-    # cells (at 1024 x 1024, 48 cells gave ~120 times the candidates and a 9.8 ms step on an H100). Capped at
-    # 256^3 cells (134 MB of cell bounds, cleared at each build).
-    span = max(scene.cloth.width, scene.cloth.height) / (2.0 * reach)
-    cells = int(min(256, max(32, math.ceil(span) + 2)))
-    grid = wp.HashGrid(cells, cells, cells, device=dev)
-    grid.reserve(dim)
+    grid = spanning_hash_grid(solver, 2.0 * reach)  # a query of radius `reach` spans at most 2 x 2 x 2 cells
     points32 = wp.empty(dim, dtype=wp.vec3, device=dev) if dtype != wp.float32 else None
 
     def run_self_collision(mat, last, src, dst) -> None:

@@ -50,13 +50,14 @@ class Simulator:
         check_precision(scene, precision, self.solver.grid.rest_positions)
         self.device = self.solver.device
         self.material = self.solver.material(**_material_values(scene, variants or {}))
-        # A one-launch step cannot write over its input (Solver.step): its steps alternate between two states.
-        # Other steps write back into the one state (the CPU's recorded launches then keep their arguments).
+        # A step that cannot write over its input (Solver.steps_in_place) alternates between two states, and needs
+        # no scratch. Other steps write back into the one state (the CPU's recorded launches then keep their
+        # arguments).
         self._states = [self.solver.initial_state()]
-        if len(self.solver.stage_names) == 1:
+        if not self.solver.steps_in_place:
             self._states.append(self.solver.new_state())
         self._current = 0
-        self._scratch = self.solver.scratch()
+        self._scratch = self.solver.scratch() if self.solver.steps_in_place else []
         self.frame = 0  # frames completed
         self.steps = 0  # substeps completed
         self._use_graph = True if graph is None else graph

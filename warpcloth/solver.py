@@ -174,9 +174,16 @@ class Solver:
         sphere = (vec3(*s.sphere.origin), dt(s.sphere.radius)) if s.sphere is not None else (zero, dt(0.0))
         return plane, sphere
 
+    @property
+    def steps_in_place(self) -> bool:
+        """Whether :meth:`step` can write its result over its input without a copy: the last stage reads only the
+        scratch. A one-launch step cannot (its threads read their neighbours' input); callers that alternate two
+        states avoid the copy."""
+        return len(self._stages) > 1
+
     def scratch(self, requires_grad: bool = False) -> list[State]:
         """Intermediate states between the stages of one step (one fewer than the stages; one for a one-launch
-        step, which cannot write over its own input: see :meth:`step`)."""
+        step, to step in place through: see :meth:`step`)."""
         return [self.new_state(requires_grad) for _ in range(max(len(self._stages) - 1, 1))]
 
     def _build_stages(self, structural: bool, shearing: bool, bending: bool) -> list[tuple[str, Callable]]:
@@ -261,12 +268,11 @@ class Solver:
     def step(self, material: Material, state_in: State, state_out: State, scratch: list[State]) -> None:
         """One substep from ``state_in`` to ``state_out`` through the ``scratch`` intermediates.
 
-        ``state_out`` may be ``state_in`` (the last stage reads only the scratch; a one-launch step, whose threads
-        read their neighbours' input, then writes the scratch and copies it back, which callers that alternate two
-        states avoid); a differentiable rollout passes fresh ``state_out`` and ``scratch`` arrays each step so the
-        tape keeps every intermediate.
+        ``state_out`` may be ``state_in`` (without :attr:`steps_in_place`, the step writes the scratch and copies
+        it back); a differentiable rollout passes fresh ``state_out`` and ``scratch`` arrays each step so the tape
+        keeps every intermediate.
         """
-        if len(self._stages) == 1:
+        if not self.steps_in_place:
             run = self._stages[0][1]
             if state_out is not state_in:
                 run(material, state_in, state_in, state_out)

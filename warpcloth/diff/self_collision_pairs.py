@@ -46,6 +46,7 @@ class PairStage:
         self._thickness = self._dtype(scene.cloth.thickness)
         self._inv_substeps = self._dtype(1.0 / scene.simulation.simulation_steps)
         reach = 2.0 * scene.cloth.thickness
+        self._reach = self._dtype(reach)
         # Cells twice the reach wide, as the one-pass stage: same grid, same query order, same sums.
         self._grid = wp.HashGrid(48, 48, 48, device=self._device)
         self._grid.reserve(self._dim)
@@ -105,7 +106,7 @@ class PairStage:
             points = self._points32
         self._grid.build(points, self._cell)
         wp.launch(self._list_pairs, self._dim, device=dev, record_tape=False,
-                  inputs=[self._n, self._grid.id, s.pinned, self._thickness, points, src.x],
+                  inputs=[self._n, self._grid.id, s.pinned, self._reach, points, src.x],
                   outputs=[lists.pairs, lists.found, self._most_found])
         wp.launch(self._push, self._dim, device=dev,
                   inputs=[self._n, s.pinned, self._thickness, self._inv_substeps, lists.pairs, lists.found,
