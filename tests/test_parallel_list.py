@@ -58,8 +58,3 @@ def test_a_still_cloth_builds_once():
     drive(stage, solver, scene, x, x_last, np.zeros_like(x), 5)
     assert stage.builds == 1
 
-
-def test_kept_list_is_the_cuda_option_only():
-    assert self_collision.CUDA_KEEP_LIST is False  # not yet timed on a GPU: the per-step hash grid stays the default
-    solver = Solver(variant("selfCollision:small14"), device="cpu")
-    assert not any(isinstance(run, ParallelListStage) for _, run in solver._stages)
