@@ -37,42 +37,52 @@ def grid_scene(base: Scene, points: int, self_collision: bool) -> Scene:
                            thickness=c.thickness * ratio).with_simulation(self_collision=self_collision)
 
 
-# warpcloth.grid_passes.CUDA_TILE_ROWS, CUDA_FAST_MATH, CUDA_STEP_REGION (None: two passes), CUDA_MAX_REGISTERS
-LAYOUT_KEYS = ("tile_rows", "fast_math", "step_region", "max_registers")
-LAYOUT_DEFAULTS = (0, False, None, None)
+# warpcloth.grid_passes.CUDA_TILE_ROWS, CUDA_FAST_MATH, CUDA_STEP_REGION (None: two passes), CUDA_MAX_REGISTERS,
+# CUDA_PATCH (None: the two passes in tiles of CUDA_TILE_ROWS rows)
+LAYOUT_KEYS = ("tile_rows", "fast_math", "step_region", "max_registers", "patch")
+LAYOUT_DEFAULTS = (0, False, None, None, None)
 
 
 def cuda_layout() -> dict:
     """The forward CUDA step's layout settings now in force (warpcloth/grid_passes.py)."""
     from warpcloth import grid_passes as g
 
-    region = g.CUDA_STEP_REGION
+    region, patch = g.CUDA_STEP_REGION, g.CUDA_PATCH
     return {"tile_rows": g.CUDA_TILE_ROWS, "fast_math": g.CUDA_FAST_MATH,
-            "step_region": list(region) if region else None, "max_registers": g.CUDA_MAX_REGISTERS}
+            "step_region": list(region) if region else None, "max_registers": g.CUDA_MAX_REGISTERS,
+            "patch": list(patch) if patch else None}
 
 
-def set_cuda_layout(tile_rows: int, fast_math: bool, step_region=None, max_registers=None) -> None:
+def set_cuda_layout(tile_rows: int, fast_math: bool, step_region=None, max_registers=None, patch=None) -> None:
     from warpcloth import grid_passes as g
 
     g.CUDA_TILE_ROWS, g.CUDA_FAST_MATH = int(tile_rows), bool(fast_math)
     g.CUDA_STEP_REGION = tuple(int(k) for k in step_region) if step_region else None
     g.CUDA_MAX_REGISTERS = int(max_registers) if max_registers else None
+    g.CUDA_PATCH = tuple(int(k) for k in patch) if patch else None
 
 
 def parse_layout(text: str) -> tuple:
-    """``"tile_rows,fast_math[,WxH[xM]|none[,registers]]"`` (e.g. ``4,true``, ``4,true,32x16``, ``4,true,32x32x4``
-    or ``4,true,none,64``) as a layout tuple."""
-    parts = [p.strip().lower() for p in text.split(",")]
-    region = tuple(int(k) for k in parts[2].split("x")) if len(parts) > 2 and parts[2] != "none" else None
-    registers = int(parts[3]) if len(parts) > 3 else None
-    return int(parts[0]), parts[1] == "true", region, registers
+    """``"tile_rows,fast_math[,WxH[xM]|none[,registers|none[,WxH[xM]]]]"`` as a layout tuple: after the first two,
+    the one-pass step's blocks, a register cap and the two passes' patch, e.g. ``4,true``, ``4,true,32x16``,
+    ``4,true,32x32x4``, ``4,true,none,64`` or ``4,true,none,none,32x8x2``."""
+    parts = [p.strip().lower() for p in text.split(",")] + ["none"] * 3
+
+    def shape(part):
+        return tuple(int(k) for k in part.split("x")) if part != "none" else None
+
+    registers = int(parts[3]) if parts[3] != "none" else None
+    return int(parts[0]), parts[1] == "true", shape(parts[2]), registers, shape(parts[4])
 
 
 def layout_label(layout: tuple) -> str:
-    tile_rows, fast_math, region, registers = layout
-    per_thread = f" masses, {region[2]} a thread" if region and len(region) > 2 else ""
-    passes = (f"one pass, blocks of {region[0]}x{region[1]}{per_thread}" if region
-              else f"two passes, tile_rows {tile_rows}")
+    tile_rows, fast_math, region, registers, patch = layout
+
+    def blocks(shape):
+        return f"{shape[0]}x{shape[1]}" + (f" masses, {shape[2]} a thread" if len(shape) > 2 else "")
+
+    passes = (f"one pass, blocks of {blocks(region)}" if region
+              else f"two passes, patches of {blocks(patch)}" if patch else f"two passes, tile_rows {tile_rows}")
     return f"{passes}, fast_math {fast_math}" + (f", at most {registers} registers" if registers else "")
 
 

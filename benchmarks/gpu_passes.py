@@ -16,11 +16,18 @@ import time
 
 import warp as wp
 
-from .common import (LAYOUT_KEYS, cuda_layout, gpu_name, grid_scene, layout_label, parse_layout,
+from .common import (LAYOUT_DEFAULTS, LAYOUT_KEYS, cuda_layout, gpu_name, grid_scene, layout_label, parse_layout,
                      set_cuda_layout, shipped_scene)
 from .gpu_speed import FLOOR_BYTES_PER_MASS, copy_bandwidth
 
 REPEATS = 200
+# The shipped layout first (the in-run baseline), then register caps, the one-pass step and the patch layout.
+DEFAULT_LAYOUTS = ";".join([
+    "4,true", "4,true,none,64", "4,true,none,48",
+    "4,true,32x16", "4,true,32x32x4", "4,true,32x32x4,64", "4,true,32x16x2",
+    "4,true,none,none,64x4", "4,true,none,none,32x8", "4,true,none,none,32x16x2", "4,true,none,none,32x32x4",
+    "4,true,none,none,64x16x4", "4,true,none,64,32x32x4",
+])
 
 
 def stage_times(solver) -> dict[str, float]:
@@ -47,9 +54,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1024,2048")
     parser.add_argument("--cloths", default="plane")
-    parser.add_argument("--layouts", default="4,true;4,true,none,64;4,true,none,48;4,true,32x16;4,true,32x32x4;4,true,32x32x4,64;4,true,64x16x4;4,true,32x16x2",
-                        help="';'-separated tile_rows,fast_math[,WxH|none[,registers]] layouts to time (tile_rows 0: "
-                             "row-major; WxH: one pass in blocks of W x H threads; registers: a cap per thread)")
+    parser.add_argument("--layouts", default=DEFAULT_LAYOUTS,
+                        help="';'-separated tile_rows,fast_math[,WxH[xM]|none[,registers|none[,WxH[xM]]]] layouts to "
+                             "time (tile_rows 0: row-major; then the one-pass step's blocks, a register cap per "
+                             "thread and the two passes' patches: benchmarks/common.py parse_layout)")
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")
     parser.add_argument("--self-collision", action="store_true",
                         help="also time the stages of the step with self-collision (first layout only)")
@@ -70,7 +78,7 @@ def main(argv=None) -> int:
             scene = grid_scene(shipped_scene(cloth), points, self_collision=False)
             nbytes = points * points * FLOOR_BYTES_PER_MASS
             configs = [(True, layout, False) for layout in layouts]
-            configs += [(False, (0, False, None, None), False)] if args.staged else []
+            configs += [(False, LAYOUT_DEFAULTS, False)] if args.staged else []
             configs += [(True, layouts[0], True)] if args.self_collision else []
             for two_passes, layout, self_collision in configs:
                 set_cuda_layout(*layout)

@@ -97,16 +97,36 @@ def rest_length_func(dtype, uniform_rest: bool):
 
 
 @functools.cache
-def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: bool, sphere: bool):
+def position_func(dtype, flat: bool):
+    """``position(xs, j)``: the position ``j`` of ``xs``, an array or tile of vectors, or (``flat``) of their
+    coordinates, three a position (a block's patch staged as floats, see :func:`grid_verlet_kernel`)."""
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def coordinates(xs: Any, j: int):
+        return vec3(xs[3 * j], xs[3 * j + 1], xs[3 * j + 2])
+
+    @wp.func
+    def vector(xs: Any, j: int):
+        return xs[j]
+
+    return coordinates if flat else vector
+
+
+@functools.cache
+def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: bool, sphere: bool,
+                 flat: bool = False):
     """``advance(xs, c, stride, xi, vi, px, py, nw, nh, i, copy, ...) -> (x, v)``: one free mass's step, gravity and
     the springs of ``directions``, Verlet, then the plane and the sphere where set.
 
     ``xs`` holds the positions, mass (px, py) at ``c`` and its rows ``stride`` apart: the state array in global
-    memory (``c`` the mass's index, ``stride = nw``) or a block's tile of it in shared memory; ``i`` is the mass's
-    index in one copy (rest lengths), ``copy`` its copy (material).
+    memory (``c`` the mass's index, ``stride = nw``) or a block's tile of it in shared memory, of vectors or
+    (``flat``) of their coordinates; ``i`` is the mass's index in one copy (rest lengths), ``copy`` its copy
+    (material).
     """
     vec3 = vector_type(dtype)
     hooke = hooke_func(dtype)
+    position = position_func(dtype, flat)
     rest = rest_length_func(dtype, uniform_rest)
     resolve_colliders = colliders_func(dtype, plane, sphere)
 
@@ -125,9 +145,10 @@ def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: 
             dy = wp.static(DIRECTION_OFFSETS[directions[s]][1])
             kd = k * dtype(wp.static(KS_SCALES[directions[s]]))
             if in_grid(px + dx, py + dy, nw, nh):  # i anchors the spring towards (px+dx, py+dy)
-                f += hooke(xi, xs[c + dy * stride + dx], rest(rest_length, rest_uniform, d, i), kd)
+                f += hooke(xi, position(xs, c + dy * stride + dx), rest(rest_length, rest_uniform, d, i), kd)
             if in_grid(px - dx, py - dy, nw, nh):  # i is the far end of the spring anchored at (px-dx, py-dy)
-                f += hooke(xi, xs[c - dy * stride - dx], rest(rest_length, rest_uniform, d, i - dy * nw - dx), kd)
+                f += hooke(xi, position(xs, c - dy * stride - dx), rest(rest_length, rest_uniform, d, i - dy * nw - dx),
+                           kd)
         # Sum the small terms first: they are far below the scale of x (kernels/integrate.py).
         v = (dtype(1.0) - damping[copy]) * vi + f * (dt * dt / m)
         x = xi + v
@@ -140,10 +161,11 @@ def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: 
 
 
 @functools.cache
-def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool):
+def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool = False):
     """``provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned) -> delta``: the mean
     correction of a free mass's over-stretched springs (zero if none), positions read as in :func:`advance_func`."""
     vec3 = vector_type(dtype)
+    position = position_func(dtype, flat)
     share_of = share_func(dtype)
     rest = rest_length_func(dtype, uniform_rest)
     is_pinned = pinned_func(has_pins)
@@ -163,7 +185,7 @@ def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool):
                     anchor = i
                     if s < 0:
                         anchor = j
-                    e = xs[c + s * (dy * stride + dx)] - xi
+                    e = position(xs, c + s * (dy * stride + dx)) - xi
                     limit = dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor)
                     # Most springs are not over-stretched: rule them out without a square root (0.99: a rounding
                     # margin, the exact test follows).
@@ -179,22 +201,154 @@ def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool):
     return provot_mean
 
 
+# The patch layout (``patch=(width, rows[, per_thread])``): each CUDA block updates ``width x rows`` masses and first
+# copies the positions their stencil reads into shared memory, ``rows + 2 * PATCH_PAD_Y`` rows of
+# ``width + 2 * PATCH_PAD_X`` masses, as floats in one coalesced tile load (16-byte loads where the patch lies inside
+# the grid: its left edge on a multiple of four masses, so the pad is four masses across where the stencil needs
+# two). The stencil's thirteen positions then come from shared memory instead of the L1 cache, whose requests for a
+# warp's 12-byte vectors span three or four lines each. The arithmetic is the same funcs', so the results are the
+# row-major passes' bit for bit.
+PATCH_PAD_X = 4
+PATCH_PAD_Y = 2
+
+
+def patch_block(patch: tuple[int, ...]) -> tuple[int, int, int]:
+    """``(block_dim, staged_rows, staged_width)`` of the patch layout's blocks over ``patch`` masses."""
+    width, rows, per_thread = (*patch, 1)[:3]
+    if width % 4 or width < 4:
+        raise ValueError(f"a patch's width must be a multiple of 4 masses (aligned loads), got {patch}")
+    if per_thread < 1 or rows % per_thread:
+        raise ValueError(f"a patch's rows ({rows}) must be a multiple of its masses per thread ({per_thread})")
+    return width * rows // per_thread, rows + 2 * PATCH_PAD_Y, width + 2 * PATCH_PAD_X
+
+
+def blocks_launch_size(nw: int, nh: int, copies: int, block: int, out_w: int, out_h: int) -> tuple[int, int, int]:
+    """``(threads, tiles_x, tiles_per_copy)`` of a launch whose blocks of ``block`` threads write ``out_w x out_h``
+    masses each, over ``copies`` grids."""
+    tiles_x = -(-nw // out_w)
+    tiles_per_copy = tiles_x * -(-nh // out_h)
+    return copies * tiles_per_copy * block, tiles_x, tiles_per_copy
+
+
+def patch_launch_size(nw: int, nh: int, copies: int, patch: tuple[int, ...]) -> tuple[int, int, int]:
+    """``(threads, tiles_x, tiles_per_copy)`` of a launch in the patch layout."""
+    return blocks_launch_size(nw, nh, copies, patch_block(patch)[0], patch[0], patch[1])
+
+
+@functools.cache
+def patch_masses_func(dtype, patch: tuple[int, ...], batched: bool):
+    """``stage(tid, nw, nh, tiles_x, tiles_per_copy, x_rows) -> (xs, copy, px, py, x0, y0)``: a block's patch of
+    positions in shared memory (as floats, ``xs``), its copy, the grid column and first row of the thread's masses
+    (the others ``rows / per_thread`` apart) and the patch's corner in grid coordinates. ``x_rows`` is the state's positions as (copies * nh, 3 * nw) floats. Every thread of
+    the block must call it (the load ends in a barrier)."""
+    block, staged_rows, staged_w = patch_block(patch)
+    width, rows = patch[0], patch[1]
+
+    @wp.func
+    def stage(tid: int, nw: int, nh: int, tiles_x: int, tiles_per_copy: int, x_rows: wp.array2d(dtype=dtype)):
+        tile = tid // wp.static(block)
+        lane = tid - tile * wp.static(block)
+        copy = int(0)
+        if wp.static(batched):
+            copy = tile // tiles_per_copy
+            tile = tile - copy * tiles_per_copy
+        ty = tile // tiles_x
+        tx = tile - ty * tiles_x
+        # Clamped at the grid's first row and column: the patch still covers the stencil there (it is wider than
+        # the stencil needs), and a tile load reads nothing before its offset.
+        x0 = wp.max(tx * wp.static(width) - wp.static(PATCH_PAD_X), 0)
+        y0 = wp.max(ty * wp.static(rows) - wp.static(PATCH_PAD_Y), 0)
+        # Rows past a copy's last read the next copy's (or zeros past the array's end): the stencil never reads them.
+        staged = wp.tile_load(x_rows, shape=(wp.static(staged_rows), wp.static(3 * staged_w)),
+                              offset=(copy * nh + y0, 3 * x0), storage="shared")
+        xs = wp.tile_reshape(staged, shape=(wp.static(staged_rows * 3 * staged_w),))
+        band = lane // wp.static(width)  # the thread's first row in the tile; its column is the same for each mass
+        return xs, copy, tx * wp.static(width) + lane - band * wp.static(width), ty * wp.static(rows) + band, x0, y0
+
+    return stage
+
+
+@functools.cache
+def verlet_mass_func(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
+                     sphere: bool, flat: bool):
+    """``verlet_mass(xs, c, stride, px, py, nw, nh, copy, ...)``: the Verlet pass at mass (px, py) of ``copy``, its
+    position read from ``xs`` at ``c`` (as :func:`advance_func` reads them); writes its x and v."""
+    vec3 = vector_type(dtype)
+    is_pinned = pinned_func(has_pins)
+    position = position_func(dtype, flat)
+    advance = advance_func(dtype, directions, uniform_rest, plane, sphere, flat)
+
+    @wp.func
+    def verlet_mass(xs: Any, c: int, stride: int, px: int, py: int, nw: int, nh: int, copy: int,
+                    rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32),
+                    ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype), mass: wp.array(dtype=dtype),
+                    gravity: vec3, dt: dtype, plane_point: vec3, plane_normal: vec3, plane_offset: dtype,
+                    plane_friction: wp.array(dtype=dtype), sphere_origin: vec3, sphere_radius: dtype,
+                    sphere_friction: wp.array(dtype=dtype), v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3),
+                    v_out: wp.array(dtype=vec3)):
+        i = py * nw + px
+        m_index = copy * nw * nh + i
+        xi = position(xs, c)
+        if is_pinned(pinned, i) != 0:
+            x_out[m_index] = xi
+            v_out[m_index] = vec3(dtype(0.0))
+            return
+        x, v = advance(xs, c, stride, xi, v_in[m_index], px, py, nw, nh, i, copy, rest_length, rest_uniform, ks,
+                       damping, mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
+                       sphere_origin, sphere_radius, sphere_friction)
+        x_out[m_index] = x
+        v_out[m_index] = v
+
+    return verlet_mass
+
+
+@functools.cache
+def provot_mass_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool):
+    """``provot_mass(xs, c, stride, px, py, nw, nh, copy, rest_length, rest_uniform, pinned, v_in, x_out, v_out)``:
+    the Provot pass at mass (px, py) of ``copy``, positions read as in :func:`verlet_mass_func`."""
+    is_pinned = pinned_func(has_pins)
+    position = position_func(dtype, flat)
+    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins, flat)
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def provot_mass(xs: Any, c: int, stride: int, px: int, py: int, nw: int, nh: int, copy: int,
+                    rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32),
+                    v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
+        i = py * nw + px
+        m_index = copy * nw * nh + i
+        xi = position(xs, c)
+        vi = v_in[m_index]
+        if is_pinned(pinned, i) == 0:
+            delta = provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+            xi = xi + delta
+            vi = vi + delta
+        x_out[m_index] = xi
+        v_out[m_index] = vi
+
+    return provot_mass
+
+
 @functools.cache
 def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
                        sphere: bool, batched: bool = True, tile_rows: int = 0, fast_math: bool = False,
-                       max_registers: int | None = None):
+                       max_registers: int | None = None, patch: tuple[int, ...] | None = None):
     """Kernel: gravity and the springs of the enabled ``directions``, Verlet, then the plane and the sphere (CS184's
-    order) where ``plane``/``sphere`` are set; over the masses of all copies, launched as :func:`launch_size` says.
+    order) where ``plane``/``sphere`` are set; over the masses of all copies, launched as :func:`launch_size` says
+    (:func:`patch_launch_size` with ``patch``).
 
     ``batched``: several copies (a division per thread finds the copy); ``fast_math``: CUDA's approximate square
     roots and divisions (a few ulp in the float32 spring forces; no effect on the CPU or in float64);
     ``max_registers``: a cap on CUDA registers per thread (more threads resident per SM; the compiler's choice if
-    None), see the register note above :func:`grid_step_kernel`.
+    None), see the register note above :func:`grid_step_kernel`; ``patch``: the patch layout (above), in place of
+    ``tile_rows``.
     """
     vec3 = vector_type(dtype)
-    is_pinned = pinned_func(has_pins)
     mass_of = mass_of_thread_func(tile_rows, batched)
-    advance = advance_func(dtype, directions, uniform_rest, plane, sphere)
+    verlet_mass = verlet_mass_func(dtype, directions, uniform_rest, has_pins, plane, sphere, patch is not None)
+    stage = patch_masses_func(dtype, patch, batched) if patch else None
+    width, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
+    staged_w = width + 2 * PATCH_PAD_X
 
     @wp.kernel(module="unique", module_options={"fast_math": fast_math}, cuda_max_registers=max_registers)
     def grid_verlet(
@@ -219,44 +373,52 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
         sphere_origin: vec3,
         sphere_radius: dtype,
         sphere_friction: wp.array(dtype=dtype),
-        # State in:
+        # State in (x twice: as vectors, and as rows of floats for the patch layout's staging):
         x_in: wp.array(dtype=vec3),
+        x_rows: wp.array2d(dtype=dtype),
         v_in: wp.array(dtype=vec3),
         # Out:
         x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
     ):
-        copy, px, py = mass_of(wp.tid(), nw, nh, tiles_x, tiles_per_copy)
-        if wp.static(tile_rows != 0):  # only tiles overhang the grid; a row-major launch has one thread a mass
-            if px >= nw or py >= nh:
-                return
-        i = py * nw + px
-        m_index = copy * nw * nh + i
-        xi = x_in[m_index]
-        if is_pinned(pinned, i) != 0:
-            x_out[m_index] = xi
-            v_out[m_index] = vec3(dtype(0.0))
-            return
-        x, v = advance(x_in, m_index, nw, xi, v_in[m_index], px, py, nw, nh, i, copy, rest_length, rest_uniform, ks,
-                       damping, mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
-                       sphere_origin, sphere_radius, sphere_friction)
-        x_out[m_index] = x
-        v_out[m_index] = v
+        if wp.static(patch is None):
+            copy, px, py = mass_of(wp.tid(), nw, nh, tiles_x, tiles_per_copy)
+            if wp.static(tile_rows != 0):  # only tiles overhang the grid; a row-major launch has one thread a mass
+                if px >= nw or py >= nh:
+                    return
+            verlet_mass(x_in, copy * nw * nh + py * nw + px, nw, px, py, nw, nh, copy, rest_length, rest_uniform,
+                        pinned, ks, damping, mass, gravity, dt, plane_point, plane_normal, plane_offset,
+                        plane_friction, sphere_origin, sphere_radius, sphere_friction, v_in, x_out, v_out)
+        else:
+            xs, copy, px, first_row, x0, y0 = stage(wp.tid(), nw, nh, tiles_x, tiles_per_copy, x_rows)
+            # A while loop, which Warp does not unroll (see the one-pass step's masses per thread).
+            m = int(0)
+            while m < wp.static(per_thread):
+                py = first_row + m * wp.static(rows // per_thread)
+                if px < nw and py < nh:
+                    verlet_mass(xs, (py - y0) * wp.static(staged_w) + px - x0, wp.static(staged_w), px, py, nw, nh,
+                                copy, rest_length, rest_uniform, pinned, ks, damping, mass, gravity, dt,
+                                plane_point, plane_normal, plane_offset, plane_friction, sphere_origin, sphere_radius,
+                                sphere_friction, v_in, x_out, v_out)
+                m += 1
 
     return grid_verlet
 
 
 @functools.cache
 def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool = True, tile_rows: int = 0,
-                       fast_math: bool = False, max_registers: int | None = None):
+                       fast_math: bool = False, max_registers: int | None = None,
+                       patch: tuple[int, ...] | None = None):
     """Kernel: Provot's constraint on every spring (enabled or not), each free mass moved by the mean correction.
 
     Arguments as for :func:`grid_verlet_kernel`.
     """
     vec3 = vector_type(dtype)
-    is_pinned = pinned_func(has_pins)
     mass_of = mass_of_thread_func(tile_rows, batched)
-    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins)
+    provot_mass = provot_mass_func(dtype, uniform_rest, has_pins, patch is not None)
+    stage = patch_masses_func(dtype, patch, batched) if patch else None
+    width, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
+    staged_w = width + 2 * PATCH_PAD_X
 
     @wp.kernel(module="unique", module_options={"fast_math": fast_math}, cuda_max_registers=max_registers)
     def grid_provot(
@@ -268,27 +430,30 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
         rest_length: wp.array2d(dtype=dtype),
         rest_uniform: vec6(dtype),
         pinned: wp.array(dtype=wp.int32),
-        # State in:
+        # State in (x as in grid_verlet):
         x_in: wp.array(dtype=vec3),
+        x_rows: wp.array2d(dtype=dtype),
         v_in: wp.array(dtype=vec3),
         # Out:
         x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
     ):
-        copy, px, py = mass_of(wp.tid(), nw, nh, tiles_x, tiles_per_copy)
-        if wp.static(tile_rows != 0):  # only tiles overhang the grid; a row-major launch has one thread a mass
-            if px >= nw or py >= nh:
-                return
-        i = py * nw + px
-        m_index = copy * nw * nh + i
-        xi = x_in[m_index]
-        vi = v_in[m_index]
-        if is_pinned(pinned, i) == 0:
-            delta = provot_mean(x_in, m_index, nw, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
-            xi = xi + delta
-            vi = vi + delta
-        x_out[m_index] = xi
-        v_out[m_index] = vi
+        if wp.static(patch is None):
+            copy, px, py = mass_of(wp.tid(), nw, nh, tiles_x, tiles_per_copy)
+            if wp.static(tile_rows != 0):  # only tiles overhang the grid; a row-major launch has one thread a mass
+                if px >= nw or py >= nh:
+                    return
+            provot_mass(x_in, copy * nw * nh + py * nw + px, nw, px, py, nw, nh, copy, rest_length, rest_uniform,
+                        pinned, v_in, x_out, v_out)
+        else:
+            xs, copy, px, first_row, x0, y0 = stage(wp.tid(), nw, nh, tiles_x, tiles_per_copy, x_rows)
+            m = int(0)
+            while m < wp.static(per_thread):
+                py = first_row + m * wp.static(rows // per_thread)
+                if px < nw and py < nh:
+                    provot_mass(xs, (py - y0) * wp.static(staged_w) + px - x0, wp.static(staged_w), px, py, nw, nh,
+                                copy, rest_length, rest_uniform, pinned, v_in, x_out, v_out)
+                m += 1
 
     return grid_provot
 
@@ -310,9 +475,7 @@ def step_block(region: tuple[int, ...]) -> tuple[int, int, int, int]:
 def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, ...]) -> tuple[int, int, int]:
     """``(threads, tiles_x, tiles_per_copy)`` of a one-pass step launch over ``copies`` grids."""
     block, out_w, out_h, _ = step_block(region)
-    tiles_x = -(-nw // out_w)
-    tiles_per_copy = tiles_x * -(-nh // out_h)
-    return copies * tiles_per_copy * block, tiles_x, tiles_per_copy
+    return blocks_launch_size(nw, nh, copies, block, out_w, out_h)
 
 
 # Register note: registers per thread as ptxas (CUDA 13.0, sm_90) allots them to the float32 fast-math kernels of a
@@ -382,8 +545,9 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
         sphere_origin: vec3,
         sphere_radius: dtype,
         sphere_friction: wp.array(dtype=dtype),
-        # State in:
+        # State in (x_rows: x as rows of floats, which only the patch layout of the two passes reads):
         x_in: wp.array(dtype=vec3),
+        x_rows: wp.array2d(dtype=dtype),
         v_in: wp.array(dtype=vec3),
         # Out:
         x_out: wp.array(dtype=vec3),

@@ -12,7 +12,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.grid_step import (TILE, grid_provot_kernel, grid_step_kernel, grid_verlet_kernel, launch_size,
-                                step_block, step_launch_size, vec6)
+                                patch_block, patch_launch_size, step_block, step_launch_size, vec6)
 from .kernels.integrate import enabled_directions
 from .kernels.launch import PlainLaunch
 
@@ -38,6 +38,9 @@ CUDA_FAST_MATH = True
 # form is kept for the benchmark's layout search (the registers it takes are the suspect, see the register note in
 # kernels/grid_step.py; not profiled).
 CUDA_STEP_REGION: tuple[int, ...] | None = None
+# The two passes' patch layout, (width, rows[, masses per thread]) per block, or None for CUDA_TILE_ROWS
+# (kernels/grid_step.py: each block stages the positions its stencil reads in shared memory). Not yet timed on a GPU.
+CUDA_PATCH: tuple[int, ...] | None = None
 # A cap on registers per thread for the forward CUDA kernels, or None for the compiler's choice (the register note
 # in kernels/grid_step.py: what they take uncapped and what a cap spills). Not yet timed on a GPU, so not capped.
 CUDA_MAX_REGISTERS: int | None = None
@@ -70,6 +73,8 @@ class GridPasses:
             per_thread)`` with each thread taking ``per_thread`` masses of a column; used where ``collide`` is set (no
             self-collision between the passes); ``None``: ``CUDA_STEP_REGION`` for the forward CUDA solver (and on
             the CPU with ``wp.config.enable_cpu_blocks``), two passes otherwise; ``False``: two passes.
+        patch: ``(width, rows[, per_thread])`` masses per block of the two passes' patch layout, in place of
+            ``tile_rows``; ``None``: ``CUDA_PATCH`` for the forward CUDA solver, none otherwise; ``False``: none.
 
     Attributes:
         one_pass: the step is the single launch ``run_step`` (named ``step_name``), not ``run_verlet`` then
@@ -78,7 +83,7 @@ class GridPasses:
 
     def __init__(self, solver, structural: bool, shearing: bool, bending: bool, collide: bool,
                  tile_rows: int | None = None, fast_math: bool | None = None,
-                 step_region: tuple[int, ...] | bool | None = None):
+                 step_region: tuple[int, ...] | bool | None = None, patch: tuple[int, ...] | bool | None = None):
         g, s, dtype, dev = solver.grid, solver.scene, solver.dtype, solver.device
         self.solver = solver
         uniform = uniform_rest_lengths(g.rest_length, g.has_spring)
@@ -91,16 +96,24 @@ class GridPasses:
         forward_cuda = dev.is_cuda and not solver.differentiable
         self.tile_rows = (CUDA_TILE_ROWS if forward_cuda else 0) if tile_rows is None else tile_rows
         self.fast_math = (CUDA_FAST_MATH and forward_cuda) if fast_math is None else fast_math
-        dim, self.tiles_x, self.tiles_per_copy = launch_size(g.nw, g.nh, solver.copies, self.tile_rows)
+        self.patch = (CUDA_PATCH if forward_cuda else None) if patch is None else (patch or None)
+        if self.patch:
+            self.patch = tuple(int(k) for k in self.patch)
+            dim, self.tiles_x, self.tiles_per_copy = patch_launch_size(g.nw, g.nh, solver.copies, self.patch)
+            block = patch_block(self.patch)[0]
+        else:
+            dim, self.tiles_x, self.tiles_per_copy = launch_size(g.nw, g.nh, solver.copies, self.tile_rows)
+            block = TILE
         directions = enabled_directions(structural, shearing, bending)
         self.max_registers = CUDA_MAX_REGISTERS if forward_cuda else None
         layout = dict(batched=solver.copies > 1, tile_rows=self.tile_rows, fast_math=self.fast_math,
-                      max_registers=self.max_registers)
+                      max_registers=self.max_registers, patch=self.patch)
         self._verlet = PlainLaunch(
             grid_verlet_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere, **layout),
-            dim, dev, block_dim=TILE)
+            dim, dev, block_dim=block)
         self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **layout), dim, dev,
-                                   block_dim=TILE)
+                                   block_dim=block)
+        self._rows = {}
         self._plane_args, self._sphere_args = solver.collider_arguments()
         self._dt = dtype(solver.dt)
 
@@ -127,7 +140,16 @@ class GridPasses:
         sv = self.solver
         return (sv.rest_length, self.rest_uniform, sv.pinned, mat.ks, mat.damping, mat.mass, sv.gravity, self._dt,
                 *self._plane_args, mat.plane_friction, *self._sphere_args, mat.sphere_friction,
-                src.x, src.v, dst.x, dst.v)
+                src.x, self.rows_of(src.x), src.v, dst.x, dst.v)
+
+    def rows_of(self, x: wp.array) -> wp.array:
+        """``x`` seen as (copies * nh, 3 * nw) floats, aliasing its memory (the patch layout's staging reads it)."""
+        key = (x.ptr, x.shape)
+        if key not in self._rows:
+            nw = self.solver.grid.nw
+            self._rows[key] = wp.array(ptr=x.ptr, dtype=x.dtype._wp_scalar_type_, shape=(x.shape[0] // nw, 3 * nw),
+                                       device=x.device, copy=False)
+        return self._rows[key]
 
     def run_verlet(self, mat, last, src, dst) -> None:
         g = self.solver.grid
@@ -136,7 +158,7 @@ class GridPasses:
     def run_provot(self, mat, last, src, dst) -> None:
         sv, g = self.solver, self.solver.grid
         self._provot(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, sv.rest_length, self.rest_uniform, sv.pinned,
-                     src.x, src.v, dst.x, dst.v)
+                     src.x, self.rows_of(src.x), src.v, dst.x, dst.v)
 
     def run_step(self, mat, last, src, dst) -> None:
         g = self.solver.grid
