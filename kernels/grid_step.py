@@ -236,13 +236,16 @@ def patch_launch_size(nw: int, nh: int, copies: int, patch: tuple[int, ...]) -> 
 
 
 @functools.cache
-def patch_masses_func(dtype, patch: tuple[int, ...], batched: bool):
-    """``stage(tid, nw, nh, tiles_x, tiles_per_copy, x_rows) -> (xs, copy, px, py, x0, y0)``: a block's patch of
-    positions in shared memory (as floats, ``xs``), its copy, the grid column and first row of the thread's masses
-    (the others ``rows / per_thread`` apart) and the patch's corner in grid coordinates. ``x_rows`` is the state's positions as (copies * nh, 3 * nw) floats. Every thread of
-    the block must call it (the load ends in a barrier)."""
-    block, staged_rows, staged_w = patch_block(patch)
-    width, rows = patch[0], patch[1]
+def stage_patch_func(dtype, block: int, out_w: int, out_h: int, pad_x: int, pad_y: int, batched: bool):
+    """``stage(tid, nw, nh, tiles_x, tiles_per_copy, x_rows) -> (xs, copy, tx, ty, lane, x0, y0)``: the old
+    positions around a block's tile of ``out_w x out_h`` masses, ``pad_x`` and ``pad_y`` more on each side, in
+    shared memory as floats (``xs``, three a mass, rows ``out_w + 2 * pad_x`` masses apart); the block's copy and
+    tile, the thread's lane in it, and the patch's corner in grid coordinates.
+
+    ``x_rows`` is the state's positions as (copies * nh, 3 * nw) floats. The load is 16-byte wide where the patch
+    lies inside the grid and its corner's column is a multiple of 4 (``out_w`` and ``pad_x`` multiples of 4). Every
+    thread of the block must call it (the load ends in a barrier)."""
+    staged_rows, staged_w = out_h + 2 * pad_y, out_w + 2 * pad_x
 
     @wp.func
     def stage(tid: int, nw: int, nh: int, tiles_x: int, tiles_per_copy: int, x_rows: wp.array2d(dtype=dtype)):
@@ -254,14 +257,31 @@ def patch_masses_func(dtype, patch: tuple[int, ...], batched: bool):
             tile = tile - copy * tiles_per_copy
         ty = tile // tiles_x
         tx = tile - ty * tiles_x
-        # Clamped at the grid's first row and column: the patch still covers the stencil there (it is wider than
-        # the stencil needs), and a tile load reads nothing before its offset.
-        x0 = wp.max(tx * wp.static(width) - wp.static(PATCH_PAD_X), 0)
-        y0 = wp.max(ty * wp.static(rows) - wp.static(PATCH_PAD_Y), 0)
+        # Clamped at the grid's first row and column: the patch is as wide as the stencil needs beyond the tile on
+        # both sides, so there it covers what the stencil reads, and a tile load reads nothing before its offset.
+        x0 = wp.max(tx * wp.static(out_w) - wp.static(pad_x), 0)
+        y0 = wp.max(ty * wp.static(out_h) - wp.static(pad_y), 0)
         # Rows past a copy's last read the next copy's (or zeros past the array's end): the stencil never reads them.
         staged = wp.tile_load(x_rows, shape=(wp.static(staged_rows), wp.static(3 * staged_w)),
                               offset=(copy * nh + y0, 3 * x0), storage="shared")
         xs = wp.tile_reshape(staged, shape=(wp.static(staged_rows * 3 * staged_w),))
+        return xs, copy, tx, ty, lane, x0, y0
+
+    return stage
+
+
+@functools.cache
+def patch_masses_func(dtype, patch: tuple[int, ...], batched: bool):
+    """``stage(tid, nw, nh, tiles_x, tiles_per_copy, x_rows) -> (xs, copy, px, py, x0, y0)``: a block's patch of
+    positions in the two passes' patch layout (:func:`stage_patch_func`), its copy, the grid column and first row of
+    the thread's masses (the others ``rows / per_thread`` apart) and the patch's corner."""
+    block = patch_block(patch)[0]
+    width, rows = patch[0], patch[1]
+    stage_patch = stage_patch_func(dtype, block, width, rows, PATCH_PAD_X, PATCH_PAD_Y, batched)
+
+    @wp.func
+    def stage(tid: int, nw: int, nh: int, tiles_x: int, tiles_per_copy: int, x_rows: wp.array2d(dtype=dtype)):
+        xs, copy, tx, ty, lane, x0, y0 = stage_patch(tid, nw, nh, tiles_x, tiles_per_copy, x_rows)
         band = lane // wp.static(width)  # the thread's first row in the tile; its column is the same for each mass
         return xs, copy, tx * wp.static(width) + lane - band * wp.static(width), ty * wp.static(rows) + band, x0, y0
 
@@ -458,23 +478,22 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
     return grid_provot
 
 
-def step_block(region: tuple[int, ...]) -> tuple[int, int, int, int]:
-    """``(block_dim, out_width, out_rows, staged)`` of the one-pass step's blocks over ``region = (width, rows)``
-    masses, or ``(width, rows, per_thread)`` with each thread advancing ``per_thread`` masses of a column: the
-    threads of a block, the masses each block writes, and the size of the shared tile of input positions it stages.
+def step_block(region: tuple[int, ...]) -> tuple[int, int, int]:
+    """``(block_dim, out_width, out_rows)`` of the one-pass step's blocks over ``region = (width, rows)`` masses, or
+    ``(width, rows, per_thread)`` with each thread advancing ``per_thread`` masses of a column: the threads of a
+    block and the masses each block writes.
     """
     width, rows, per_thread = (*region, 1)[:3]
     if width <= 2 * STEP_HALO or rows <= 2 * STEP_HALO:
         raise ValueError(f"a step region must be wider and taller than {2 * STEP_HALO} masses, got {region}")
     if per_thread < 1 or rows % per_thread:
         raise ValueError(f"a step region's rows ({rows}) must be a multiple of its masses per thread ({per_thread})")
-    staged = (width + 2 * STEP_HALO) * (rows + 2 * STEP_HALO)
-    return width * rows // per_thread, width - 2 * STEP_HALO, rows - 2 * STEP_HALO, staged
+    return width * rows // per_thread, width - 2 * STEP_HALO, rows - 2 * STEP_HALO
 
 
 def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, ...]) -> tuple[int, int, int]:
     """``(threads, tiles_x, tiles_per_copy)`` of a one-pass step launch over ``copies`` grids."""
-    block, out_w, out_h, _ = step_block(region)
+    block, out_w, out_h = step_block(region)
     return blocks_launch_size(nw, nh, copies, block, out_w, out_h)
 
 
@@ -503,7 +522,8 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
 
     Each CUDA block over ``region = (width, rows[, per_thread])`` masses (``width * rows / per_thread`` threads,
     :func:`step_block`, launched over :func:`step_launch_size` threads) stages the old positions of a
-    (width + 8) x (rows + 8) patch in shared memory, advances the (width x rows) masses inside it (a ring of two
+    (width + 4) x (rows + 4) patch in shared memory (:func:`stage_patch_func`; 16-byte loads for a width that is a
+    multiple of 4), advances the (width x rows) masses inside it (a ring of two
     around the masses it writes, which the neighbouring blocks advance too: the price of one pass; each thread takes
     ``per_thread`` masses of its column, so a larger patch, and a thinner ring for the masses written, fits the
     same threads), shares their new positions and displacements, and applies Provot to the (width - 4) x (rows - 4)
@@ -514,13 +534,14 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
     """
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
-    advance = advance_func(dtype, directions, uniform_rest, plane, sphere)
+    position = position_func(dtype, True)
+    advance = advance_func(dtype, directions, uniform_rest, plane, sphere, True)
     provot_mean = provot_mean_func(dtype, uniform_rest, has_pins)
-    block, out_w, out_h, staged = step_block(region)
+    block, out_w, out_h = step_block(region)
     width, rows, per_thread = (*region, 1)[:3]
-    staged_w = width + 2 * STEP_HALO
-    rounds = -(-staged // block)  # staging writes per thread
     halo = STEP_HALO
+    stage = stage_patch_func(dtype, block, out_w, out_h, 2 * halo, 2 * halo, batched)
+    staged_w = out_w + 4 * halo
 
     @wp.kernel(module="unique", module_options={"fast_math": fast_math}, cuda_max_registers=max_registers)
     def grid_step(
@@ -553,31 +574,12 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
         x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
     ):
-        tid = wp.tid()
-        tile = tid // wp.static(block)
-        lane = tid - tile * wp.static(block)
-        copy = int(0)
-        if wp.static(batched):
-            copy = tile // tiles_per_copy
-            tile = tile - copy * tiles_per_copy
-        ty = tile // tiles_x
-        tx = tile - ty * tiles_x
-        # The staged patch's corner, in grid coordinates.
-        ox = tx * wp.static(out_w) - wp.static(2 * halo)
-        oy = ty * wp.static(out_h) - wp.static(2 * halo)
+        # The old positions of the tile this block writes, four masses more on each side.
+        xs, copy, tx, ty, lane, x0, y0 = stage(wp.tid(), nw, nh, tiles_x, tiles_per_copy, x_rows)
         base = copy * nw * nh
-
-        # Stage the old positions (zero outside the grid, never read there). Each round every thread writes one
-        # element, a barrier following each write, so the tile has room for whole rounds.
-        old = wp.tile_empty(shape=(wp.static(rounds * block),), dtype=vec3, storage="shared")
-        for r in range(wp.static(rounds)):
-            k = lane + r * wp.static(block)
-            qy = k // wp.static(staged_w)
-            qx = k - qy * wp.static(staged_w)
-            value = vec3(dtype(0.0))
-            if k < wp.static(staged) and in_grid(ox + qx, oy + qy, nw, nh):
-                value = x_in[base + (oy + qy) * nw + ox + qx]
-            old[k] = value
+        # The corner of the region of masses the block advances, two masses around the tile it writes.
+        ox = tx * wp.static(out_w) - wp.static(halo)
+        oy = ty * wp.static(out_h) - wp.static(halo)
 
         # Advance the region's masses (from the staged positions; their own v from global memory), each thread
         # ``per_thread`` of them, one in each band of ``rows / per_thread`` rows; share x and v.
@@ -585,21 +587,21 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
         new_v = wp.tile_empty(shape=(wp.static(width * rows),), dtype=vec3, storage="shared")
         band = lane // wp.static(width)
         lx = lane - band * wp.static(width)
-        px = ox + halo + lx
+        px = ox + lx
         # While loops, which Warp does not unroll: unrolled, the masses' steps overlap and a thread takes 125
         # registers for two masses and 222 for four (ptxas, sm_90), against 95 for one.
         m = int(0)
         while m < wp.static(per_thread):
             ly = band + m * wp.static(rows // per_thread)
-            py = oy + halo + ly
+            py = oy + ly
             i = py * nw + px
             x = vec3(dtype(0.0))
             v = vec3(dtype(0.0))
             if in_grid(px, py, nw, nh):
-                c = (ly + halo) * wp.static(staged_w) + lx + halo
-                x = old[c]
+                c = (py - y0) * wp.static(staged_w) + px - x0
+                x = position(xs, c)
                 if is_pinned(pinned, i) == 0:
-                    x, v = advance(old, c, wp.static(staged_w), x, v_in[base + i], px, py, nw, nh, i, copy,
+                    x, v = advance(xs, c, wp.static(staged_w), x, v_in[base + i], px, py, nw, nh, i, copy,
                                    rest_length, rest_uniform, ks, damping, mass, gravity, dt, plane_point,
                                    plane_normal, plane_offset, plane_friction, sphere_origin, sphere_radius,
                                    sphere_friction)
@@ -612,7 +614,7 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
             m = int(0)
             while m < wp.static(per_thread):
                 ly = band + m * wp.static(rows // per_thread)
-                py = oy + halo + ly
+                py = oy + ly
                 if in_grid(px, py, nw, nh) and ly >= halo and ly < wp.static(rows - halo):
                     i = py * nw + px
                     k = ly * wp.static(width) + lx
