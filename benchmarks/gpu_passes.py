@@ -24,7 +24,7 @@ REPEATS = 200
 # The shipped layout first (the in-run baseline), then register caps, the one-pass step and the patch layout.
 DEFAULT_LAYOUTS = ";".join([
     "4,true", "4,true,none,64", "4,true,none,48",
-    "4,true,32x32x4", "4,true,32x16x2",
+    "4,true,32x32x4", "4,true,32x16x2", "4,true,36x36x4",
     "4,true,none,none,64x4", "4,true,none,none,32x8", "4,true,none,none,32x16x2", "4,true,none,none,32x32x4",
     "4,true,none,none,64x16x4", "4,true,none,64,32x8", "4,true,none,64,32x32x4", "4,true,none,64,64x16x4",
 ])
