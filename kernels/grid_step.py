@@ -498,13 +498,14 @@ def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, ...]) -> 
 
 
 # Register note: registers per thread as ptxas (CUDA 13.0, sm_90) allots them to the float32 fast-math kernels of a
-# flat cloth without pins, uncapped: the Verlet pass 40, the Provot pass 80, the one-pass step (blocks of 32 x 16)
-# 95, or 94 with each thread taking 2 or 4 masses of a column. An SM holds 65536 registers and 2048 threads, so only
-# 32 or fewer let every thread slot fill: the Provot pass runs at most 768 threads an SM (3 blocks of 256), the
-# one-pass step 512 (one block of 32 x 16; two blocks of 256 threads over 32 x 32 masses, 1568 masses written,
-# with 4 a thread), which may be why both are slow (see docs/benchmarks.md). ``max_registers`` caps them
+# flat cloth without pins, uncapped: the Verlet pass 40, the Provot pass 80 (the same in the patch layout with one
+# mass a thread, 107 with 2 or 4), the one-pass step 94 over 32 x 32 masses 4 a thread, 96 over 36 x 36, 125 over
+# 32 x 16 with one mass a thread (95 before it staged with a tile load). An SM holds 65536 registers and 2048
+# threads, so only 32 or fewer let every thread slot fill: the Provot pass runs at most 768 threads an SM (3 blocks
+# of 256), the one-pass step two blocks of 256 threads over 32 x 32 masses. On the H200 (docs/benchmarks.md, staged
+# a barrier per element then) the one-pass step was much slower than the two passes. ``max_registers`` caps them
 # (warpcloth.grid_passes.CUDA_MAX_REGISTERS), at the price of spills: capped at 64, Provot spills 40 bytes a thread
-# and the one-pass step 52; at 48, 128 and 116. Not yet timed on a GPU.
+# and the one-pass step 52 (counted before its tile-load staging); at 48, 128 and 116. Not yet timed on a GPU.
 
 
 # How far the stencil reaches (bending springs: two masses). Provot at a mass needs its neighbours' new positions,
