@@ -1,0 +1,91 @@
+"""The CUDA forms of the kernels that only a GPU runs, compiled here to sm_90 PTX (NVRTC ships in warp-lang; no GPU
+or driver is needed), and what their PTX must show.
+
+The CPU tests run the same Warp code, but some of it is CUDA-only: the tile load's 16-byte path, CUDA's fast math,
+the block reductions of the kept neighbour list. A kernel that fails to compile for CUDA, or a patch layout whose
+staging fell back to 4-byte loads, or whose stencil still reads global memory, fails here instead of on the first
+GPU call.
+"""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+import warp as wp
+
+from warpcloth.kernels.grid_step import (grid_provot_kernel, grid_step_kernel, grid_verlet_kernel, patch_block,
+                                         step_block)
+from warpcloth.kernels.integrate import enabled_directions
+from warpcloth.kernels.self_collision_list import BOX_BLOCK, displacement_box_kernel, listed_push_kernel, stale_kernel
+
+ALL_SPRINGS = enabled_directions(True, True, True)
+
+
+def forward_ptx(kernel, block_dim: int, tmp_path) -> str:
+    """The PTX of ``kernel``'s forward CUDA entry, compiled as a launch with ``block_dim`` threads would be."""
+    options = kernel.module.options
+    saved = dict(options)
+    options.update(block_dim=block_dim, enable_backward=False)
+    try:
+        wp.compile_aot_module(kernel.module, arch=90, module_dir=str(tmp_path), use_ptx=True)
+    finally:
+        options.clear()
+        options.update(saved)
+    (ptx,) = tmp_path.glob("*.ptx")
+    text = ptx.read_bytes().replace(b"\x00", b"").decode()
+    entries = re.split(r"\.visible \.entry ", text)[1:]
+    forward = [e for e in entries if "cuda_kernel_forward" in e.split("(")[0]]
+    assert len(forward) == 1, "expected one forward entry"
+    return forward[0]
+
+
+def count(ptx: str, instruction: str) -> int:
+    return len(re.findall(rf"\b{re.escape(instruction)}\b", ptx))
+
+
+@pytest.mark.parametrize("pass_name", ["verlet", "provot"])
+@pytest.mark.parametrize("patch", [(32, 8), (32, 16, 2)])
+def test_patch_layout_stages_with_16_byte_loads_and_reads_its_stencil_from_shared_memory(tmp_path, pass_name, patch):
+    if pass_name == "verlet":
+        kernel = grid_verlet_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, batched=False,
+                                    fast_math=True, patch=patch)
+    else:
+        kernel = grid_provot_kernel(wp.float32, True, False, batched=False, fast_math=True, patch=patch)
+    ptx = forward_ptx(kernel, patch_block(patch)[0], tmp_path)
+    assert count(ptx, "ld.global.v4.u32") > 0  # the tile load's vector path
+    assert count(ptx, "bar.sync") > 0
+    # The stencil: the mass and its 12 neighbours, three coordinates each, from the patch.
+    assert count(ptx, "ld.shared.f32") >= 13 * 3
+    # Global scalar loads left: the edge blocks' scalar fallback of the tile load (about one per round of the
+    # staged floats a thread copies, 6 or 7 here), the mass's own v and, in the Verlet pass, the material values
+    # (10 to 14 in all); reading the neighbours from global memory would take 39.
+    assert count(ptx, "ld.global.f32") < 20
+
+
+def test_shipped_two_passes_read_the_stencil_from_global_memory(tmp_path):
+    # The contrast the patch layout is for: in tiles of rows, every neighbour is three 4-byte global loads.
+    kernel = grid_verlet_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, batched=False, tile_rows=4,
+                                fast_math=True)
+    ptx = forward_ptx(kernel, 256, tmp_path)
+    assert count(ptx, "ld.global.f32") >= 13 * 3
+    assert count(ptx, "ld.shared.f32") == 0
+    assert count(ptx, "sqrt.approx.ftz.f32") == 12  # fast math: one approximate root a spring
+
+
+@pytest.mark.parametrize("region", [(36, 36, 4), (32, 16)])
+def test_one_pass_step_stages_with_16_byte_loads(tmp_path, region):
+    kernel = grid_step_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, batched=False, region=region,
+                              fast_math=True)
+    ptx = forward_ptx(kernel, step_block(region)[0], tmp_path)
+    assert count(ptx, "ld.global.v4.u32") > 0
+    assert count(ptx, "ld.shared.f32") >= 13 * 3
+
+
+@pytest.mark.parametrize("name", ["displacement_box", "stale", "listed_push"])
+def test_kept_list_kernels_compile_for_cuda(tmp_path, name):
+    kernel, block = {"displacement_box": (displacement_box_kernel(wp.float32), BOX_BLOCK),
+                     "stale": (stale_kernel(wp.float32), 1),
+                     "listed_push": (listed_push_kernel(wp.float32, 32), 256)}[name]
+    ptx = forward_ptx(kernel, block, tmp_path)
+    assert "ret;" in ptx
