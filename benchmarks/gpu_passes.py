@@ -50,6 +50,25 @@ def stage_times(solver) -> dict[str, float]:
     return times
 
 
+def profile_launches(args) -> int:
+    """Each pass of each layout launched twice, outside graphs, on the first cloth at the first size."""
+    from warpcloth.solver import Solver
+
+    points = int(args.sizes.split(",")[0])
+    scene = grid_scene(shipped_scene(args.cloths.split(",")[0]), points, self_collision=False)
+    for text in args.layouts.split(";"):
+        set_cuda_layout(*parse_layout(text))
+        solver = Solver(scene, device=args.device, grid_passes=True)
+        mat, state = solver.material(), solver.initial_state()
+        out = solver.new_state()
+        for _ in range(2):
+            for name in solver.stage_names:
+                solver.run_stage(name, mat, state, state, out)
+        wp.synchronize_device(solver.device)
+        print(f"  launched {' | '.join(solver.stage_names)} twice: {layout_label(parse_layout(text))}", flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1024,2048")
@@ -61,6 +80,10 @@ def main(argv=None) -> int:
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")
     parser.add_argument("--self-collision", action="store_true",
                         help="also time the stages of the step with self-collision (first layout only)")
+    parser.add_argument("--profile", action="store_true",
+                        help="only launch each pass of each layout twice at the first size, outside graphs, for a "
+                             "profiler (e.g. ncu -k regex:grid_ --set detailed python -m benchmarks.gpu_passes "
+                             "--profile); times nothing")
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--best", default=None, help="write the fastest layout at the first size as JSON here")
     args = parser.parse_args(argv)
@@ -69,6 +92,8 @@ def main(argv=None) -> int:
     from warpcloth.solver import Solver
 
     shipped_layout = cuda_layout()
+    if args.profile:
+        return profile_launches(args)
     bandwidth = copy_bandwidth(args.device)
     print(f"device: {gpu_name()} ({args.device}), warp {wp.__version__}; copy bandwidth {bandwidth:.0f} GB/s")
     layouts = [parse_layout(c) for c in args.layouts.split(";")]

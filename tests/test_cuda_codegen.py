@@ -10,6 +10,7 @@ GPU call.
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
 import warp as wp
@@ -35,8 +36,9 @@ def forward_ptx(kernel, block_dim: int, tmp_path) -> str:
     (ptx,) = tmp_path.glob("*.ptx")
     text = ptx.read_bytes().replace(b"\x00", b"").decode()
     entries = re.split(r"\.visible \.entry ", text)[1:]
-    forward = [e for e in entries if "cuda_kernel_forward" in e.split("(")[0]]
-    assert len(forward) == 1, "expected one forward entry"
+    name = re.sub(r"\W", "_", kernel.key)
+    forward = [e for e in entries if e.startswith(name) and "cuda_kernel_forward" in e.split("(")[0]]
+    assert len(forward) == 1, f"expected one forward entry for {name}"
     return forward[0]
 
 
@@ -89,3 +91,17 @@ def test_kept_list_kernels_compile_for_cuda(tmp_path, name):
                      "listed_push": (listed_push_kernel(wp.float32, 32), 256)}[name]
     ptx = forward_ptx(kernel, block, tmp_path)
     assert "ret;" in ptx
+
+
+def test_gather_benchmark_kernels_compile_for_cuda(tmp_path, monkeypatch):
+    # benchmarks/gpu_gather.py runs only on a GPU machine: its staged form must take the vector path there too.
+    # benchmarks/ is not installed with warpcloth: import it from the repository.
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1]))
+    from benchmarks.gpu_gather import floats_kernel, patch_kernel, vectors_kernel
+
+    ptx = {}
+    for k in (vectors_kernel, floats_kernel, patch_kernel):
+        (tmp_path / k.key).mkdir()
+        ptx[k.key] = forward_ptx(k, 256, tmp_path / k.key)
+    assert count(ptx[patch_kernel.key], "ld.global.v4.u32") > 0
+    assert count(ptx[vectors_kernel.key], "ld.shared.f32") == 0
