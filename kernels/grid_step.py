@@ -349,6 +349,13 @@ def provot_mass_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool):
     return provot_mass
 
 
+def differentiated_layout(tile_rows: int, fast_math: bool, patch) -> bool:
+    """Whether a pass in this layout is ever differentiated: only the row-major exact form is (the differentiable
+    solver's, warpcloth/grid_passes.py), so the others compile no adjoint (half the compile time, and no adjoint
+    tiles to fit in shared memory)."""
+    return tile_rows == 0 and not fast_math and patch is None
+
+
 @functools.cache
 def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
                        sphere: bool, batched: bool = True, tile_rows: int = 0, fast_math: bool = False,
@@ -366,11 +373,13 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
     vec3 = vector_type(dtype)
     mass_of = mass_of_thread_func(tile_rows, batched)
     verlet_mass = verlet_mass_func(dtype, directions, uniform_rest, has_pins, plane, sphere, patch is not None)
+    adjoint = differentiated_layout(tile_rows, fast_math, patch)
     stage = patch_masses_func(dtype, patch, batched) if patch else None
     width, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
     staged_w = width + 2 * PATCH_PAD_X
 
-    @wp.kernel(module="unique", module_options={"fast_math": fast_math}, cuda_max_registers=max_registers)
+    @wp.kernel(module="unique", module_options={"fast_math": fast_math, "enable_backward": adjoint},
+               cuda_max_registers=max_registers)
     def grid_verlet(
         # Model:
         nw: int,
@@ -436,11 +445,13 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
     vec3 = vector_type(dtype)
     mass_of = mass_of_thread_func(tile_rows, batched)
     provot_mass = provot_mass_func(dtype, uniform_rest, has_pins, patch is not None)
+    adjoint = differentiated_layout(tile_rows, fast_math, patch)
     stage = patch_masses_func(dtype, patch, batched) if patch else None
     width, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
     staged_w = width + 2 * PATCH_PAD_X
 
-    @wp.kernel(module="unique", module_options={"fast_math": fast_math}, cuda_max_registers=max_registers)
+    @wp.kernel(module="unique", module_options={"fast_math": fast_math, "enable_backward": adjoint},
+               cuda_max_registers=max_registers)
     def grid_provot(
         # Model:
         nw: int,
@@ -544,7 +555,8 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
     stage = stage_patch_func(dtype, block, out_w, out_h, 2 * halo, 2 * halo, batched)
     staged_w = out_w + 4 * halo
 
-    @wp.kernel(module="unique", module_options={"fast_math": fast_math}, cuda_max_registers=max_registers)
+    @wp.kernel(module="unique", module_options={"fast_math": fast_math, "enable_backward": False},
+               cuda_max_registers=max_registers)
     def grid_step(
         # Model:
         nw: int,
