@@ -114,6 +114,7 @@ class GridPasses:
         self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **layout), dim, dev,
                                    block_dim=block)
         self._rows = {}
+        self._no_rows = wp.empty((0, 0), dtype=dtype, device=dev)
         self._plane_args, self._sphere_args = solver.collider_arguments()
         self._dt = dtype(solver.dt)
 
@@ -143,9 +144,14 @@ class GridPasses:
                 src.x, self.rows_of(src.x), src.v, dst.x, dst.v)
 
     def rows_of(self, x: wp.array) -> wp.array:
-        """``x`` seen as (copies * nh, 3 * nw) floats, aliasing its memory (the patch layout's staging reads it)."""
+        """``x`` seen as (copies * nh, 3 * nw) floats, aliasing its memory, for the layouts that stage patches of it
+        (an empty array for the others, which never read it)."""
+        if not (self.patch or self.one_pass):
+            return self._no_rows
         key = (x.ptr, x.shape)
         if key not in self._rows:
+            if len(self._rows) >= 8:  # a simulator steps between two or three states; forget views of old ones
+                self._rows.clear()
             nw = self.solver.grid.nw
             self._rows[key] = wp.array(ptr=x.ptr, dtype=x.dtype._wp_scalar_type_, shape=(x.shape[0] // nw, 3 * nw),
                                        device=x.device, copy=False)
