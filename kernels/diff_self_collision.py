@@ -18,6 +18,7 @@ import functools
 
 import warp as wp
 
+from .self_collision import add_push_func, apply_pushes_func
 from .stencil import vector_type
 
 
@@ -63,18 +64,18 @@ def candidate_pairs_kernel(dtype, max_pairs: int):
 @functools.cache
 def pair_push_kernel(dtype, max_pairs: int):
     vec3 = vector_type(dtype)
+    add_push = add_push_func(dtype)
+    apply_pushes = apply_pushes_func(dtype)
 
     # Unrolled for any list length: a dynamic loop would carry `total` and `count` from one iteration to the next,
     # which Warp's adjoint does not replay (the gradient comes out wrong without an error).
     @wp.kernel(module="unique", module_options={"max_unroll": max(16, max_pairs)})
     def pair_push(
         # Model:
-        n: int,
-        pinned: wp.array(dtype=wp.int32),
         thickness: dtype,
         inv_substeps: dtype,
         pairs: wp.array2d(dtype=wp.int32),
-        found: wp.array(dtype=wp.int32),
+        found: wp.array(dtype=wp.int32),  # 0 for a pinned mass (candidate_pairs lists none), which stays put
         # State in:
         x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
@@ -90,17 +91,9 @@ def pair_push_kernel(dtype, max_pairs: int):
         count = int(0)
         for k in range(wp.static(max_pairs)):
             if k < listed:
-                offset = p - x_in[pairs[tid, k]]
-                dist = wp.length(offset)
-                if dist < reach and dist > dtype(0.0):
-                    total += offset * ((reach - dist) / dist)
-                    count += 1
-        if count > 0 and pinned[tid - (tid // n) * n] == 0:
-            delta = total * (inv_substeps / dtype(count))
-            x_out[tid] = p + delta
-            v_out[tid] = v_in[tid] + delta
-        else:
-            x_out[tid] = p
-            v_out[tid] = v_in[tid]
+                total, count = add_push(total, count, p, x_in[pairs[tid, k]], reach)
+        x, v = apply_pushes(p, v_in[tid], total, count, inv_substeps)
+        x_out[tid] = x
+        v_out[tid] = v
 
     return pair_push

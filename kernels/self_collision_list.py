@@ -81,7 +81,6 @@ def listed_push_kernel(dtype, max_pairs: int):
     def listed_push(
         n: int,
         grid: wp.uint64,
-        pinned: wp.array(dtype=wp.int32),
         thickness: dtype,
         inv_substeps: dtype,
         radius: dtype,
@@ -100,14 +99,12 @@ def listed_push_kernel(dtype, max_pairs: int):
         reach = dtype(2.0) * thickness
         total = vec3(dtype(0.0))
         count = int(0)
-        listed = found[tid]  # 0 for a pinned mass
+        listed = found[tid]  # 0 for a pinned mass (candidate_pairs lists none), which stays put
         if listed <= max_pairs:
             for k in range(listed):
                 total, count = add_push(total, count, p, x_in[pairs[tid, k]], reach)
         else:  # more than the list holds: the build's cells, with the list's radius about the build's position
             total, count = grid_pushes(grid, x_query[tid], radius, n, tid, p, x_in, reach)
-        if pinned[tid - (tid // n) * n] != 0:
-            count = 0
         x, v = apply_pushes(p, v_in[tid], total, count, inv_substeps)
         x_out[tid] = x
         v_out[tid] = v

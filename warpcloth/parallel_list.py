@@ -95,6 +95,6 @@ class ParallelListStage:
         wp.launch(self._check, 1, inputs=[self.skin, self.box, self.stale], device=dev)
         wp.capture_if(self.stale, on_true=self._rebuild, x=src.x)
         wp.launch(self._push, self.dim, device=dev,
-                  inputs=[self.n, self.grid.id, self.pinned, self.thickness, self.inv_substeps, self.radius,
+                  inputs=[self.n, self.grid.id, self.thickness, self.inv_substeps, self.radius,
                           self.points32, self.pairs, self.found, src.x, src.v],
                   outputs=[dst.x, dst.v])

@@ -109,8 +109,7 @@ class PairStage:
                   inputs=[self._n, self._grid.id, s.pinned, self._reach, points, src.x],
                   outputs=[lists.pairs, lists.found, self._most_found])
         wp.launch(self._push, self._dim, device=dev,
-                  inputs=[self._n, s.pinned, self._thickness, self._inv_substeps, lists.pairs, lists.found,
-                          src.x, src.v],
+                  inputs=[self._thickness, self._inv_substeps, lists.pairs, lists.found, src.x, src.v],
                   outputs=[dst.x, dst.v])
 
 
