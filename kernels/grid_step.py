@@ -375,8 +375,8 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
     verlet_mass = verlet_mass_func(dtype, directions, uniform_rest, has_pins, plane, sphere, patch is not None)
     adjoint = differentiated_layout(tile_rows, fast_math, patch)
     stage = patch_masses_func(dtype, patch, batched) if patch else None
-    width, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
-    staged_w = width + 2 * PATCH_PAD_X
+    _, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
+    staged_w = patch_block(patch)[2] if patch else 0
 
     @wp.kernel(module="unique", module_options={"fast_math": fast_math, "enable_backward": adjoint},
                cuda_max_registers=max_registers)
@@ -447,8 +447,8 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
     provot_mass = provot_mass_func(dtype, uniform_rest, has_pins, patch is not None)
     adjoint = differentiated_layout(tile_rows, fast_math, patch)
     stage = patch_masses_func(dtype, patch, batched) if patch else None
-    width, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
-    staged_w = width + 2 * PATCH_PAD_X
+    _, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
+    staged_w = patch_block(patch)[2] if patch else 0
 
     @wp.kernel(module="unique", module_options={"fast_math": fast_math, "enable_backward": adjoint},
                cuda_max_registers=max_registers)

@@ -86,11 +86,15 @@ def test_one_pass_step_stages_with_16_byte_loads(tmp_path, region):
 
 @pytest.mark.parametrize("name", ["displacement_box", "stale", "listed_push"])
 def test_kept_list_kernels_compile_for_cuda(tmp_path, name):
+    # forward_ptx fails if the kernel does not compile for CUDA or has no forward entry.
     kernel, block = {"displacement_box": (displacement_box_kernel(wp.float32), BOX_BLOCK),
                      "stale": (stale_kernel(wp.float32), 1),
                      "listed_push": (listed_push_kernel(wp.float32, 32), 256)}[name]
     ptx = forward_ptx(kernel, block, tmp_path)
-    assert "ret;" in ptx
+    if name == "displacement_box":
+        # A block-wide reduction (barriers), then global atomics for the bounds, one per block and bound.
+        assert count(ptx, "bar.sync") > 0
+        assert "atom.global" in ptx
 
 
 def test_gather_benchmark_kernels_compile_for_cuda(tmp_path, monkeypatch):
