@@ -305,6 +305,16 @@ def perturbed_start(scene: Scene, seed: int = 3) -> tuple[np.ndarray, np.ndarray
     return x, x_last
 
 
+def grid_passes_start(case: str, copies: int, precision: str = "float64"):
+    """``(scene, solver, material, x, start)`` for comparing grid-pass layouts on a case: a CPU solver over
+    ``copies`` copies of it (materials differing per copy), and its perturbed start tiled over the copies."""
+    scene = variant(case)
+    solver = Solver(scene, device="cpu", precision=precision, copies=copies, grid_passes=True)
+    mat = material_for(solver, copy_scenes(scene, copies)) if copies > 1 else solver.material()
+    x, x_last = perturbed_start(scene)
+    return scene, solver, mat, x, state_of(solver, np.tile(x, (copies, 1)), np.tile(x - x_last, (copies, 1)))
+
+
 @functools.cache
 def oracle_rollout(case: str, steps: int, copies: int = 1) -> np.ndarray:
     """(steps + 1, copies * N, 3) oracle positions from the perturbed start (the same start for every copy)."""
@@ -538,16 +548,12 @@ def test_grid_passes_tiled_layout_updates_every_mass_as_the_row_major_one(case, 
     # overhanging the grid in x and y): one step must give the row-major result bit for bit.
     from warpcloth.grid_passes import GridPasses
 
-    scene = variant(case)
-    solver = Solver(scene, device="cpu", precision="float64", copies=copies, grid_passes=True)
-    mat = material_for(solver, copy_scenes(scene, copies)) if copies > 1 else solver.material()
-    x, x_last = perturbed_start(scene)
+    scene, solver, mat, x, start = grid_passes_start(case, copies)
     c = scene.cloth
     results = []
     for rows in (0, tile_rows):
         passes = GridPasses(solver, c.enable_structural, c.enable_shearing, c.enable_bending, collide=True,
                             tile_rows=rows)
-        start = state_of(solver, np.tile(x, (copies, 1)), np.tile(x - x_last, (copies, 1)))
         mid, end = solver.new_state(), solver.new_state()
         passes.run_verlet(mat, start, start, mid)
         passes.run_provot(mat, start, mid, end)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from test_kernels_vs_oracle import (F64_ATOL, copy_scenes, material_for, oracle_rollout, perturbed_start, state_of,
+from test_kernels_vs_oracle import (F64_ATOL, grid_passes_start, oracle_rollout, perturbed_start, state_of,
                                     variant)
 from warpcloth import grid_passes
 from warpcloth.grid_passes import GridPasses
@@ -56,11 +56,7 @@ ONE_PASS_CASES = [
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("case,copies,region", ONE_PASS_CASES)
 def test_one_pass_step_is_the_two_passes_bit_for_bit(cpu_blocks, case, copies, region, precision):
-    scene = variant(case)
-    solver = Solver(scene, device="cpu", precision=precision, copies=copies, grid_passes=True)
-    mat = material_for(solver, copy_scenes(scene, copies)) if copies > 1 else solver.material()
-    x, x_last = perturbed_start(scene)
-    start = state_of(solver, np.tile(x, (copies, 1)), np.tile(x - x_last, (copies, 1)))
+    scene, solver, mat, x, start = grid_passes_start(case, copies, precision)
 
     two = passes_of(solver, scene, False)
     mid, want = solver.new_state(), solver.new_state()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from test_kernels_vs_oracle import copy_scenes, material_for, perturbed_start, state_of, variant
+from test_kernels_vs_oracle import grid_passes_start
 from warpcloth.grid_passes import GridPasses
 from warpcloth.kernels.grid_step import patch_block
 from warpcloth.solver import Solver
@@ -57,11 +57,7 @@ PATCH_CASES = [
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("case,copies,patch", PATCH_CASES)
 def test_patch_layout_is_the_row_major_passes_bit_for_bit(cpu_blocks, case, copies, patch, precision):
-    scene = variant(case)
-    solver = Solver(scene, device="cpu", precision=precision, copies=copies, grid_passes=True)
-    mat = material_for(solver, copy_scenes(scene, copies)) if copies > 1 else solver.material()
-    x, x_last = perturbed_start(scene)
-    start = state_of(solver, np.tile(x, (copies, 1)), np.tile(x - x_last, (copies, 1)))
+    scene, solver, mat, x, start = grid_passes_start(case, copies, precision)
     want = two_passes(passes_of(solver, scene, False), mat, start, solver)
     staged = passes_of(solver, scene, patch)
     assert staged.patch == patch
