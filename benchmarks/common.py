@@ -38,9 +38,10 @@ def grid_scene(base: Scene, points: int, self_collision: bool) -> Scene:
 
 
 # warpcloth.grid_passes.CUDA_TILE_ROWS, CUDA_FAST_MATH, CUDA_STEP_REGION (None: two passes), CUDA_MAX_REGISTERS,
-# CUDA_PATCH (None: the two passes in tiles of CUDA_TILE_ROWS rows)
-LAYOUT_KEYS = ("tile_rows", "fast_math", "step_region", "max_registers", "patch")
-LAYOUT_DEFAULTS = (0, False, None, None, None)
+# CUDA_PATCH (None: the two passes in tiles of CUDA_TILE_ROWS rows), CUDA_FUSED_PASSES (a layout file written
+# before it was a key gets the shipped True)
+LAYOUT_KEYS = ("tile_rows", "fast_math", "step_region", "max_registers", "patch", "fused")
+LAYOUT_DEFAULTS = (0, False, None, None, None, True)
 
 
 def cuda_layout() -> dict:
@@ -50,12 +51,14 @@ def cuda_layout() -> dict:
     region, patch = g.CUDA_STEP_REGION, g.CUDA_PATCH
     return {"tile_rows": g.CUDA_TILE_ROWS, "fast_math": g.CUDA_FAST_MATH,
             "step_region": list(region) if region else None, "max_registers": g.CUDA_MAX_REGISTERS,
-            "patch": list(patch) if patch else None}
+            "patch": list(patch) if patch else None, "fused": g.CUDA_FUSED_PASSES}
 
 
-def set_cuda_layout(tile_rows: int, fast_math: bool, step_region=None, max_registers=None, patch=None) -> None:
+def set_cuda_layout(tile_rows: int, fast_math: bool, step_region=None, max_registers=None, patch=None,
+                    fused=True) -> None:
     from warpcloth import grid_passes as g
 
+    g.CUDA_FUSED_PASSES = bool(fused)
     g.CUDA_TILE_ROWS, g.CUDA_FAST_MATH = int(tile_rows), bool(fast_math)
     g.CUDA_STEP_REGION = tuple(int(k) for k in step_region) if step_region else None
     g.CUDA_MAX_REGISTERS = int(max_registers) if max_registers else None
@@ -63,27 +66,31 @@ def set_cuda_layout(tile_rows: int, fast_math: bool, step_region=None, max_regis
 
 
 def parse_layout(text: str) -> tuple:
-    """``"tile_rows,fast_math[,WxH[xM]|none[,registers|none[,WxH[xM]]]]"`` as a layout tuple: after the first two,
-    the one-pass step's blocks, a register cap and the two passes' patch, e.g. ``4,true``, ``4,true,32x16``,
-    ``4,true,32x32x4``, ``4,true,none,64`` or ``4,true,none,none,32x8x2``."""
-    parts = [p.strip().lower() for p in text.split(",")] + ["none"] * 3
+    """``"tile_rows,fast_math[,WxH[xM]|none[,registers|none[,WxH[xM]|none[,separate]]]]"`` as a layout tuple: after
+    the first two, the one-pass step's blocks, a register cap, the two passes' patch and ``separate`` for the two
+    passes as two stages instead of fused, e.g. ``4,true``, ``4,true,32x16``, ``4,true,32x32x4``, ``4,true,none,64``,
+    ``4,true,none,none,32x8x2`` or ``4,true,none,none,none,separate``."""
+    parts = [p.strip().lower() for p in text.split(",")] + ["none"] * 4
 
     def shape(part):
         return tuple(int(k) for k in part.split("x")) if part != "none" else None
 
     registers = int(parts[3]) if parts[3] != "none" else None
-    return int(parts[0]), parts[1] == "true", shape(parts[2]), registers, shape(parts[4])
+    if parts[5] not in ("none", "fused", "separate"):
+        raise ValueError(f"a layout's sixth field is 'fused' or 'separate', got {parts[5]!r} in {text!r}")
+    return int(parts[0]), parts[1] == "true", shape(parts[2]), registers, shape(parts[4]), parts[5] != "separate"
 
 
 def layout_label(layout: tuple) -> str:
-    tile_rows, fast_math, region, registers, patch = layout
+    tile_rows, fast_math, region, registers, patch, fused = layout
 
     def blocks(shape):
         return f"{shape[0]}x{shape[1]}" + (f" masses, {shape[2]} a thread" if len(shape) > 2 else "")
 
     passes = (f"one pass, blocks of {blocks(region)}" if region
               else f"two passes, patches of {blocks(patch)}" if patch else f"two passes, tile_rows {tile_rows}")
-    return f"{passes}, fast_math {fast_math}" + (f", at most {registers} registers" if registers else "")
+    stages = "" if region else ", fused" if fused else ", separate stages"
+    return f"{passes}{stages}, fast_math {fast_math}" + (f", at most {registers} registers" if registers else "")
 
 
 def load_cuda_layout(path: str | None) -> dict:

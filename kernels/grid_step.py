@@ -35,7 +35,8 @@ import warp as wp
 from .collide import colliders_func
 from .integrate import KS_SCALES, hooke_func
 from .provot import MAX_STRETCH, share_func
-from .stencil import DIRECTION_OFFSETS, in_grid, pinned_func, vector_type
+from .stencil import (DIRECTION_OFFSETS, STENCIL_REACH, in_grid, neighbour_test_func, pinned_func,
+                      stencil_inside, vector_type)
 
 vec6 = functools.cache(lambda dtype: wp.types.vector(6, dtype))
 
@@ -115,7 +116,7 @@ def position_func(dtype, flat: bool):
 
 @functools.cache
 def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: bool, sphere: bool,
-                 flat: bool = False):
+                 flat: bool = False, split: bool = False, interior: bool = False):
     """``advance(xs, c, stride, xi, vi, px, py, nw, nh, i, copy, ...) -> (x, v)``: one free mass's step, gravity and
     the springs of ``directions``, Verlet, then the plane and the sphere where set.
 
@@ -123,12 +124,38 @@ def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: 
     memory (``c`` the mass's index, ``stride = nw``) or a block's tile of it in shared memory, of vectors or
     (``flat``) of their coordinates; ``i`` is the mass's index in one copy (rest lengths), ``copy`` its copy
     (material).
+
+    ``interior``: for masses where ``stencil_inside`` holds, which need no test of their neighbours; ``split``: test
+    that once per mass and take the ``interior`` form where it holds (the same sums in the same order, so the same
+    result bit for bit; every layout but the differentiated one, :func:`differentiated_layout`).
     """
     vec3 = vector_type(dtype)
-    hooke = hooke_func(dtype)
+    if split:
+        checked = advance_func(dtype, directions, uniform_rest, plane, sphere, flat)
+        inner = advance_func(dtype, directions, uniform_rest, plane, sphere, flat, interior=True)
+
+        @wp.func
+        def advance_split(xs: Any, c: int, stride: int, xi: vec3, vi: vec3, px: int, py: int, nw: int, nh: int,
+                          i: int, copy: int, rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype),
+                          ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype), mass: wp.array(dtype=dtype),
+                          gravity: vec3, dt: dtype, plane_point: vec3, plane_normal: vec3, plane_offset: dtype,
+                          plane_friction: wp.array(dtype=dtype), sphere_origin: vec3, sphere_radius: dtype,
+                          sphere_friction: wp.array(dtype=dtype)):
+            if stencil_inside(px, py, nw, nh):
+                return inner(xs, c, stride, xi, vi, px, py, nw, nh, i, copy, rest_length, rest_uniform, ks, damping,
+                             mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
+                             sphere_origin, sphere_radius, sphere_friction)
+            return checked(xs, c, stride, xi, vi, px, py, nw, nh, i, copy, rest_length, rest_uniform, ks, damping,
+                           mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction, sphere_origin,
+                           sphere_radius, sphere_friction)
+
+        return advance_split
+
+    hooke = hooke_func(dtype, branch_free=interior)
     position = position_func(dtype, flat)
     rest = rest_length_func(dtype, uniform_rest)
     resolve_colliders = colliders_func(dtype, plane, sphere)
+    has_neighbour = neighbour_test_func(interior)
 
     @wp.func
     def advance(xs: Any, c: int, stride: int, xi: vec3, vi: vec3, px: int, py: int, nw: int, nh: int, i: int,
@@ -144,9 +171,9 @@ def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: 
             dx = wp.static(DIRECTION_OFFSETS[directions[s]][0])
             dy = wp.static(DIRECTION_OFFSETS[directions[s]][1])
             kd = k * dtype(wp.static(KS_SCALES[directions[s]]))
-            if in_grid(px + dx, py + dy, nw, nh):  # i anchors the spring towards (px+dx, py+dy)
+            if has_neighbour(px + dx, py + dy, nw, nh):  # i anchors the spring towards (px+dx, py+dy)
                 f += hooke(xi, position(xs, c + dy * stride + dx), rest(rest_length, rest_uniform, d, i), kd)
-            if in_grid(px - dx, py - dy, nw, nh):  # i is the far end of the spring anchored at (px-dx, py-dy)
+            if has_neighbour(px - dx, py - dy, nw, nh):  # i is the far end of the spring anchored at (px-dx, py-dy)
                 f += hooke(xi, position(xs, c - dy * stride - dx), rest(rest_length, rest_uniform, d, i - dy * nw - dx),
                            kd)
         # Sum the small terms first: they are far below the scale of x (kernels/integrate.py).
@@ -161,11 +188,28 @@ def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: 
 
 
 @functools.cache
-def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool = False):
+def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool = False, split: bool = False,
+                     interior: bool = False):
     """``provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned) -> delta``: the mean
-    correction of a free mass's over-stretched springs (zero if none), positions read as in :func:`advance_func`."""
+    correction of a free mass's over-stretched springs (zero if none), positions read, and ``split`` and
+    ``interior`` meant, as in :func:`advance_func`."""
     vec3 = vector_type(dtype)
+    if split:
+        checked = provot_mean_func(dtype, uniform_rest, has_pins, flat)
+        inner = provot_mean_func(dtype, uniform_rest, has_pins, flat, interior=True)
+
+        @wp.func
+        def provot_mean_split(xs: Any, c: int, stride: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
+                              rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype),
+                              pinned: wp.array(dtype=wp.int32)):
+            if stencil_inside(px, py, nw, nh):
+                return inner(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+            return checked(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+
+        return provot_mean_split
+
     position = position_func(dtype, flat)
+    has_neighbour = neighbour_test_func(interior)
     share_of = share_func(dtype)
     rest = rest_length_func(dtype, uniform_rest)
     is_pinned = pinned_func(has_pins)
@@ -175,12 +219,28 @@ def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool = Fal
                     rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32)):
         total = vec3(dtype(0.0))
         count = int(0)
+        if wp.static(interior):
+            # First, without a branch (so the twelve loads issue together), whether any spring may be
+            # over-stretched; most often none is, and the mass needs no more. Else the loop below redoes the test
+            # spring by spring (its positions now from the cache), as the edge form does.
+            stretched = bool(False)
+            for d in range(wp.static(len(DIRECTION_OFFSETS))):
+                dx = wp.static(DIRECTION_OFFSETS[d][0])
+                dy = wp.static(DIRECTION_OFFSETS[d][1])
+                for sign in range(2):
+                    s = 1 - 2 * sign
+                    e = position(xs, c + s * (dy * stride + dx)) - xi
+                    anchor = wp.where(s < 0, i - (dy * nw + dx), i)
+                    limit = dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor)
+                    stretched = wp.where(wp.dot(e, e) > dtype(0.99) * limit * limit, True, stretched)
+            if not stretched:
+                return total
         for d in range(wp.static(len(DIRECTION_OFFSETS))):
             dx = wp.static(DIRECTION_OFFSETS[d][0])
             dy = wp.static(DIRECTION_OFFSETS[d][1])
             for sign in range(2):
                 s = 1 - 2 * sign  # +1: i anchors the spring; -1: i is its far end
-                if in_grid(px + s * dx, py + s * dy, nw, nh):
+                if has_neighbour(px + s * dx, py + s * dy, nw, nh):
                     j = i + s * (dy * nw + dx)
                     anchor = i
                     if s < 0:
@@ -290,13 +350,14 @@ def patch_masses_func(dtype, patch: tuple[int, ...], batched: bool):
 
 @functools.cache
 def verlet_mass_func(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
-                     sphere: bool, flat: bool):
+                     sphere: bool, flat: bool, split: bool):
     """``verlet_mass(xs, c, stride, px, py, nw, nh, copy, ...)``: the Verlet pass at mass (px, py) of ``copy``, its
-    position read from ``xs`` at ``c`` (as :func:`advance_func` reads them); writes its x and v."""
+    position read from ``xs`` at ``c`` (as :func:`advance_func` reads them, ``split`` as it says); writes its x and
+    v."""
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
     position = position_func(dtype, flat)
-    advance = advance_func(dtype, directions, uniform_rest, plane, sphere, flat)
+    advance = advance_func(dtype, directions, uniform_rest, plane, sphere, flat, split)
 
     @wp.func
     def verlet_mass(xs: Any, c: int, stride: int, px: int, py: int, nw: int, nh: int, copy: int,
@@ -323,12 +384,15 @@ def verlet_mass_func(dtype, directions: tuple[int, ...], uniform_rest: bool, has
 
 
 @functools.cache
-def provot_mass_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool):
+def provot_mass_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool, split: bool, v_in_place: bool = False):
     """``provot_mass(xs, c, stride, px, py, nw, nh, copy, rest_length, rest_uniform, pinned, v_in, x_out, v_out)``:
-    the Provot pass at mass (px, py) of ``copy``, positions read as in :func:`verlet_mass_func`."""
+    the Provot pass at mass (px, py) of ``copy``, positions read (and ``split``) as in :func:`verlet_mass_func`.
+
+    ``v_in_place``: ``v_out`` is ``v_in``, and only a corrected mass's v is read and written (a mass's v is its own:
+    no neighbour reads it); most masses need no correction, so the pass mostly moves x alone."""
     is_pinned = pinned_func(has_pins)
     position = position_func(dtype, flat)
-    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins, flat)
+    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins, flat, split)
     vec3 = vector_type(dtype)
 
     @wp.func
@@ -338,6 +402,14 @@ def provot_mass_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool):
         i = py * nw + px
         m_index = copy * nw * nh + i
         xi = position(xs, c)
+        if wp.static(v_in_place):
+            if is_pinned(pinned, i) == 0:
+                delta = provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+                xi = xi + delta
+                if delta[0] != dtype(0.0) or delta[1] != dtype(0.0) or delta[2] != dtype(0.0):
+                    v_out[m_index] = v_out[m_index] + delta
+            x_out[m_index] = xi
+            return
         vi = v_in[m_index]
         if is_pinned(pinned, i) == 0:
             delta = provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
@@ -352,7 +424,8 @@ def provot_mass_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool):
 def differentiated_layout(tile_rows: int, fast_math: bool, patch) -> bool:
     """Whether a pass in this layout is ever differentiated: only the row-major exact form is (the differentiable
     solver's, warpcloth/grid_passes.py), so the others compile no adjoint (half the compile time, and no adjoint
-    tiles to fit in shared memory)."""
+    tiles to fit in shared memory), and split their stencil into the interior and the edges (``split`` in
+    :func:`advance_func`; an adjoint of both forms would double the tape's code for no gain on the CPU)."""
     return tile_rows == 0 and not fast_math and patch is None
 
 
@@ -372,8 +445,9 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
     """
     vec3 = vector_type(dtype)
     mass_of = mass_of_thread_func(tile_rows, batched)
-    verlet_mass = verlet_mass_func(dtype, directions, uniform_rest, has_pins, plane, sphere, patch is not None)
     adjoint = differentiated_layout(tile_rows, fast_math, patch)
+    verlet_mass = verlet_mass_func(dtype, directions, uniform_rest, has_pins, plane, sphere, patch is not None,
+                                   not adjoint)
     stage = patch_masses_func(dtype, patch, batched) if patch else None
     _, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
     staged_w = patch_block(patch)[2] if patch else 0
@@ -437,15 +511,17 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
 @functools.cache
 def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool = True, tile_rows: int = 0,
                        fast_math: bool = False, max_registers: int | None = None,
-                       patch: tuple[int, ...] | None = None):
+                       patch: tuple[int, ...] | None = None, v_in_place: bool = False):
     """Kernel: Provot's constraint on every spring (enabled or not), each free mass moved by the mean correction.
 
-    Arguments as for :func:`grid_verlet_kernel`.
+    Arguments as for :func:`grid_verlet_kernel`; ``v_in_place``: launched with ``v_out`` the same array as
+    ``v_in``, which it updates only where a mass is corrected (:func:`provot_mass_func`; forward layouts only).
     """
     vec3 = vector_type(dtype)
     mass_of = mass_of_thread_func(tile_rows, batched)
-    provot_mass = provot_mass_func(dtype, uniform_rest, has_pins, patch is not None)
-    adjoint = differentiated_layout(tile_rows, fast_math, patch)
+    # Never differentiated in place (a tape keeps each state).
+    adjoint = differentiated_layout(tile_rows, fast_math, patch) and not v_in_place
+    provot_mass = provot_mass_func(dtype, uniform_rest, has_pins, patch is not None, not adjoint, v_in_place)
     stage = patch_masses_func(dtype, patch, batched) if patch else None
     _, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
     staged_w = patch_block(patch)[2] if patch else 0
@@ -522,7 +598,7 @@ def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, ...]) -> 
 # How far the stencil reaches (bending springs: two masses). Provot at a mass needs its neighbours' new positions,
 # and their new positions need their neighbours' old ones: a block writing a tile of masses updates a ring of
 # STEP_HALO masses more around it and reads a ring of 2 * STEP_HALO.
-STEP_HALO = 2
+STEP_HALO = STENCIL_REACH
 
 
 @functools.cache
@@ -547,8 +623,8 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
     position = position_func(dtype, True)
-    advance = advance_func(dtype, directions, uniform_rest, plane, sphere, True)
-    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins)
+    advance = advance_func(dtype, directions, uniform_rest, plane, sphere, True, split=True)
+    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins, split=True)
     block, out_w, out_h = step_block(region)
     width, rows, per_thread = (*region, 1)[:3]
     halo = STEP_HALO

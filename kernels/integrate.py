@@ -33,19 +33,31 @@ KS_SCALES = tuple(float(BENDING_KS_SCALE) if d >= 4 else 1.0 for d in range(6)) 
 
 
 @functools.cache
-def hooke_func(dtype):
+def hooke_func(dtype, branch_free: bool = False):
+    """``hooke(xi, xj, rest, k)``: the force on i from the spring (i, j), k * (|xj - xi| - rest) along the unit
+    vector towards j, and zero for coincident ends.
+
+    ``branch_free``: the same result bit for bit, chosen by a select instead of a branch, so that a gather of many
+    springs has no branch between its loads (forward kernels only: the adjoint of the unchosen quotient is 0/0 for
+    coincident ends, which would poison a gradient)."""
     vec3 = vector_type(dtype)
 
     @wp.func
     def hooke(xi: vec3, xj: vec3, rest: dtype, k: dtype):
-        # Force on i from the spring (i, j): k * (|xj - xi| - rest) along the unit vector towards j.
         d = xj - xi
         length = wp.length(d)
         if length > dtype(0.0):
             return d * (k * (length - rest) / length)
         return vec3(dtype(0.0))
 
-    return hooke
+    @wp.func
+    def hooke_select(xi: vec3, xj: vec3, rest: dtype, k: dtype):
+        d = xj - xi
+        length = wp.length(d)
+        # Coincident ends: d is zero, and so is d times the chosen zero.
+        return d * wp.where(length > dtype(0.0), k * (length - rest) / length, dtype(0.0))
+
+    return hooke_select if branch_free else hooke
 
 
 @functools.cache

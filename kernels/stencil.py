@@ -21,9 +21,34 @@ def vector_type(dtype):
     return wp.types.vector(3, dtype)
 
 
+# How far the stencil reaches from a mass: two masses (the bending springs).
+STENCIL_REACH = 2
+
+
 @wp.func
 def in_grid(x: int, y: int, nw: int, nh: int):
     return x >= 0 and x < nw and y >= 0 and y < nh
+
+
+@wp.func
+def stencil_inside(x: int, y: int, nw: int, nh: int):
+    """Whether every neighbour the stencil reaches from mass (x, y) is in the grid."""
+    return x >= STENCIL_REACH and x < nw - STENCIL_REACH and y >= STENCIL_REACH and y < nh - STENCIL_REACH
+
+
+@functools.cache
+def neighbour_test_func(interior: bool):
+    """``has_neighbour(x, y, nw, nh)``: :func:`in_grid`, or, for code that only runs where :func:`stencil_inside`
+    holds, a constant True: the compiler then drops the tests, and with them the branches that kept it from issuing
+    the stencil's loads together."""
+    if not interior:
+        return in_grid
+
+    @wp.func
+    def always(x: int, y: int, nw: int, nh: int):
+        return True
+
+    return always
 
 
 @functools.cache

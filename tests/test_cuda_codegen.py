@@ -25,6 +25,7 @@ ALL_SPRINGS = enabled_directions(True, True, True)
 
 def forward_ptx(kernel, block_dim: int, tmp_path) -> str:
     """The PTX of ``kernel``'s forward CUDA entry, compiled as a launch with ``block_dim`` threads would be."""
+    Path(tmp_path).mkdir(parents=True, exist_ok=True)
     options = kernel.module.options
     saved = dict(options)
     options.update(block_dim=block_dim, enable_backward=False)
@@ -72,7 +73,36 @@ def test_shipped_two_passes_read_the_stencil_from_global_memory(tmp_path):
     ptx = forward_ptx(kernel, 256, tmp_path)
     assert count(ptx, "ld.global.f32") >= 13 * 3
     assert count(ptx, "ld.shared.f32") == 0
-    assert count(ptx, "sqrt.approx.ftz.f32") == 12  # fast math: one approximate root a spring
+    # Fast math: one approximate root a spring, in each of the two forms of the stencil (interior and edges).
+    assert count(ptx, "sqrt.approx.ftz.f32") == 2 * 12
+
+
+def longest_branchless_run(ptx: str, load: str) -> int:
+    """The most ``load`` instructions that follow one another with no branch between them."""
+    longest = run = 0
+    for line in ptx.splitlines():
+        if line.strip().startswith(load):
+            run += 1
+            longest = max(longest, run)
+        elif re.search(r"\bbra\b", line):
+            run = 0
+    return longest
+
+
+@pytest.mark.parametrize("pass_name", ["verlet", "provot"])
+def test_forward_passes_load_an_interior_stencil_without_branches(tmp_path, pass_name):
+    # Where no neighbour needs a test (two or more masses inside every edge), the forward layouts read the twelve
+    # neighbours' positions with no branch between the loads, so they can all be in flight together; the edge form
+    # (and the differentiated row-major exact pass, which has no interior form) branches before each neighbour.
+    layout = dict(batched=False, tile_rows=4, fast_math=True)
+    if pass_name == "verlet":
+        kernel = grid_verlet_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, **layout)
+        exact = grid_verlet_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, batched=False)
+    else:
+        kernel = grid_provot_kernel(wp.float32, True, False, **layout)
+        exact = grid_provot_kernel(wp.float32, True, False, batched=False)
+    assert longest_branchless_run(forward_ptx(kernel, 256, tmp_path / "forward"), "ld.global.f32") >= 12 * 3
+    assert longest_branchless_run(forward_ptx(exact, 256, tmp_path / "exact"), "ld.global.f32") < 12
 
 
 @pytest.mark.parametrize("region", [(36, 36, 4), (32, 16)])

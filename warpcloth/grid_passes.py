@@ -44,6 +44,11 @@ CUDA_PATCH: tuple[int, ...] | None = None
 # A cap on registers per thread for the forward CUDA kernels, or None for the compiler's choice (the register note
 # in kernels/grid_step.py: what they take uncapped and what a cap spills). Not yet timed on a GPU, so not capped.
 CUDA_MAX_REGISTERS: int | None = None
+# Where nothing comes between the two passes (no self-collision), run them as one stage of the solver that keeps
+# the Verlet pass's new positions to itself and lets the Provot pass update v in place, only for the masses it
+# corrects: the Provot pass then reads and writes x alone for most masses (72 bytes a mass for the step in float32,
+# against 96), and the step can write over its input. False: two stages, each writing a whole state.
+CUDA_FUSED_PASSES = True
 
 
 def uniform_rest_lengths(rest_length: np.ndarray, has_spring: np.ndarray) -> np.ndarray | None:
@@ -75,15 +80,20 @@ class GridPasses:
             the CPU with ``wp.config.enable_cpu_blocks``), two passes otherwise; ``False``: two passes.
         patch: ``(width, rows[, per_thread])`` masses per block of the two passes' patch layout, in place of
             ``tile_rows``; ``None``: ``CUDA_PATCH`` for the forward CUDA solver, none otherwise; ``False``: none.
+        fused: where ``collide`` is set and the step is not one pass, the two passes as the one stage
+            ``run_passes`` (see ``CUDA_FUSED_PASSES``); ``None``: ``CUDA_FUSED_PASSES`` for the forward CUDA
+            solver, two stages otherwise.
 
     Attributes:
         one_pass: the step is the single launch ``run_step`` (named ``step_name``), not ``run_verlet`` then
             ``run_provot``.
+        fused: the step is ``run_passes`` (named ``step_name``), which can write over its input.
     """
 
     def __init__(self, solver, structural: bool, shearing: bool, bending: bool, collide: bool,
                  tile_rows: int | None = None, fast_math: bool | None = None,
-                 step_region: tuple[int, ...] | bool | None = None, patch: tuple[int, ...] | bool | None = None):
+                 step_region: tuple[int, ...] | bool | None = None, patch: tuple[int, ...] | bool | None = None,
+                 fused: bool | None = None):
         g, s, dtype, dev = solver.grid, solver.scene, solver.dtype, solver.device
         self.solver = solver
         uniform = uniform_rest_lengths(g.rest_length, g.has_spring)
@@ -113,6 +123,7 @@ class GridPasses:
             dim, dev, block_dim=block)
         self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **layout), dim, dev,
                                    block_dim=block)
+        self._layout, self._launch = layout, (dim, block)
         self._rows = {}
         self._no_rows = wp.empty((0, 0), dtype=dtype, device=dev)
         self._plane_args, self._sphere_args = solver.collider_arguments()
@@ -136,12 +147,21 @@ class GridPasses:
                                  max_registers=self.max_registers),
                 dim, dev, block_dim=step_block(region)[0])
 
-    def _advance_arguments(self, mat, src, dst) -> tuple:
+        fuse = (CUDA_FUSED_PASSES and forward_cuda) if fused is None else fused
+        self.fused = bool(collide and fuse and not self.one_pass)
+        if self.fused:
+            dim, block = self._launch
+            self._provot_in_place = PlainLaunch(
+                grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **self._layout, v_in_place=True), dim,
+                dev, block_dim=block)
+            self._new_x = wp.empty(solver.copies * g.nw * g.nh, dtype=solver.vec3, device=dev)
+
+    def _advance_arguments(self, mat, src, x_out: wp.array, v_out: wp.array) -> tuple:
         """What the Verlet pass and the one-pass step take after the grid and its tiles, in kernel order."""
         sv = self.solver
         return (sv.rest_length, self.rest_uniform, sv.pinned, mat.ks, mat.damping, mat.mass, sv.gravity, self._dt,
                 *self._plane_args, mat.plane_friction, *self._sphere_args, mat.sphere_friction,
-                src.x, self.rows_of(src.x), src.v, dst.x, dst.v)
+                src.x, self.rows_of(src.x), src.v, x_out, v_out)
 
     def rows_of(self, x: wp.array) -> wp.array:
         """``x`` seen as (copies * nh, 3 * nw) floats, aliasing its memory, for the layouts that stage patches of it
@@ -159,13 +179,24 @@ class GridPasses:
 
     def run_verlet(self, mat, last, src, dst) -> None:
         g = self.solver.grid
-        self._verlet(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, *self._advance_arguments(mat, src, dst))
+        self._verlet(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, *self._advance_arguments(mat, src, dst.x, dst.v))
 
     def run_provot(self, mat, last, src, dst) -> None:
         sv, g = self.solver, self.solver.grid
         self._provot(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, sv.rest_length, self.rest_uniform, sv.pinned,
                      src.x, self.rows_of(src.x), src.v, dst.x, dst.v)
 
+    def run_passes(self, mat, last, src, dst) -> None:
+        """Both passes (``fused``): the Verlet pass writes its positions to a buffer of its own and v to ``dst``,
+        which the Provot pass then corrects in place. ``dst`` may be ``src``: each thread reads the v it writes,
+        and the Provot pass reads only the new positions."""
+        sv, g = self.solver, self.solver.grid
+        self._verlet(g.nw, g.nh, self.tiles_x, self.tiles_per_copy,
+                     *self._advance_arguments(mat, src, self._new_x, dst.v))
+        self._provot_in_place(g.nw, g.nh, self.tiles_x, self.tiles_per_copy, sv.rest_length, self.rest_uniform,
+                              sv.pinned, self._new_x, self.rows_of(self._new_x), dst.v, dst.x, dst.v)
+
     def run_step(self, mat, last, src, dst) -> None:
         g = self.solver.grid
-        self._step(g.nw, g.nh, self.step_tiles_x, self.step_tiles_per_copy, *self._advance_arguments(mat, src, dst))
+        self._step(g.nw, g.nh, self.step_tiles_x, self.step_tiles_per_copy,
+                   *self._advance_arguments(mat, src, dst.x, dst.v))

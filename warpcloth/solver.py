@@ -177,14 +177,16 @@ class Solver:
     @property
     def steps_in_place(self) -> bool:
         """Whether :meth:`step` can write its result over its input without a copy: the last stage reads only the
-        scratch. A one-launch step cannot (its threads read their neighbours' input); callers that alternate two
+        scratch, or the step is the fused two passes (warpcloth/grid_passes.py), which keep what they share to
+        themselves. A one-launch step cannot (its threads read their neighbours' input); callers that alternate two
         states avoid the copy."""
-        return len(self._stages) > 1
+        return len(self._stages) > 1 or self._one_stage_in_place
 
     def scratch(self, requires_grad: bool = False) -> list[State]:
         """Intermediate states between the stages of one step (one fewer than the stages; one for a one-launch
-        step, to step in place through: see :meth:`step`)."""
-        return [self.new_state(requires_grad) for _ in range(max(len(self._stages) - 1, 1))]
+        step that cannot step in place, to step through: see :meth:`step`)."""
+        count = len(self._stages) - 1 if self.steps_in_place else 1
+        return [self.new_state(requires_grad) for _ in range(count)]
 
     def _build_stages(self, structural: bool, shearing: bool, bending: bool) -> list[tuple[str, Callable]]:
         g, s, dt, n = self.grid, self.scene, self.dtype, self.num_points
@@ -199,12 +201,16 @@ class Solver:
         dt_step = dt(self.dt)
 
         batched = self.copies > 1
+        self._one_stage_in_place = False
         # Two fused passes: the colliders join the Verlet pass unless the self-collision comes between them.
         collide_in_verlet = self.grid_passes and not s.self_collision_active
         if not scatter:
             grid = GridPasses(self, structural, shearing, bending, collide_in_verlet)
             if grid.one_pass:  # the whole step in one launch (kernels/grid_step.py)
                 return [(grid.step_name, grid.run_step)]
+            if grid.fused:  # both passes as one stage, v corrected in place
+                self._one_stage_in_place = True
+                return [(grid.step_name, grid.run_passes)]
             stages.append((grid.verlet_name, grid.run_verlet))
         else:
             spring_forces = launcher(spring_force_kernel(dt, structural, shearing, bending), self.copies * g.nh, dev)
@@ -281,7 +287,7 @@ class Solver:
             wp.copy(state_out.x, scratch[0].x)
             wp.copy(state_out.v, scratch[0].v)
             return
-        chain = [state_in, *scratch, state_out]
+        chain = [state_in, *scratch[:len(self._stages) - 1], state_out]
         for k, (_, run) in enumerate(self._stages):
             run(material, state_in, chain[k], chain[k + 1])
 
