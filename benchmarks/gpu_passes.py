@@ -23,9 +23,8 @@ from .gpu_speed import FLOOR_BYTES_PER_MASS, copy_bandwidth
 REPEATS = 200
 # The shipped layout first (the in-run baseline), then register caps, the one-pass step and the patch layout.
 DEFAULT_LAYOUTS = ";".join([
-    "4,true", "4,true,none,none,none,separate", "4,true,none,64", "0,true",
-    "4,true,32x32x4", "4,true,36x36x4",
-    "4,true,none,none,32x8", "4,true,none,none,32x32x4", "4,true,none,none,64x16x4", "4,true,none,64,32x32x4",
+    "4,true", "4,true,none,none,none,separate", "4,true,none,none,none,fused,edges", "0,true",
+    "4,true,32x32x4", "4,true,none,none,32x8", "4,true,none,none,32x32x4", "4,true,none,none,64x16x4",
 ])
 
 
@@ -73,10 +72,10 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", default="1024,2048")
     parser.add_argument("--cloths", default="plane")
     parser.add_argument("--layouts", default=DEFAULT_LAYOUTS,
-                        help="';'-separated tile_rows,fast_math[,WxH[xM]|none[,registers|none[,WxH[xM]|none"
-                             "[,separate]]]] layouts to time (tile_rows 0: row-major; then the one-pass step's "
-                             "blocks, a register cap per thread, the two passes' patches and whether the two passes "
-                             "run as separate stages: benchmarks/common.py parse_layout)")
+                        help="';'-separated layouts to time: tile_rows,fast_math (tile_rows 0: row-major), then "
+                             "optionally the one-pass step's blocks, a register cap per thread, the two passes' "
+                             "patches, fused|separate and the Provot pass's split (benchmarks/common.py "
+                             "parse_layout)")
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")
     parser.add_argument("--self-collision", action="store_true",
                         help="also time the stages of the step with self-collision (first layout only)")

@@ -219,22 +219,6 @@ def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool = Fal
                     rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32)):
         total = vec3(dtype(0.0))
         count = int(0)
-        if wp.static(interior):
-            # First, without a branch (so the twelve loads issue together), whether any spring may be
-            # over-stretched; most often none is, and the mass needs no more. Else the loop below redoes the test
-            # spring by spring (its positions now from the cache), as the edge form does.
-            stretched = bool(False)
-            for d in range(wp.static(len(DIRECTION_OFFSETS))):
-                dx = wp.static(DIRECTION_OFFSETS[d][0])
-                dy = wp.static(DIRECTION_OFFSETS[d][1])
-                for sign in range(2):
-                    s = 1 - 2 * sign
-                    e = position(xs, c + s * (dy * stride + dx)) - xi
-                    anchor = wp.where(s < 0, i - (dy * nw + dx), i)
-                    limit = dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor)
-                    stretched = wp.where(wp.dot(e, e) > dtype(0.99) * limit * limit, True, stretched)
-            if not stretched:
-                return total
         for d in range(wp.static(len(DIRECTION_OFFSETS))):
             dx = wp.static(DIRECTION_OFFSETS[d][0])
             dy = wp.static(DIRECTION_OFFSETS[d][1])
@@ -511,17 +495,20 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
 @functools.cache
 def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool = True, tile_rows: int = 0,
                        fast_math: bool = False, max_registers: int | None = None,
-                       patch: tuple[int, ...] | None = None, v_in_place: bool = False):
+                       patch: tuple[int, ...] | None = None, v_in_place: bool = False,
+                       split: bool = True):
     """Kernel: Provot's constraint on every spring (enabled or not), each free mass moved by the mean correction.
 
     Arguments as for :func:`grid_verlet_kernel`; ``v_in_place``: launched with ``v_out`` the same array as
-    ``v_in``, which it updates only where a mass is corrected (:func:`provot_mass_func`; forward layouts only).
+    ``v_in``, which it updates only where a mass is corrected; ``split``: the interior form where it applies (both
+    :func:`provot_mass_func`; forward layouts only, the differentiated layout takes the edge form everywhere).
     """
     vec3 = vector_type(dtype)
     mass_of = mass_of_thread_func(tile_rows, batched)
     # Never differentiated in place (a tape keeps each state).
     adjoint = differentiated_layout(tile_rows, fast_math, patch) and not v_in_place
-    provot_mass = provot_mass_func(dtype, uniform_rest, has_pins, patch is not None, not adjoint, v_in_place)
+    provot_mass = provot_mass_func(dtype, uniform_rest, has_pins, patch is not None, split and not adjoint,
+                                   v_in_place)
     stage = patch_masses_func(dtype, patch, batched) if patch else None
     _, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
     staged_w = patch_block(patch)[2] if patch else 0

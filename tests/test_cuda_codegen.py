@@ -89,18 +89,14 @@ def longest_branchless_run(ptx: str, load: str) -> int:
     return longest
 
 
-@pytest.mark.parametrize("pass_name", ["verlet", "provot"])
-def test_forward_passes_load_an_interior_stencil_without_branches(tmp_path, pass_name):
-    # Where no neighbour needs a test (two or more masses inside every edge), the forward layouts read the twelve
-    # neighbours' positions with no branch between the loads, so they can all be in flight together; the edge form
-    # (and the differentiated row-major exact pass, which has no interior form) branches before each neighbour.
-    layout = dict(batched=False, tile_rows=4, fast_math=True)
-    if pass_name == "verlet":
-        kernel = grid_verlet_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, **layout)
-        exact = grid_verlet_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, batched=False)
-    else:
-        kernel = grid_provot_kernel(wp.float32, True, False, **layout)
-        exact = grid_provot_kernel(wp.float32, True, False, batched=False)
+def test_forward_verlet_pass_loads_an_interior_stencil_without_branches(tmp_path):
+    # Where no neighbour needs a test (two or more masses inside every edge), the forward layouts' Verlet pass reads
+    # the twelve neighbours' positions with no branch between the loads, so they can all be in flight together; the
+    # edge form (and the differentiated row-major exact pass, which has no interior form) branches before each
+    # neighbour. (The Provot pass's interior form still branches after each spring's test, on its data.)
+    kernel = grid_verlet_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, batched=False, tile_rows=4,
+                                fast_math=True)
+    exact = grid_verlet_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, batched=False)
     assert longest_branchless_run(forward_ptx(kernel, 256, tmp_path / "forward"), "ld.global.f32") >= 12 * 3
     assert longest_branchless_run(forward_ptx(exact, 256, tmp_path / "exact"), "ld.global.f32") < 12
 

@@ -50,6 +50,7 @@ CASES = [
 LAYOUTS = {
     "row-major": dict(tile_rows=0, fast_math=False),
     "tiles of 4 rows": dict(tile_rows=4, fast_math=False),
+    "tiles, Provot edge form": dict(tile_rows=4, fast_math=False, provot_split=False),
     "patches 16x8x2": dict(patch=(16, 8, 2)),
 }
 

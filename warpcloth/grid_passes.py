@@ -49,6 +49,12 @@ CUDA_MAX_REGISTERS: int | None = None
 # corrects: the Provot pass then reads and writes x alone for most masses (72 bytes a mass for the step in float32,
 # against 96), and the step can write over its input. False: two stages, each writing a whole state.
 CUDA_FUSED_PASSES = True
+# Whether the forward Provot pass takes the stencil's interior form where it applies (kernels/grid_step.py ``split``:
+# no test of each neighbour, so no branch between the loads; ptxas then gives it 127 registers against 80). The
+# Verlet pass always does. Measured on an H100 (docs/gpu/h100-passes-fused.log), fused passes in tiles of 4 rows,
+# ms at 1024^2 / 2048^2: split 0.0630 / 0.2196, edge form 0.0634 / 0.2310; a branch-free first test of all twelve
+# springs before the exact one (137 registers) was slower, 0.0785 / 0.2909, and is gone.
+CUDA_PROVOT_SPLIT = True
 
 
 def uniform_rest_lengths(rest_length: np.ndarray, has_spring: np.ndarray) -> np.ndarray | None:
@@ -83,6 +89,9 @@ class GridPasses:
         fused: where ``collide`` is set and the step is not one pass, the two passes as the one stage
             ``run_passes`` (see ``CUDA_FUSED_PASSES``); ``None``: ``CUDA_FUSED_PASSES`` for the forward CUDA
             solver, two stages otherwise.
+        provot_split: whether the Provot pass takes the interior form (``CUDA_PROVOT_SPLIT``); ``None``:
+            ``CUDA_PROVOT_SPLIT`` for the forward CUDA solver, True otherwise. (The differentiated layout always
+            takes the edge form.)
 
     Attributes:
         one_pass: the step is the single launch ``run_step`` (named ``step_name``), not ``run_verlet`` then
@@ -93,7 +102,7 @@ class GridPasses:
     def __init__(self, solver, structural: bool, shearing: bool, bending: bool, collide: bool,
                  tile_rows: int | None = None, fast_math: bool | None = None,
                  step_region: tuple[int, ...] | bool | None = None, patch: tuple[int, ...] | bool | None = None,
-                 fused: bool | None = None):
+                 fused: bool | None = None, provot_split: bool | None = None):
         g, s, dtype, dev = solver.grid, solver.scene, solver.dtype, solver.device
         self.solver = solver
         uniform = uniform_rest_lengths(g.rest_length, g.has_spring)
@@ -121,9 +130,12 @@ class GridPasses:
         self._verlet = PlainLaunch(
             grid_verlet_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere, **layout),
             dim, dev, block_dim=block)
-        self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **layout), dim, dev,
-                                   block_dim=block)
-        self._layout, self._launch = layout, (dim, block)
+        if provot_split is None:
+            provot_split = CUDA_PROVOT_SPLIT or not forward_cuda
+        self._provot_layout = dict(layout, split=bool(provot_split))
+        self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **self._provot_layout),
+                                   dim, dev, block_dim=block)
+        self._launch = (dim, block)
         self._rows = {}
         self._no_rows = wp.empty((0, 0), dtype=dtype, device=dev)
         self._plane_args, self._sphere_args = solver.collider_arguments()
@@ -152,8 +164,8 @@ class GridPasses:
         if self.fused:
             dim, block = self._launch
             self._provot_in_place = PlainLaunch(
-                grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **self._layout, v_in_place=True), dim,
-                dev, block_dim=block)
+                grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **self._provot_layout, v_in_place=True),
+                dim, dev, block_dim=block)
             self._new_x = wp.empty(solver.copies * g.nw * g.nh, dtype=solver.vec3, device=dev)
 
     def _advance_arguments(self, mat, src, x_out: wp.array, v_out: wp.array) -> tuple:

@@ -77,6 +77,12 @@ class ParallelListStage:
         self._moved = displacement_box_kernel(dtype)
         self._check = stale_kernel(dtype)
         self._push = listed_push_kernel(dtype, LIST_PAIRS)
+        if dev.is_cuda:
+            # One build now, outside any graph: the hash grid's radix sort allocates its scratch at the first build
+            # of this size, and an allocation inside the conditional node of a captured graph makes the graph fail
+            # to instantiate ("invalid argument", seen on an H100).
+            self.points32.zero_()
+            self.grid.build(self.points32, 2.0 * float(self.radius))
 
     def _rebuild(self, x) -> None:
         self.builds += 1
