@@ -54,8 +54,11 @@ def frames_for(points: int) -> int:
     return max(2, min(60, int(3e7 / (points * points * 30))))
 
 
-def our_grids(sizes, device, bandwidth, modes=(False, True), cloths=("plane",)):
+def our_grids(sizes, device, bandwidth, modes=(False, True), cloths=("plane",), kept_list=True):
     """Each grid size with and without self-collision; without it, also one kernel per stage (the in-run baseline).
+
+    ``kept_list``: with self-collision, also the kept neighbour list (a form that fails to capture can leave the
+    CUDA context unusable for the rest of the run, so it can be left out).
 
     ``cloths``: shipped scenes whose cloth to scale; ``plane`` is a flat cloth (uniform rest lengths, no pins),
     ``selfCollision`` a vertical one (rest lengths read per spring, see kernels/grid_step.py).
@@ -68,7 +71,8 @@ def our_grids(sizes, device, bandwidth, modes=(False, True), cloths=("plane",)):
                 scene = grid_scene(base, points, self_collision)
                 # Without self-collision: the shipped step and one kernel per stage (the in-run baseline); with
                 # it: the hash grid built every step (the default) and the kept neighbour list (CUDA_KEEP_LIST).
-                forms = [(True, False), (False, False)] if not self_collision else [(True, False), (True, True)]
+                forms = ([(True, False), (False, False)] if not self_collision
+                         else [(True, False)] + [(True, True)] * kept_list)
                 for grid_passes, keep_list in forms:
                     sc.CUDA_KEEP_LIST = keep_list
                     try:
@@ -142,6 +146,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     parser.add_argument("--self-collision-only", action="store_true", help="time only the self-collision grids")
     parser.add_argument("--no-peers", action="store_true", help="skip the batches and Newton")
+    parser.add_argument("--no-kept-list", action="store_true",
+                        help="with self-collision, skip the kept neighbour list (warpcloth.self_collision.CUDA_KEEP_LIST)")
     parser.add_argument("--cloths", default="plane", help="shipped scenes whose cloth to scale, e.g. plane,selfCollision")
     parser.add_argument("--layout", default=None,
                         help="JSON file from benchmarks.gpu_passes --best: the step's layout and fast-math setting")
@@ -158,7 +164,7 @@ def main(argv=None) -> int:
     results = {"gpu": gpu_name(), "warp": wp.__version__, "copy_bandwidth_gbs": bandwidth,
                "layout": layout,
                "grids": our_grids(sizes, device, bandwidth, (True,) if args.self_collision_only else (False, True),
-                                  tuple(args.cloths.split(",")))}
+                                  tuple(args.cloths.split(",")), kept_list=not args.no_kept_list)}
     if not args.no_peers:
         results["batches"] = batches(device)
         results["newton"] = newton_rows([int(s) for s in args.newton_sizes.split(",") if s], device)
