@@ -6,7 +6,10 @@ Two passes do that through global memory: ``grid_verlet_kernel`` (gravity, sprin
 them and no self-collision comes between, the plane and sphere responses), then ``grid_provot_kernel``. Each pass
 reads x and v once and writes them once; the neighbours' positions come from the cache (the stencil reaches two
 rows either way). Against one kernel per stage (verlet, plane, provot: 216 bytes a mass, each pass also reading six
-rest lengths and the pin flags), this moves 96 bytes a mass on a scene without pins and with uniform rest lengths.
+rest lengths and the pin flags), this moves 96 bytes a mass on a scene without pins and with uniform rest lengths;
+72 where the Provot pass updates v in place (``v_in_place``: it reads and writes v only for the masses it moves,
+warpcloth/grid_passes.py's fused passes). In the forward layouts, masses two or more inside every edge take a form
+of the stencil without neighbour tests (``split``), so that the compiler can issue the neighbours' loads together.
 Where nothing comes between the two (no self-collision), ``grid_step_kernel`` does the step in one pass, 48 bytes
 a mass: each CUDA block stages its patch of old positions in shared memory and shares its masses' new positions
 there, at the price of advancing a ring of masses that the neighbouring blocks advance too. The only other bytes
@@ -572,14 +575,14 @@ def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, ...]) -> 
 
 
 # Register note: registers per thread as ptxas (CUDA 13.0, sm_90) allots them to the float32 fast-math kernels of a
-# flat cloth without pins, uncapped: the Verlet pass 40, the Provot pass 80 (the same in the patch layout with one
-# mass a thread, 107 with 2 or 4), the one-pass step 94 over 32 x 32 masses 4 a thread, 96 over 36 x 36, 125 over
-# 32 x 16 with one mass a thread (95 before it staged with a tile load). An SM holds 65536 registers and 2048
-# threads, so only 32 or fewer let every thread slot fill: the Provot pass runs at most 768 threads an SM (3 blocks
-# of 256), the one-pass step two blocks of 256 threads over 32 x 32 masses. On the H200 (docs/benchmarks.md, staged
-# a barrier per element then) the one-pass step was much slower than the two passes. ``max_registers`` caps them
-# (warpcloth.grid_passes.CUDA_MAX_REGISTERS), at the price of spills: capped at 64, Provot spills 40 bytes a thread
-# and the one-pass step 52 (counted before its tile-load staging); at 48, 128 and 116. Not yet timed on a GPU.
+# flat cloth without pins, uncapped, with the interior form of the stencil: the Verlet pass 40 (in tiles or
+# patches); the Provot pass 127 in place (fused passes), 78 in its edge form everywhere, and 127-128 in the patch
+# layout; the one-pass step 128 for 32 x 32 and 36 x 36 masses 4 a thread and for 32 x 16 one a thread. The
+# interior form lets ptxas hoist all twelve neighbours' loads, and the Provot pass keeps them: before it, the
+# Provot pass took 80 and the one-pass step 94-125. An SM holds 65536 registers and 2048 threads, so only 32 or
+# fewer let every thread slot fill: the Provot pass runs 512 threads an SM. Still, on the H100 its edge form (78)
+# was no faster, and caps (``max_registers``, warpcloth.grid_passes.CUDA_MAX_REGISTERS: 64, 80, 96) made every
+# layout slower (docs/benchmarks.md, fifth session).
 
 
 # How far the stencil reaches (bending springs: two masses). Provot at a mass needs its neighbours' new positions,

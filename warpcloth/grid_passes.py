@@ -34,15 +34,18 @@ CUDA_FAST_MATH = True
 # The one-pass step's blocks, (width, rows[, masses per thread]) masses, or None for two passes
 # (kernels/grid_step.py). Measured on an H200 (docs/gpu/h200-passes.log), ms per step at 1024^2 / 2048^2, flat
 # cloth, fast math: two passes 0.0696 / 0.2560; one pass in blocks of 32 x 16 threads 0.126 / 0.495, 32 x 8 0.164 /
-# 0.633, 64 x 8 0.171 / 0.644, 32 x 32 too many registers to launch. So two passes stay the default; the one-pass
-# form is kept for the benchmark's layout search (the registers it takes are the suspect, see the register note in
-# kernels/grid_step.py; not profiled).
+# 0.633, 64 x 8 0.171 / 0.644, 32 x 32 too many registers to launch. With the tile-load staging and the interior
+# stencil, on an H100 (docs/gpu/h100-passes-fused.log): 32 x 32 masses 4 a thread 0.0766 / 0.2437 against the fused
+# two passes' 0.0630 / 0.2196. So two passes stay the default; the one-pass form is kept for the layout search.
 CUDA_STEP_REGION: tuple[int, ...] | None = None
 # The two passes' patch layout, (width, rows[, masses per thread]) per block, or None for CUDA_TILE_ROWS
-# (kernels/grid_step.py: each block stages the positions its stencil reads in shared memory). Not yet timed on a GPU.
+# (kernels/grid_step.py: each block stages the positions its stencil reads in shared memory). On an H100, fused:
+# 32 x 32 masses 4 a thread 0.0706 / 0.2071, 64 x 16 x 4 0.0718 / 0.2086, 32 x 8 0.0760 / 0.2821 against the tiles'
+# 0.0630 / 0.2196 (H200: 0.0677 / 0.2006 against 0.0612 / 0.2158): faster only at 2048^2, so off.
 CUDA_PATCH: tuple[int, ...] | None = None
 # A cap on registers per thread for the forward CUDA kernels, or None for the compiler's choice (the register note
-# in kernels/grid_step.py: what they take uncapped and what a cap spills). Not yet timed on a GPU, so not capped.
+# in kernels/grid_step.py). On an H100 every cap timed made the step slower (fused, 1024^2: 96 registers 0.0751
+# against 0.0630 ms; the patch layouts capped at 64, and the edge-form Provot at 80, likewise), so none.
 CUDA_MAX_REGISTERS: int | None = None
 # Where nothing comes between the two passes (no self-collision), run them as one stage of the solver that keeps
 # the Verlet pass's new positions to itself and lets the Provot pass update v in place, only for the masses it
@@ -50,7 +53,7 @@ CUDA_MAX_REGISTERS: int | None = None
 # against 96), and the step can write over its input. False: two stages, each writing a whole state.
 CUDA_FUSED_PASSES = True
 # Whether the forward Provot pass takes the stencil's interior form where it applies (kernels/grid_step.py ``split``:
-# no test of each neighbour, so no branch between the loads; ptxas then gives it 127 registers against 80). The
+# no test of each neighbour, so no branch between the loads; ptxas then gives it 127 registers against 78). The
 # Verlet pass always does. Measured on an H100 (docs/gpu/h100-passes-fused.log), fused passes in tiles of 4 rows,
 # ms at 1024^2 / 2048^2: split 0.0630 / 0.2196, edge form 0.0634 / 0.2310; a branch-free first test of all twelve
 # springs before the exact one (137 registers) was slower, 0.0785 / 0.2909, and is gone.
