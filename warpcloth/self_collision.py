@@ -60,7 +60,9 @@ LIST_CAPACITY = 16  # listed neighbours j > i per mass; a mass with more looks t
 # with the builds looking ahead, 64 and 128 again the same within the noise, 0.146-0.154 ms/step).
 FAST_CAPACITY = 128
 # CUDA: a neighbour list kept over steps (warpcloth/parallel_list.py) instead of a hash grid built every step. Off:
-# not yet timed on a GPU.
+# on an H100 and an H200 a CUDA graph with it fails to instantiate ("invalid argument"; its rebuild sits in a
+# conditional node), so it has never been timed there (docs/benchmarks.md, fifth session;
+# benchmarks/gpu_kept_list_probe.py finds which part of the rebuild the graph refuses). Direct launches work.
 CUDA_KEEP_LIST = False
 
 
