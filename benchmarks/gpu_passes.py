@@ -21,7 +21,8 @@ from .common import (LAYOUT_DEFAULTS, LAYOUT_KEYS, cuda_layout, gpu_name, grid_s
 from .gpu_speed import FLOOR_BYTES_PER_MASS, copy_bandwidth
 
 REPEATS = 200
-# The shipped layout first (the in-run baseline), then register caps, the one-pass step and the patch layout.
+# The shipped layout first (the in-run baseline), then the two passes as separate stages, the Provot pass's edge
+# form, row-major threads, the one-pass step and the patch layout.
 DEFAULT_LAYOUTS = ";".join([
     "4,true", "4,true,none,none,none,separate", "4,true,none,none,none,fused,edges", "0,true",
     "4,true,32x32x4", "4,true,none,none,32x8", "4,true,none,none,32x32x4", "4,true,none,none,64x16x4",

@@ -138,7 +138,6 @@ class GridPasses:
         self._provot_layout = dict(layout, split=bool(provot_split))
         self._provot = PlainLaunch(grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **self._provot_layout),
                                    dim, dev, block_dim=block)
-        self._launch = (dim, block)
         self._rows = {}
         self._no_rows = wp.empty((0, 0), dtype=dtype, device=dev)
         self._plane_args, self._sphere_args = solver.collider_arguments()
@@ -155,17 +154,17 @@ class GridPasses:
             if dev.is_cpu and not wp.config.enable_cpu_blocks:
                 raise ValueError("the one-pass grid step needs wp.config.enable_cpu_blocks on the CPU (its blocks "
                                  "share positions); pass step_region=False for two passes")
-            dim, self.step_tiles_x, self.step_tiles_per_copy = step_launch_size(g.nw, g.nh, solver.copies, region)
+            step_dim, self.step_tiles_x, self.step_tiles_per_copy = step_launch_size(g.nw, g.nh, solver.copies,
+                                                                                     region)
             self._step = PlainLaunch(
                 grid_step_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere,
                                  batched=solver.copies > 1, region=region, fast_math=self.fast_math,
                                  max_registers=self.max_registers),
-                dim, dev, block_dim=step_block(region)[0])
+                step_dim, dev, block_dim=step_block(region)[0])
 
         fuse = (CUDA_FUSED_PASSES and forward_cuda) if fused is None else fused
         self.fused = bool(collide and fuse and not self.one_pass)
         if self.fused:
-            dim, block = self._launch
             self._provot_in_place = PlainLaunch(
                 grid_provot_kernel(dtype, self.uniform_rest, self.has_pins, **self._provot_layout, v_in_place=True),
                 dim, dev, block_dim=block)

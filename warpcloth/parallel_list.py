@@ -77,13 +77,6 @@ class ParallelListStage:
         self._moved = displacement_box_kernel(dtype)
         self._check = stale_kernel(dtype)
         self._push = listed_push_kernel(dtype, LIST_PAIRS)
-        if dev.is_cuda:
-            # One build now, outside any graph: the hash grid's radix sort allocates its scratch at the first build
-            # of a size, which must not happen inside a capture (NVIDIA/warp#1373). (A graph with the kept list
-            # still fails to instantiate on the H100 and H200, "invalid argument", for a reason not yet found:
-            # benchmarks/gpu_kept_list_probe.py; so CUDA_KEEP_LIST stays off.)
-            self.points32.zero_()
-            self.grid.build(self.points32, 2.0 * float(self.radius))
 
     def _rebuild(self, x) -> None:
         self.builds += 1
