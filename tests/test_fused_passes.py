@@ -16,22 +16,11 @@ import numpy as np
 import pytest
 
 import warpcloth.solver as solver_module
-from test_kernels_vs_oracle import grid_passes_start, perturbed_start, state_of, variant
+from test_kernels_vs_oracle import (grid_passes_of, grid_passes_start, perturbed_start, separate_passes, state_of,
+                                    unwritten_state, variant)
 from warpcloth.grid_passes import GridPasses
 from warpcloth.simulator import Simulator
 from warpcloth.solver import Solver
-
-
-def passes_of(solver: Solver, scene, **layout) -> GridPasses:
-    c = scene.cloth
-    return GridPasses(solver, c.enable_structural, c.enable_shearing, c.enable_bending, collide=True, **layout)
-
-
-def nan_state(solver: Solver):
-    state = solver.new_state()
-    state.x.fill_(np.nan)
-    state.v.fill_(np.nan)
-    return state
 
 
 def copy_of(solver: Solver, state):
@@ -60,17 +49,15 @@ LAYOUTS = {
 @pytest.mark.parametrize("case,copies", CASES)
 def test_fused_passes_are_the_two_passes_bit_for_bit(case, copies, layout, precision):
     scene, solver, mat, x, start = grid_passes_start(case, copies, precision)
-    separate = passes_of(solver, scene, fused=False, step_region=False)
+    separate = grid_passes_of(solver, scene, fused=False, step_region=False)
     assert not separate.fused
-    mid, want = nan_state(solver), nan_state(solver)
-    separate.run_verlet(mat, start, start, mid)
-    separate.run_provot(mat, start, mid, want)
+    mid, want = separate_passes(separate, mat, start, solver)
     corrected = (want.v.numpy() != mid.v.numpy()).any(axis=1)
     assert corrected.any() and not corrected.all(), "the case must have masses Provot moves and masses it leaves"
 
-    fused = passes_of(solver, scene, fused=True, step_region=False, **LAYOUTS[layout])
+    fused = grid_passes_of(solver, scene, fused=True, step_region=False, **LAYOUTS[layout])
     assert fused.fused
-    out = nan_state(solver)  # every mass's x and v must be written
+    out = unwritten_state(solver)  # every mass's x and v must be written
     fused.run_passes(mat, start, start, out)
     over = copy_of(solver, start)
     fused.run_passes(mat, over, over, over)

@@ -25,6 +25,7 @@ import pytest
 import warp as wp
 
 import oracle
+from warpcloth.grid_passes import GridPasses
 from warpcloth.scene import Scene, load_scene, parse_scene
 from warpcloth.simulator import Simulator
 from warpcloth.solver import Solver, State
@@ -315,6 +316,28 @@ def grid_passes_start(case: str, copies: int, precision: str = "float64"):
     return scene, solver, mat, x, state_of(solver, np.tile(x, (copies, 1)), np.tile(x - x_last, (copies, 1)))
 
 
+def grid_passes_of(solver: Solver, scene: Scene, **layout) -> GridPasses:
+    """The solver's grid passes in a layout (``GridPasses`` keywords), the colliders in the Verlet pass."""
+    c = scene.cloth
+    return GridPasses(solver, c.enable_structural, c.enable_shearing, c.enable_bending, collide=True, **layout)
+
+
+def unwritten_state(solver: Solver) -> State:
+    """A state of NaNs, so that a comparison fails for any mass a kernel leaves unwritten."""
+    state = solver.new_state()
+    state.x.fill_(np.nan)
+    state.v.fill_(np.nan)
+    return state
+
+
+def separate_passes(passes: GridPasses, mat, start: State, solver: Solver) -> tuple[State, State]:
+    """``(after Verlet, after Provot)``: one step of ``passes`` as its two stages, from ``start``."""
+    mid, end = unwritten_state(solver), unwritten_state(solver)
+    passes.run_verlet(mat, start, start, mid)
+    passes.run_provot(mat, start, mid, end)
+    return mid, end
+
+
 @functools.cache
 def oracle_rollout(case: str, steps: int, copies: int = 1) -> np.ndarray:
     """(steps + 1, copies * N, 3) oracle positions from the perturbed start (the same start for every copy)."""
@@ -546,17 +569,10 @@ def test_grid_passes_take_rest_lengths_as_numbers_only_where_they_are_uniform():
 def test_grid_passes_tiled_layout_updates_every_mass_as_the_row_major_one(case, copies, tile_rows):
     # The tiled layout only changes which thread updates which mass (tiles of 4 x 64 or 8 x 32 masses, here
     # overhanging the grid in x and y): one step must give the row-major result bit for bit.
-    from warpcloth.grid_passes import GridPasses
-
     scene, solver, mat, x, start = grid_passes_start(case, copies)
-    c = scene.cloth
     results = []
     for rows in (0, tile_rows):
-        passes = GridPasses(solver, c.enable_structural, c.enable_shearing, c.enable_bending, collide=True,
-                            tile_rows=rows)
-        mid, end = solver.new_state(), solver.new_state()
-        passes.run_verlet(mat, start, start, mid)
-        passes.run_provot(mat, start, mid, end)
+        mid, end = separate_passes(grid_passes_of(solver, scene, tile_rows=rows), mat, start, solver)
         results.append((mid.x.numpy().copy(), end.x.numpy().copy(), end.v.numpy().copy()))
     assert np.isfinite(results[0][1]).all() and not np.array_equal(results[0][1], np.tile(x, (copies, 1)))
     for got, want in zip(results[1], results[0]):

@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-from test_kernels_vs_oracle import (F64_ATOL, grid_passes_start, oracle_rollout, perturbed_start, state_of,
-                                    variant)
+from test_kernels_vs_oracle import (F64_ATOL, grid_passes_of, grid_passes_start, oracle_rollout, perturbed_start,
+                                    separate_passes, state_of, unwritten_state, variant)
 from warpcloth import grid_passes
-from warpcloth.grid_passes import GridPasses
 from warpcloth.simulator import Simulator
 from warpcloth.solver import Solver
 
@@ -28,12 +27,6 @@ def cpu_blocks(monkeypatch):
     wp.config.enable_cpu_blocks = True
     yield
     wp.config.enable_cpu_blocks = before
-
-
-def passes_of(solver: Solver, scene, region) -> GridPasses:
-    c = scene.cloth
-    return GridPasses(solver, c.enable_structural, c.enable_shearing, c.enable_bending, collide=True,
-                      step_region=region)
 
 
 # Pins or none, the plane and the sphere, uniform rest lengths or read per spring (the vertical selfCollision
@@ -58,16 +51,12 @@ ONE_PASS_CASES = [
 def test_one_pass_step_is_the_two_passes_bit_for_bit(cpu_blocks, case, copies, region, precision):
     scene, solver, mat, x, start = grid_passes_start(case, copies, precision)
 
-    two = passes_of(solver, scene, False)
-    mid, want = solver.new_state(), solver.new_state()
-    two.run_verlet(mat, start, start, mid)
-    two.run_provot(mat, start, mid, want)
+    two = grid_passes_of(solver, scene, step_region=False)
+    _, want = separate_passes(two, mat, start, solver)
 
-    one = passes_of(solver, scene, region)
+    one = grid_passes_of(solver, scene, step_region=region)
     assert one.one_pass and not two.one_pass
-    got = solver.new_state()
-    got.x.fill_(np.nan)  # every mass must be written
-    got.v.fill_(np.nan)
+    got = unwritten_state(solver)  # every mass must be written
     one.run_step(mat, start, start, got)
 
     moved = want.x.numpy()
@@ -94,7 +83,7 @@ def test_one_pass_step_needs_cpu_blocks_on_the_cpu():
     solver = Solver(scene, device="cpu", grid_passes=True)
     assert solver.stage_names == ["verlet", "provot"]  # the CPU default: two passes
     with pytest.raises(ValueError, match="enable_cpu_blocks"):
-        passes_of(solver, scene, (32, 16))
+        grid_passes_of(solver, scene, step_region=(32, 16))
 
 
 def test_one_pass_step_follows_the_oracle(cpu_blocks):

@@ -13,10 +13,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-from test_kernels_vs_oracle import grid_passes_start
+from test_kernels_vs_oracle import grid_passes_of, grid_passes_start, separate_passes
 from warpcloth.grid_passes import GridPasses
 from warpcloth.kernels.grid_step import patch_block
-from warpcloth.solver import Solver
 
 
 @pytest.fixture(params=[False, True], ids=["fibers-off", "cpu-blocks"])
@@ -27,19 +26,8 @@ def cpu_blocks(request):
     wp.config.enable_cpu_blocks = before
 
 
-def passes_of(solver: Solver, scene, patch) -> GridPasses:
-    c = scene.cloth
-    return GridPasses(solver, c.enable_structural, c.enable_shearing, c.enable_bending, collide=True, patch=patch)
-
-
 def two_passes(passes: GridPasses, mat, start, solver):
-    mid, end = solver.new_state(), solver.new_state()
-    for s in (mid, end):  # every mass must be written
-        s.x.fill_(np.nan)
-        s.v.fill_(np.nan)
-    passes.run_verlet(mat, start, start, mid)
-    passes.run_provot(mat, start, mid, end)
-    return [a.numpy().copy() for a in (mid.x, mid.v, end.x, end.v)]
+    return [a.numpy().copy() for state in separate_passes(passes, mat, start, solver) for a in (state.x, state.v)]
 
 
 # Patches narrower and wider than the grid, one mass or several a thread; a batch of three copies; pins; the
@@ -58,8 +46,8 @@ PATCH_CASES = [
 @pytest.mark.parametrize("case,copies,patch", PATCH_CASES)
 def test_patch_layout_is_the_row_major_passes_bit_for_bit(cpu_blocks, case, copies, patch, precision):
     scene, solver, mat, x, start = grid_passes_start(case, copies, precision)
-    want = two_passes(passes_of(solver, scene, False), mat, start, solver)
-    staged = passes_of(solver, scene, patch)
+    want = two_passes(grid_passes_of(solver, scene, patch=False), mat, start, solver)
+    staged = grid_passes_of(solver, scene, patch=patch)
     assert staged.patch == patch
     got = two_passes(staged, mat, start, solver)
     assert np.isfinite(want[2]).all() and not np.array_equal(want[2], np.tile(x, (copies, 1)).astype(want[2].dtype))
