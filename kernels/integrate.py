@@ -32,15 +32,43 @@ def enabled_directions(structural: bool, shearing: bool, bending: bool) -> tuple
 KS_SCALES = tuple(float(BENDING_KS_SCALE) if d >= 4 else 1.0 for d in range(6))  # per direction
 
 
+# nvcc does not fuse 1 / sqrt(x) into one reciprocal square root, even with fast math; CUDA's rsqrtf does (2 ulp).
+RECIPROCAL_SQRT = """
+#if defined(__CUDA_ARCH__)
+return rsqrtf(x);
+#else
+return 1.0f / sqrtf(x);
+#endif
+"""
+
+
+@wp.func_native(RECIPROCAL_SQRT)
+def reciprocal_sqrt(x: wp.float32) -> wp.float32: ...
+
+
+# The squared length below which the reciprocal-root form of a spring force takes its ends as coincident: any
+# positive float32 square (from 1e-38 up) whose reciprocal root stays finite; d is then zero or a few ulp of the
+# positions' scale, and so is the force.
+COINCIDENT_SQUARED_LENGTH = 1e-30
+
+
 @functools.cache
-def hooke_func(dtype, branch_free: bool = False):
+def hooke_func(dtype, branch_free: bool = False, reciprocal_root: bool = False):
     """``hooke(xi, xj, rest, k)``: the force on i from the spring (i, j), k * (|xj - xi| - rest) along the unit
     vector towards j, and zero for coincident ends.
 
     ``branch_free``: the same result bit for bit, chosen by a select instead of a branch, so that a gather of many
     springs has no branch between its loads (forward kernels only: the adjoint of the unchosen quotient is 0/0 for
-    coincident ends, which would poison a gradient)."""
+    coincident ends, which would poison a gradient).
+
+    ``reciprocal_root``: the same force as d * (k - k * rest / |d|), from one reciprocal square root of |d|^2
+    (clamped below at ``COINCIDENT_SQUARED_LENGTH``, so that coincident ends give d * finite = 0) where the exact
+    form takes a square root, a reciprocal and a select: 12 instructions a spring in the fast-math CUDA kernels
+    (SASS, sm_90) against 16, and one special-function op against two. Different rounding (a few ulp), no branch,
+    forward kernels only."""
     vec3 = vector_type(dtype)
+    if reciprocal_root and dtype != wp.float32:
+        raise ValueError(f"the reciprocal-root spring force is float32 only, got {dtype}")
 
     @wp.func
     def hooke(xi: vec3, xj: vec3, rest: dtype, k: dtype):
@@ -57,6 +85,14 @@ def hooke_func(dtype, branch_free: bool = False):
         # Coincident ends: d is zero, and so is d times the chosen zero.
         return d * wp.where(length > dtype(0.0), k * (length - rest) / length, dtype(0.0))
 
+    @wp.func
+    def hooke_reciprocal_root(xi: vec3, xj: vec3, rest: dtype, k: dtype):
+        d = xj - xi
+        inverse_length = reciprocal_sqrt(wp.max(wp.dot(d, d), dtype(COINCIDENT_SQUARED_LENGTH)))
+        return d * (k - (k * rest) * inverse_length)
+
+    if reciprocal_root:
+        return hooke_reciprocal_root
     return hooke_select if branch_free else hooke
 
 

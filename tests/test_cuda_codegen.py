@@ -73,8 +73,38 @@ def test_shipped_two_passes_read_the_stencil_from_global_memory(tmp_path):
     ptx = forward_ptx(kernel, 256, tmp_path)
     assert count(ptx, "ld.global.f32") >= 13 * 3
     assert count(ptx, "ld.shared.f32") == 0
-    # Fast math: one approximate root a spring, in each of the two forms of the stencil (interior and edges).
-    assert count(ptx, "sqrt.approx.ftz.f32") == 2 * 12
+    # Fast math, float32: one approximate reciprocal root a spring (kernels/integrate.py ``reciprocal_root``), in
+    # each of the two forms of the stencil (interior and edges), and no square root or division in the springs.
+    assert count(ptx, "rsqrt.approx.ftz.f32") == 2 * 12
+    assert count(ptx, "sqrt.approx.ftz.f32") == 0
+    assert count(ptx, "div.approx.ftz.f32") <= 2  # the step's dt^2 / m
+
+
+def test_float64_fast_math_keeps_the_exact_spring_force(tmp_path):
+    # Float64 keeps the exact form (CUDA and the CPU then agree to its rounding): a root and a division a spring.
+    kernel = grid_verlet_kernel(wp.float64, ALL_SPRINGS, True, False, True, False, batched=False, tile_rows=4,
+                                fast_math=True)
+    ptx = forward_ptx(kernel, 256, tmp_path)
+    assert count(ptx, "sqrt.rn.f64") == 2 * 12
+    assert "rsqrt" not in ptx
+
+
+def test_forward_provot_pass_tests_every_spring_before_reading_any_again(tmp_path):
+    # The split layouts' Provot pass (kernels/grid_step.py provot_mean_two_step_func): the interior masses' first
+    # step reads the twelve neighbours with no branch between the loads; the exact sums read them again through
+    # volatile loads (twelve of three coordinates, unrolled, in each of the interior and the edge forms), so that
+    # the first step's values die at its test. Its edge form (the differentiated layout's) reads through plain
+    # loads only.
+    kernel = grid_provot_kernel(wp.float32, True, False, batched=False, tile_rows=4, fast_math=True,
+                                v_in_place=True)
+    ptx = forward_ptx(kernel, 256, tmp_path / "split")
+    assert longest_branchless_run(ptx, "ld.global.f32") >= 12 * 3
+    assert count(ptx, "ld.volatile.global.f32") == 2 * 12 * 3
+    edges = grid_provot_kernel(wp.float32, True, False, batched=False, tile_rows=4, fast_math=True,
+                               v_in_place=True, split=False)
+    ptx = forward_ptx(edges, 256, tmp_path / "edges")
+    assert count(ptx, "ld.volatile.global.f32") == 0
+    assert longest_branchless_run(ptx, "ld.global.f32") < 12
 
 
 def longest_branchless_run(ptx: str, load: str) -> int:
@@ -93,7 +123,7 @@ def test_forward_verlet_pass_loads_an_interior_stencil_without_branches(tmp_path
     # Where no neighbour needs a test (two or more masses inside every edge), the forward layouts' Verlet pass reads
     # the twelve neighbours' positions with no branch between the loads, so they can all be in flight together; the
     # edge form (and the differentiated row-major exact pass, which has no interior form) branches before each
-    # neighbour. (The Provot pass's interior form still branches after each spring's test, on its data.)
+    # neighbour.
     kernel = grid_verlet_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, batched=False, tile_rows=4,
                                 fast_math=True)
     exact = grid_verlet_kernel(wp.float32, ALL_SPRINGS, True, False, True, False, batched=False)
