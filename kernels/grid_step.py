@@ -46,23 +46,25 @@ vec6 = functools.cache(lambda dtype: wp.types.vector(6, dtype))
 TILE = 256  # masses of a tile in the tiled layout: one CUDA block (launched with block_dim=TILE)
 
 
-def launch_size(nw: int, nh: int, copies: int, tile_rows: int) -> tuple[int, int, int]:
-    """``(threads, tiles_x, tiles_per_copy)`` of a launch over ``copies`` grids in the layout ``tile_rows``."""
+def launch_size(nw: int, nh: int, copies: int, tile_rows: int, column: int = 1) -> tuple[int, int, int]:
+    """``(threads, tiles_x, tiles_per_copy)`` of a launch over ``copies`` grids in the layout ``tile_rows`` with
+    ``column`` masses a thread (:func:`mass_of_thread_func`)."""
     if tile_rows == 0:
         return copies * nw * nh, 0, 0
     tiles_x = -(-nw // (TILE // tile_rows))
-    tiles_per_copy = tiles_x * -(-nh // tile_rows)
+    tiles_per_copy = tiles_x * -(-nh // (tile_rows * column))
     return copies * tiles_per_copy * TILE, tiles_x, tiles_per_copy
 
 
 @functools.cache
-def mass_of_thread_func(tile_rows: int, batched: bool):
-    """``mass_of(tid, nw, nh, tiles_x, tiles_per_copy) -> (copy, px, py)``: which mass a thread updates.
+def mass_of_thread_func(tile_rows: int, batched: bool, column: int = 1):
+    """``mass_of(tid, nw, nh, tiles_x, tiles_per_copy) -> (copy, px, py)``: which mass a thread updates (the first of
+    its ``column`` masses (px, py), (px, py + 1), ...).
 
     ``tile_rows == 0``: row-major, thread ``tid`` is mass ``tid``. Otherwise the threads of a CUDA block cover a tile
-    of ``tile_rows`` rows of ``TILE / tile_rows`` masses, so that the rows above and below that the stencil reads
-    are mostly the block's own (from L1) instead of other blocks' (from L2); a warp still reads 32 consecutive
-    masses of one row. Threads of a tile that overhangs the grid get a px or py outside it.
+    of ``tile_rows`` bands of ``column`` rows of ``TILE / tile_rows`` masses, so that the rows above and below that
+    the stencil reads are mostly the block's own (from L1) instead of other blocks' (from L2); a warp still reads
+    32 consecutive masses of one row. Threads of a tile that overhangs the grid get a px or py outside it.
     """
     width = TILE // tile_rows if tile_rows else 1
 
@@ -86,8 +88,9 @@ def mass_of_thread_func(tile_rows: int, batched: bool):
             copy = int(c)
         ty = tile // wp.uint32(tiles_x)
         tx = tile - ty * wp.uint32(tiles_x)
+        band = ty * wp.uint32(wp.static(tile_rows)) + lane // wp.uint32(wp.static(width))
         return (copy, int(tx * wp.uint32(wp.static(width)) + lane % wp.uint32(wp.static(width))),
-                int(ty * wp.uint32(wp.static(tile_rows)) + lane // wp.uint32(wp.static(width))))
+                int(band * wp.uint32(wp.static(column))))
 
     return mass_of
 
@@ -566,11 +569,170 @@ def provot_mass_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool, spli
     return provot_mass
 
 
+@functools.cache
+def verlet_step_func(dtype, has_pins: bool, advance):
+    """``step(xs, c, px, py, nw, nh, copy, ...) -> (x, v)``: the Verlet pass's result at mass (px, py) of ``copy``,
+    state index ``c``, with ``advance`` (an :func:`advance_func` over the state's arrays, read directly)."""
+    vec3 = vector_type(dtype)
+    is_pinned = pinned_func(has_pins)
+    read = direct_read_func(dtype)
+
+    @wp.func
+    def step(xs: wp.array(dtype=vec3), c: int, px: int, py: int, nw: int, nh: int, copy: int,
+             rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32),
+             ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype), mass: wp.array(dtype=dtype), gravity: vec3,
+             dt: dtype, plane_point: vec3, plane_normal: vec3, plane_offset: dtype,
+             plane_friction: wp.array(dtype=dtype), sphere_origin: vec3, sphere_radius: dtype,
+             sphere_friction: wp.array(dtype=dtype), v_in: wp.array(dtype=vec3)):
+        i = py * nw + px
+        xi = read(xs, c)
+        if is_pinned(pinned, i) != 0:
+            return xi, vec3(dtype(0.0))
+        return advance(xs, c, nw, xi, read(v_in, c), px, py, nw, nh, i, copy, rest_length, rest_uniform, ks, damping,
+                       mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction, sphere_origin,
+                       sphere_radius, sphere_friction)
+
+    return step
+
+
+@functools.cache
+def verlet_column_func(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
+                       sphere: bool, reciprocal_root: bool, column: int):
+    """``verlet_column(xs, c, px, py, nw, nh, copy, ...)``: the Verlet pass at the ``column`` masses (px, py),
+    (px, py + 1), ... of ``copy`` that are in the grid, the first at state index ``c``, the state's arrays read and
+    written directly (forward layouts in tiles, :func:`mass_of_thread_func`).
+
+    All of them are advanced before any is written, and where every one has all its neighbours in the grid they
+    take the interior form together: with no write and no branch between them, the compiler reads once each
+    position their stencils share (18 positions for two masses, against 13 for one), and the thread's index
+    arithmetic is shared too. The arithmetic is :func:`advance_func`'s, so the result is the one-mass layouts' bit
+    for bit."""
+    vec3 = vector_type(dtype)
+    rows = wp.types.matrix(shape=(column, 3), dtype=dtype)
+    write = state_access_funcs(dtype, True)[1]
+    edge, inner = (verlet_step_func(dtype, has_pins, advance_func(dtype, directions, uniform_rest, plane, sphere,
+                                                                  interior=interior, direct=True,
+                                                                  reciprocal_root=reciprocal_root))
+                   for interior in (False, True))
+
+    @wp.func
+    def verlet_column(xs: wp.array(dtype=vec3), c: int, px: int, py: int, nw: int, nh: int, copy: int,
+                      rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32),
+                      ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype), mass: wp.array(dtype=dtype),
+                      gravity: vec3, dt: dtype, plane_point: vec3, plane_normal: vec3, plane_offset: dtype,
+                      plane_friction: wp.array(dtype=dtype), sphere_origin: vec3, sphere_radius: dtype,
+                      sphere_friction: wp.array(dtype=dtype), v_in: wp.array(dtype=vec3),
+                      x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
+        x_new = rows()
+        v_new = rows()
+        if stencil_inside(px, py, nw, nh) and stencil_inside(px, py + wp.static(column - 1), nw, nh):
+            for m in range(wp.static(column)):
+                x, v = inner(xs, c + m * nw, px, py + m, nw, nh, copy, rest_length, rest_uniform, pinned, ks, damping,
+                             mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
+                             sphere_origin, sphere_radius, sphere_friction, v_in)
+                x_new[m] = x
+                v_new[m] = v
+        else:
+            for m in range(wp.static(column)):
+                if py + m < nh:
+                    x, v = edge(xs, c + m * nw, px, py + m, nw, nh, copy, rest_length, rest_uniform, pinned, ks,
+                                damping, mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
+                                sphere_origin, sphere_radius, sphere_friction, v_in)
+                    x_new[m] = x
+                    v_new[m] = v
+        for m in range(wp.static(column)):
+            if py + m < nh:
+                write(x_out, c + m * nw, x_new[m])
+                write(v_out, c + m * nw, v_new[m])
+
+    return verlet_column
+
+
+@functools.cache
+def provot_step_func(dtype, has_pins: bool, provot_mean):
+    """``step(xs, c, px, py, nw, nh, rest_length, rest_uniform, pinned) -> (x, delta, free)``: the Provot pass's
+    position at mass (px, py), state index ``c``, with ``provot_mean`` (a :func:`provot_mean_func` form over the
+    state's array, read directly), its correction and whether it is free (1) or pinned (0)."""
+    vec3 = vector_type(dtype)
+    is_pinned = pinned_func(has_pins)
+    read = direct_read_func(dtype)
+
+    @wp.func
+    def step(xs: wp.array(dtype=vec3), c: int, px: int, py: int, nw: int, nh: int,
+             rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32)):
+        i = py * nw + px
+        xi = read(xs, c)
+        if is_pinned(pinned, i) != 0:
+            return xi, vec3(dtype(0.0)), 0
+        delta = provot_mean(xs, c, nw, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+        return xi + delta, delta, 1
+
+    return step
+
+
+@functools.cache
+def provot_column_func(dtype, uniform_rest: bool, has_pins: bool, v_in_place: bool, column: int):
+    """``provot_column(xs, c, px, py, nw, nh, copy, rest_length, rest_uniform, pinned, v_in, x_out, v_out)``: the
+    Provot pass at a thread's ``column`` masses, as :func:`verlet_column_func` takes them (the interior form
+    together where it applies, every result before any write), with :func:`provot_mass_func`'s arithmetic and
+    ``v_in_place``."""
+    vec3 = vector_type(dtype)
+    rows = wp.types.matrix(shape=(column, 3), dtype=dtype)
+    flags = wp.types.vector(column, wp.int32)
+    read, write = state_access_funcs(dtype, True)
+    edge, inner = (provot_step_func(dtype, has_pins, provot_mean_two_step_func(dtype, uniform_rest, has_pins, False,
+                                                                               True, interior=interior))
+                   for interior in (False, True))
+
+    @wp.func
+    def provot_column(xs: wp.array(dtype=vec3), c: int, px: int, py: int, nw: int, nh: int, copy: int,
+                      rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32),
+                      v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
+        x_new = rows()
+        delta = rows()
+        free = flags()
+        if stencil_inside(px, py, nw, nh) and stencil_inside(px, py + wp.static(column - 1), nw, nh):
+            for m in range(wp.static(column)):
+                x, d, f = inner(xs, c + m * nw, px, py + m, nw, nh, rest_length, rest_uniform, pinned)
+                x_new[m] = x
+                delta[m] = d
+                free[m] = f
+        else:
+            for m in range(wp.static(column)):
+                if py + m < nh:
+                    x, d, f = edge(xs, c + m * nw, px, py + m, nw, nh, rest_length, rest_uniform, pinned)
+                    x_new[m] = x
+                    delta[m] = d
+                    free[m] = f
+        for m in range(wp.static(column)):
+            if py + m < nh:
+                j = c + m * nw
+                write(x_out, j, x_new[m])
+                d = delta[m]
+                if wp.static(v_in_place):
+                    if d[0] != dtype(0.0) or d[1] != dtype(0.0) or d[2] != dtype(0.0):
+                        write(v_out, j, read(v_out, j) + d)
+                else:
+                    vi = read(v_in, j)
+                    if free[m] != 0:
+                        vi = vi + d
+                    write(v_out, j, vi)
+
+    return provot_column
+
+
 def reciprocal_root_springs(dtype, fast_math: bool) -> bool:
     """Whether a forward kernel takes the reciprocal-root form of the spring force (kernels/integrate.py
     ``hooke_func``): in float32 with fast math, whose trajectories differ from the exact ones by rounding anyway.
     Float64 keeps the exact form, so that CUDA and the CPU agree to its rounding."""
     return fast_math and dtype == wp.float32
+
+
+def check_column(column: int, tile_rows: int, patch) -> None:
+    """Raises unless ``column`` masses a thread suits the layout: 1, or more in tiles (``tile_rows`` > 0, no patch)."""
+    if column < 1 or (column > 1 and (tile_rows == 0 or patch is not None)):
+        raise ValueError(f"masses a thread down its column must be 1, or more in tiles of rows without patches; got "
+                         f"{column} with tile_rows={tile_rows}, patch={patch}")
 
 
 def differentiated_layout(tile_rows: int, fast_math: bool, patch) -> bool:
@@ -584,7 +746,7 @@ def differentiated_layout(tile_rows: int, fast_math: bool, patch) -> bool:
 @functools.cache
 def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has_pins: bool, plane: bool,
                        sphere: bool, batched: bool = True, tile_rows: int = 0, fast_math: bool = False,
-                       max_registers: int | None = None, patch: tuple[int, ...] | None = None):
+                       max_registers: int | None = None, patch: tuple[int, ...] | None = None, column: int = 1):
     """Kernel: gravity and the springs of the enabled ``directions``, Verlet, then the plane and the sphere (CS184's
     order) where ``plane``/``sphere`` are set; over the masses of all copies, launched as :func:`launch_size` says
     (:func:`patch_launch_size` with ``patch``).
@@ -593,13 +755,16 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
     roots and divisions (a few ulp in the float32 spring forces; no effect on the CPU or in float64);
     ``max_registers``: a cap on CUDA registers per thread (more threads resident per SM; the compiler's choice if
     None), see the register note above :func:`grid_step_kernel`; ``patch``: the patch layout (above), in place of
-    ``tile_rows``.
+    ``tile_rows``; ``column``: masses a thread takes down its column in tiles (:func:`verlet_column_func`).
     """
     vec3 = vector_type(dtype)
-    mass_of = mass_of_thread_func(tile_rows, batched)
+    check_column(column, tile_rows, patch)
+    mass_of = mass_of_thread_func(tile_rows, batched, column)
     adjoint = differentiated_layout(tile_rows, fast_math, patch)
+    fast = reciprocal_root_springs(dtype, fast_math)
     verlet_mass = verlet_mass_func(dtype, directions, uniform_rest, has_pins, plane, sphere, patch is not None,
-                                   not adjoint, reciprocal_root_springs(dtype, fast_math))
+                                   not adjoint, fast)
+    verlet_column = verlet_column_func(dtype, directions, uniform_rest, has_pins, plane, sphere, fast, column)
     stage = patch_masses_func(dtype, patch, batched) if patch else None
     _, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
     staged_w = patch_block(patch)[2] if patch else 0
@@ -641,9 +806,15 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
             if wp.static(tile_rows != 0):  # only tiles overhang the grid; a row-major launch has one thread a mass
                 if px >= nw or py >= nh:
                     return
-            verlet_mass(x_in, copy * nw * nh + py * nw + px, nw, px, py, nw, nh, copy, rest_length, rest_uniform,
-                        pinned, ks, damping, mass, gravity, dt, plane_point, plane_normal, plane_offset,
-                        plane_friction, sphere_origin, sphere_radius, sphere_friction, v_in, x_out, v_out)
+            if wp.static(column > 1):
+                verlet_column(x_in, copy * nw * nh + py * nw + px, px, py, nw, nh, copy, rest_length, rest_uniform,
+                              pinned, ks, damping, mass, gravity, dt, plane_point, plane_normal, plane_offset,
+                              plane_friction, sphere_origin, sphere_radius, sphere_friction, v_in, x_out, v_out)
+            else:
+                verlet_mass(x_in, copy * nw * nh + py * nw + px, nw, px, py, nw, nh, copy, rest_length,
+                            rest_uniform, pinned, ks, damping, mass, gravity, dt, plane_point, plane_normal,
+                            plane_offset, plane_friction, sphere_origin, sphere_radius, sphere_friction, v_in, x_out,
+                            v_out)
         else:
             xs, copy, px, first_row, x0, y0 = stage(wp.tid(), nw, nh, tiles_x, tiles_per_copy, x_rows)
             # A while loop, which Warp does not unroll (see the one-pass step's masses per thread).
@@ -664,15 +835,18 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
 def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool = True, tile_rows: int = 0,
                        fast_math: bool = False, max_registers: int | None = None,
                        patch: tuple[int, ...] | None = None, v_in_place: bool = False,
-                       split: bool = True):
+                       split: bool = True, column: int = 1):
     """Kernel: Provot's constraint on every spring (enabled or not), each free mass moved by the mean correction.
 
     Arguments as for :func:`grid_verlet_kernel`; ``v_in_place``: launched with ``v_out`` the same array as
     ``v_in``, which it updates only where a mass is corrected; ``split``: the interior form where it applies (both
-    :func:`provot_mass_func`; forward layouts only, the differentiated layout takes the edge form everywhere).
+    :func:`provot_mass_func`; forward layouts only, the differentiated layout takes the edge form everywhere);
+    ``column``: masses a thread takes down its column in tiles (:func:`provot_column_func`, which splits).
     """
     vec3 = vector_type(dtype)
-    mass_of = mass_of_thread_func(tile_rows, batched)
+    check_column(column, tile_rows, patch)
+    mass_of = mass_of_thread_func(tile_rows, batched, column)
+    provot_column = provot_column_func(dtype, uniform_rest, has_pins, v_in_place, column)
     # Never differentiated in place (a tape keeps each state).
     adjoint = differentiated_layout(tile_rows, fast_math, patch) and not v_in_place
     provot_mass = provot_mass_func(dtype, uniform_rest, has_pins, patch is not None, split and not adjoint,
@@ -705,8 +879,12 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
             if wp.static(tile_rows != 0):  # only tiles overhang the grid; a row-major launch has one thread a mass
                 if px >= nw or py >= nh:
                     return
-            provot_mass(x_in, copy * nw * nh + py * nw + px, nw, px, py, nw, nh, copy, rest_length, rest_uniform,
-                        pinned, v_in, x_out, v_out)
+            if wp.static(column > 1):
+                provot_column(x_in, copy * nw * nh + py * nw + px, px, py, nw, nh, copy, rest_length, rest_uniform,
+                              pinned, v_in, x_out, v_out)
+            else:
+                provot_mass(x_in, copy * nw * nh + py * nw + px, nw, px, py, nw, nh, copy, rest_length,
+                            rest_uniform, pinned, v_in, x_out, v_out)
         else:
             xs, copy, px, first_row, x0, y0 = stage(wp.tid(), nw, nh, tiles_x, tiles_per_copy, x_rows)
             m = int(0)

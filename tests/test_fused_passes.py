@@ -40,6 +40,8 @@ LAYOUTS = {
     "row-major": dict(tile_rows=0, fast_math=False),
     "tiles of 4 rows": dict(tile_rows=4, fast_math=False),
     "tiles, Provot edge form": dict(tile_rows=4, fast_math=False, provot_split=False),
+    "tiles, 2 masses a thread": dict(tile_rows=4, fast_math=False, column=2),
+    "tiles, 3 masses a thread": dict(tile_rows=2, fast_math=False, column=3),
     "patches 16x8x2": dict(patch=(16, 8, 2)),
 }
 

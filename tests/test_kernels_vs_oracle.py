@@ -564,16 +564,25 @@ def test_grid_passes_take_rest_lengths_as_numbers_only_where_they_are_uniform():
         Solver(variant("pinned2"), device="cpu", differentiable=True, grid_passes=True)
 
 
-@pytest.mark.parametrize("tile_rows", [4, 8])
+@pytest.mark.parametrize("tile_rows,column", [(4, 1), (8, 1), (4, 2), (2, 3)])
 @pytest.mark.parametrize("case,copies", [("sphere+plane:small12:no-self-collision", 3), ("pinned2:wide70x9", 1)])
-def test_grid_passes_tiled_layout_updates_every_mass_as_the_row_major_one(case, copies, tile_rows):
-    # The tiled layout only changes which thread updates which mass (tiles of 4 x 64 or 8 x 32 masses, here
-    # overhanging the grid in x and y): one step must give the row-major result bit for bit.
+def test_grid_passes_tiled_layout_updates_every_mass_as_the_row_major_one(case, copies, tile_rows, column):
+    # The tiled layout only changes which thread updates which mass (tiles of 4 x 64 or 8 x 32 masses, or with
+    # 2 or 3 masses a thread down its column, 8 x 64 and 6 x 128, here overhanging the grid in x and y): one step
+    # of the two passes as separate stages must give the row-major result bit for bit.
     scene, solver, mat, x, start = grid_passes_start(case, copies)
     results = []
-    for rows in (0, tile_rows):
-        mid, end = separate_passes(grid_passes_of(solver, scene, tile_rows=rows), mat, start, solver)
+    for rows, masses in ((0, 1), (tile_rows, column)):
+        mid, end = separate_passes(grid_passes_of(solver, scene, tile_rows=rows, column=masses), mat, start, solver)
         results.append((mid.x.numpy().copy(), end.x.numpy().copy(), end.v.numpy().copy()))
     assert np.isfinite(results[0][1]).all() and not np.array_equal(results[0][1], np.tile(x, (copies, 1)))
     for got, want in zip(results[1], results[0]):
         np.testing.assert_array_equal(got, want)
+
+
+def test_masses_a_thread_down_its_column_need_tiles_of_rows():
+    scene = variant("pinned2")
+    solver = Solver(scene, device="cpu", grid_passes=True)
+    for layout in (dict(tile_rows=0, column=2), dict(patch=(16, 8), column=2), dict(tile_rows=4, column=0)):
+        with pytest.raises(ValueError, match="down its column"):
+            grid_passes_of(solver, scene, **layout)

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .kernels.grid_step import (TILE, grid_provot_kernel, grid_step_kernel, grid_verlet_kernel, launch_size,
-                                patch_block, patch_launch_size, step_block, step_launch_size, vec6)
+from .kernels.grid_step import (TILE, check_column, grid_provot_kernel, grid_step_kernel, grid_verlet_kernel,
+                                launch_size, patch_block, patch_launch_size, step_block, step_launch_size, vec6)
 from .kernels.integrate import enabled_directions
 from .kernels.launch import PlainLaunch
 
@@ -58,6 +58,9 @@ CUDA_FUSED_PASSES = True
 # ms at 1024^2 / 2048^2: split 0.0630 / 0.2196, edge form 0.0634 / 0.2310; a branch-free first test of all twelve
 # springs before the exact one (137 registers) was slower, 0.0785 / 0.2909, and is gone.
 CUDA_PROVOT_SPLIT = True
+# Masses a thread of the forward CUDA passes takes down its column, in tiles of CUDA_TILE_ROWS bands of that many
+# rows (kernels/grid_step.py ``column``): the masses' stencils share positions, which the thread then reads once.
+CUDA_COLUMN_MASSES = 1
 
 
 def uniform_rest_lengths(rest_length: np.ndarray, has_spring: np.ndarray) -> np.ndarray | None:
@@ -95,6 +98,8 @@ class GridPasses:
         provot_split: whether the Provot pass takes the interior form (``CUDA_PROVOT_SPLIT``); ``None``:
             ``CUDA_PROVOT_SPLIT`` for the forward CUDA solver, True otherwise. (The differentiated layout always
             takes the edge form.)
+        column: masses a thread takes down its column in the tiled layout; ``None``: ``CUDA_COLUMN_MASSES`` for
+            the forward CUDA solver in tiles, 1 otherwise.
 
     Attributes:
         one_pass: the step is the single launch ``run_step`` (named ``step_name``), not ``run_verlet`` then
@@ -105,7 +110,7 @@ class GridPasses:
     def __init__(self, solver, structural: bool, shearing: bool, bending: bool, collide: bool,
                  tile_rows: int | None = None, fast_math: bool | None = None,
                  step_region: tuple[int, ...] | bool | None = None, patch: tuple[int, ...] | bool | None = None,
-                 fused: bool | None = None, provot_split: bool | None = None):
+                 fused: bool | None = None, provot_split: bool | None = None, column: int | None = None):
         g, s, dtype, dev = solver.grid, solver.scene, solver.dtype, solver.device
         self.solver = solver
         uniform = uniform_rest_lengths(g.rest_length, g.has_spring)
@@ -119,17 +124,22 @@ class GridPasses:
         self.tile_rows = (CUDA_TILE_ROWS if forward_cuda else 0) if tile_rows is None else tile_rows
         self.fast_math = (CUDA_FAST_MATH and forward_cuda) if fast_math is None else fast_math
         self.patch = (CUDA_PATCH if forward_cuda else None) if patch is None else (patch or None)
+        if column is None:
+            column = CUDA_COLUMN_MASSES if forward_cuda and self.tile_rows and not self.patch else 1
+        self.column = int(column)
+        check_column(self.column, self.tile_rows, self.patch)
         if self.patch:
             self.patch = tuple(int(k) for k in self.patch)
             dim, self.tiles_x, self.tiles_per_copy = patch_launch_size(g.nw, g.nh, solver.copies, self.patch)
             block = patch_block(self.patch)[0]
         else:
-            dim, self.tiles_x, self.tiles_per_copy = launch_size(g.nw, g.nh, solver.copies, self.tile_rows)
+            dim, self.tiles_x, self.tiles_per_copy = launch_size(g.nw, g.nh, solver.copies, self.tile_rows,
+                                                                 self.column)
             block = TILE
         directions = enabled_directions(structural, shearing, bending)
         self.max_registers = CUDA_MAX_REGISTERS if forward_cuda else None
         layout = dict(batched=solver.copies > 1, tile_rows=self.tile_rows, fast_math=self.fast_math,
-                      max_registers=self.max_registers, patch=self.patch)
+                      max_registers=self.max_registers, patch=self.patch, column=self.column)
         self._verlet = PlainLaunch(
             grid_verlet_kernel(dtype, directions, self.uniform_rest, self.has_pins, self.plane, self.sphere, **layout),
             dim, dev, block_dim=block)
