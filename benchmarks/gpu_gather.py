@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from warpcloth.kernels.grid_step import position_func
+from warpcloth.kernels.grid_mass import position_func
 from warpcloth.kernels.stencil import DIRECTION_OFFSETS, in_grid
 
 from .common import gpu_name

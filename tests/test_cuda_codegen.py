@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 import warp as wp
 
-from warpcloth.kernels.grid_step import (grid_provot_kernel, grid_step_kernel, grid_verlet_kernel, patch_block,
-                                         step_block)
+from warpcloth.kernels.grid_patch import patch_block
+from warpcloth.kernels.grid_step import grid_provot_kernel, grid_step_kernel, grid_verlet_kernel, step_block
 from warpcloth.kernels.integrate import enabled_directions
 from warpcloth.kernels.self_collision_list import BOX_BLOCK, displacement_box_kernel, listed_push_kernel, stale_kernel
 
@@ -90,7 +90,7 @@ def test_float64_fast_math_keeps_the_exact_spring_force(tmp_path):
 
 
 def test_forward_provot_pass_tests_every_spring_before_reading_any_again(tmp_path):
-    # The split layouts' Provot pass (kernels/grid_step.py provot_mean_two_step_func): the interior masses' first
+    # The split layouts' Provot pass (kernels/grid_mass.py provot_mean_two_step_func): the interior masses' first
     # step reads the twelve neighbours with no branch between the loads; the exact sums read them again through
     # volatile loads (twelve of three coordinates, unrolled, in each of the interior and the edge forms), so that
     # the first step's values die at its test. Its edge form (the differentiated layout's) reads through plain

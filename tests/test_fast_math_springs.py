@@ -1,5 +1,5 @@
 """The fast-math float32 form of the forward kernels (kernels/integrate.py ``hooke_func(reciprocal_root=True)``,
-kernels/grid_step.py ``reciprocal_root_springs``): the spring force from one reciprocal square root.
+kernels/grid_mass.py ``reciprocal_root_springs``): the spring force from one reciprocal square root.
 
 On the CPU the reciprocal root is 1 / sqrtf (CUDA's rsqrtf is within 2 ulp of it), so these tests check the formula
 and the threading through the passes; benchmarks/gpu_check.py compares the CUDA trajectories with the CPU's.

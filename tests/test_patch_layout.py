@@ -15,7 +15,7 @@ import warp as wp
 
 from test_kernels_vs_oracle import grid_passes_of, grid_passes_start, separate_passes
 from warpcloth.grid_passes import GridPasses
-from warpcloth.kernels.grid_step import patch_block
+from warpcloth.kernels.grid_patch import patch_block
 
 
 @pytest.fixture(params=[False, True], ids=["fibers-off", "cpu-blocks"])

@@ -11,8 +11,10 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .kernels.grid_mass import vec6
+from .kernels.grid_patch import patch_block, patch_launch_size
 from .kernels.grid_step import (TILE, check_column, grid_provot_kernel, grid_step_kernel, grid_verlet_kernel,
-                                launch_size, patch_block, patch_launch_size, step_block, step_launch_size, vec6)
+                                launch_size, step_block, step_launch_size)
 from .kernels.integrate import enabled_directions
 from .kernels.launch import PlainLaunch
 
@@ -39,7 +41,7 @@ CUDA_FAST_MATH = True
 # two passes' 0.0630 / 0.2196. So two passes stay the default; the one-pass form is kept for the layout search.
 CUDA_STEP_REGION: tuple[int, ...] | None = None
 # The two passes' patch layout, (width, rows[, masses per thread]) per block, or None for CUDA_TILE_ROWS
-# (kernels/grid_step.py: each block stages the positions its stencil reads in shared memory). On an H100, fused:
+# (kernels/grid_patch.py: each block stages the positions its stencil reads in shared memory). On an H100, fused:
 # 32 x 32 masses 4 a thread 0.0706 / 0.2071, 64 x 16 x 4 0.0718 / 0.2086, 32 x 8 0.0760 / 0.2821 against the tiles'
 # 0.0630 / 0.2196 (H200: 0.0677 / 0.2006 against 0.0612 / 0.2158): faster only at 2048^2, so off.
 CUDA_PATCH: tuple[int, ...] | None = None
@@ -52,14 +54,14 @@ CUDA_MAX_REGISTERS: int | None = None
 # corrects: the Provot pass then reads and writes x alone for most masses (72 bytes a mass for the step in float32,
 # against 96), and the step can write over its input. False: two stages, each writing a whole state.
 CUDA_FUSED_PASSES = True
-# Whether the forward Provot pass takes the stencil's interior form where it applies (kernels/grid_step.py ``split``:
+# Whether the forward Provot pass takes the stencil's interior form where it applies (kernels/grid_mass.py ``split``:
 # no test of each neighbour, so no branch between the loads; ptxas then gives it 127 registers against 78). The
 # Verlet pass always does. Measured on an H100 (docs/gpu/h100-passes-fused.log), fused passes in tiles of 4 rows,
 # ms at 1024^2 / 2048^2: split 0.0630 / 0.2196, edge form 0.0634 / 0.2310; a branch-free first test of all twelve
 # springs before the exact one (137 registers) was slower, 0.0785 / 0.2909, and is gone.
 CUDA_PROVOT_SPLIT = True
 # Masses a thread of the forward CUDA passes takes down its column, in tiles of CUDA_TILE_ROWS bands of that many
-# rows (kernels/grid_step.py ``column``): the masses' stencils share positions, which the thread then reads once.
+# rows (kernels/grid_thread.py ``column``): the masses' stencils share positions, which the thread then reads once.
 CUDA_COLUMN_MASSES = 1
 
 
