@@ -257,9 +257,11 @@ def provot_mean_two_step_func(dtype, uniform_rest: bool, has_pins: bool, flat: b
     First a test of every spring against a bound just below the edge form's first test, as a running maximum:
     most masses have no spring near its limit, and for them the result is zero. Only a mass with one goes on to
     the edge form's sums, in a loop over the springs that reads the positions again (from the cache, through a
-    volatile read where ``direct``). Where the second step shared the first's reads, ptxas kept all twelve
-    positions live through both, 123-128 registers a thread (sm_90), or 78-80 with the edge form for the masses
-    near the edges, which sets the whole kernel's count; the two steps take 40 (the Verlet pass 48)."""
+    volatile read where ``direct``). Without ``interior`` (masses near the edges) only that second step runs.
+    Where the second step shared the first's reads, ptxas kept all twelve positions live through both, 123-128
+    registers a thread (sm_90); with the edge form's sums for the masses near the edges, which sets the whole
+    kernel's count, 80. With the volatile rereads and the second step alone near the edges, the interior form takes
+    40 and the in-place Provot kernel 48, as the Verlet pass."""
     vec3 = vector_type(dtype)
     position = position_func(dtype, flat, direct)
     reread = direct_read_func(dtype, again=True) if direct else position
