@@ -22,10 +22,11 @@ from .gpu_speed import FLOOR_BYTES_PER_MASS, copy_bandwidth
 
 REPEATS = 200
 # The shipped layout first (the in-run baseline), then the two passes as separate stages, the Provot pass's edge
-# form, row-major threads, the one-pass step and the patch layout.
+# form, tiles of 8 rows, two and four masses a thread down their column, row-major threads, the one-pass step and
+# the patch layout.
 DEFAULT_LAYOUTS = ";".join([
-    "4,true", "4,true,none,none,none,separate", "4,true,none,none,none,fused,edges", "0,true",
-    "4,true,32x32x4", "4,true,none,none,32x8", "4,true,none,none,32x32x4", "4,true,none,none,64x16x4",
+    "4,true", "4,true,none,none,none,separate", "4,true,none,none,none,fused,edges", "8,true", "4x2,true",
+    "8x2,true", "4x4,true", "0,true", "4,true,32x32x4", "4,true,none,none,32x8", "4,true,none,none,32x32x4",
 ])
 
 
@@ -73,7 +74,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", default="1024,2048")
     parser.add_argument("--cloths", default="plane")
     parser.add_argument("--layouts", default=DEFAULT_LAYOUTS,
-                        help="';'-separated layouts to time: tile_rows,fast_math (tile_rows 0: row-major), then "
+                        help="';'-separated layouts to time: tile_rows[xM],fast_math (tile_rows 0: row-major; xM: M "
+                             "masses a thread down its column), then "
                              "optionally the one-pass step's blocks, a register cap per thread, the two passes' "
                              "patches, fused|separate and the Provot pass's split (benchmarks/common.py "
                              "parse_layout)")
