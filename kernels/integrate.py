@@ -46,9 +46,10 @@ return 1.0f / sqrtf(x);
 def reciprocal_sqrt(x: wp.float32) -> wp.float32: ...
 
 
-# The squared length below which the reciprocal-root form of a spring force takes its ends as coincident: any
-# positive float32 square (from 1e-38 up) whose reciprocal root stays finite; d is then zero or a few ulp of the
-# positions' scale, and so is the force.
+# The reciprocal-root form of a spring force clamps |d|^2 below at this before its reciprocal root, which would be
+# infinite for 0 (and, with fast math's flush to zero, for any square under 1e-38). Coincident ends (d = 0) then get
+# a zero force; a spring shorter than 1e-15 a force of d / 1e-15 times k * rest, at most the exact form's k * rest,
+# along the same direction.
 COINCIDENT_SQUARED_LENGTH = 1e-30
 
 
