@@ -29,7 +29,7 @@ from .gpu_speed import copy_bandwidth
 
 REPEATS = 200
 WIDTH, ROWS = 64, 4  # a block's tile: 4 rows of 64 masses, 256 threads
-PAD_X, PAD_Y = 4, 2  # as kernels/grid_step.py's patch layout
+PAD_X, PAD_Y = 4, 2  # as kernels/grid_patch.py's patch layout
 STAGED_W, STAGED_ROWS = WIDTH + 2 * PAD_X, ROWS + 2 * PAD_Y
 
 

@@ -9,7 +9,12 @@ rows either way). Against one kernel per stage (verlet, plane, provot: 216 bytes
 rest lengths and the pin flags), this moves 96 bytes a mass on a scene without pins and with uniform rest lengths;
 72 where the Provot pass updates v in place (``v_in_place``: it reads and writes v only for the masses it moves,
 warpcloth/grid_passes.py's fused passes). In the forward layouts, masses two or more inside every edge take a form
-of the stencil without neighbour tests (``split``), so that the compiler can issue the neighbours' loads together.
+of the stencil without neighbour tests (``split``), so that the compiler can issue the neighbours' loads together;
+the state is read and written through its pointers instead of Warp's indexing, the float32 fast-math springs take
+one reciprocal square root, and the Provot pass tests every spring before it computes any correction (all in
+kernels/grid_mass.py). Both passes are bound by instruction issue and latency rather than DRAM (Nsight Compute,
+docs/benchmarks.md), so these count instructions; so does ``column``, several masses a thread
+(kernels/grid_thread.py).
 Where nothing comes between the two (no self-collision), ``grid_step_kernel`` does the step in one pass, 48 bytes
 a mass: each CUDA block stages its patch of old positions in shared memory and shares its masses' new positions
 there, at the price of advancing a ring of masses that the neighbouring blocks advance too. The only other bytes

@@ -1,5 +1,5 @@
-"""The two passes' patch layout (kernels/grid_step.py ``patch``), a CUDA layout in which each block stages the
-positions its stencil reads in shared memory, as floats in one tile load.
+"""The two passes' patch layout (kernels/grid_patch.py; ``patch`` in kernels/grid_step.py), a CUDA layout in which
+each block stages the positions its stencil reads in shared memory, as floats in one tile load.
 
 The arithmetic is the row-major passes' (the same funcs, positions read from the patch), so both passes must give
 their result bit for bit: at the grid's edges (where the patch's corner is clamped), where blocks overhang the
