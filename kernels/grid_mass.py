@@ -192,6 +192,30 @@ def spring_correction_func(dtype, has_pins: bool):
 
 
 @functools.cache
+def spring_correction_at_func(dtype, uniform_rest: bool, has_pins: bool, read):
+    """``correction_at(xs, c, stride, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform, pinned) -> (delta, n)``:
+    :func:`spring_correction_func` for the spring of direction d, offset (dx, dy), that mass i (at ``c`` in ``xs``,
+    rows ``stride`` apart, position ``xi``) anchors (``s = 1``) or is the far end of (``s = -1``), its other end's
+    position read with ``read`` (a :func:`position_func` or :func:`direct_read_func`)."""
+    vec3 = vector_type(dtype)
+    correction = spring_correction_func(dtype, has_pins)
+    rest = rest_length_func(dtype, uniform_rest)
+
+    @wp.func
+    def correction_at(xs: Any, c: int, stride: int, xi: vec3, nw: int, i: int, d: int, s: int, dx: int, dy: int,
+                      rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype),
+                      pinned: wp.array(dtype=wp.int32)):
+        j = i + s * (dy * nw + dx)
+        anchor = i
+        if s < 0:
+            anchor = j
+        e = read(xs, c + s * (dy * stride + dx)) - xi
+        return correction(e, dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor), pinned, j)
+
+    return correction_at
+
+
+@functools.cache
 def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool = False, split: bool = False,
                      interior: bool = False, direct: bool = False):
     """``provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned) -> delta``: the mean
@@ -212,10 +236,8 @@ def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool = Fal
 
         return provot_mean_split
 
-    position = position_func(dtype, flat, direct)
     has_neighbour = neighbour_test_func(interior)
-    correction = spring_correction_func(dtype, has_pins)
-    rest = rest_length_func(dtype, uniform_rest)
+    correction_at = spring_correction_at_func(dtype, uniform_rest, has_pins, position_func(dtype, flat, direct))
 
     @wp.func
     def provot_mean(xs: Any, c: int, stride: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
@@ -228,13 +250,8 @@ def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool = Fal
             for sign in range(2):
                 s = 1 - 2 * sign  # +1: i anchors the spring; -1: i is its far end
                 if has_neighbour(px + s * dx, py + s * dy, nw, nh):
-                    j = i + s * (dy * nw + dx)
-                    anchor = i
-                    if s < 0:
-                        anchor = j
-                    e = position(xs, c + s * (dy * stride + dx)) - xi
-                    delta, n = correction(e, dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor), pinned,
-                                          j)
+                    delta, n = correction_at(xs, c, stride, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform,
+                                             pinned)
                     total += delta
                     count += n
         if count > 0:
@@ -266,7 +283,7 @@ def provot_mean_two_step_func(dtype, uniform_rest: bool, has_pins: bool, flat: b
     position = position_func(dtype, flat, direct)
     reread = direct_read_func(dtype, again=True) if direct else position
     has_neighbour = neighbour_test_func(interior)
-    correction = spring_correction_func(dtype, has_pins)
+    correction_at = spring_correction_at_func(dtype, uniform_rest, has_pins, reread)
     rest = rest_length_func(dtype, uniform_rest)
     # The edge form's first test (squared length > 0.99 * limit^2), with a margin of 1% for the different rounding:
     # every spring that the edge form could correct passes it.
@@ -286,12 +303,7 @@ def provot_mean_two_step_func(dtype, uniform_rest: bool, has_pins: bool, flat: b
             dx = DIRECTION_DX[d]
             dy = DIRECTION_DY[d]
             if has_neighbour(px + s * dx, py + s * dy, nw, nh):
-                j = i + s * (dy * nw + dx)
-                anchor = i
-                if s < 0:
-                    anchor = j
-                e = reread(xs, c + s * (dy * stride + dx)) - xi
-                delta, n = correction(e, dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor), pinned, j)
+                delta, n = correction_at(xs, c, stride, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform, pinned)
                 total += delta
                 count += n
             k += 1
@@ -311,15 +323,14 @@ def provot_mean_two_step_func(dtype, uniform_rest: bool, has_pins: bool, flat: b
         for d in range(wp.static(len(DIRECTION_OFFSETS))):
             dx = wp.static(DIRECTION_OFFSETS[d][0])
             dy = wp.static(DIRECTION_OFFSETS[d][1])
-            for sign in range(2):
+            for sign in range(2):  # every neighbour is in the grid here (interior)
                 s = 1 - 2 * sign
-                if has_neighbour(px + s * dx, py + s * dy, nw, nh):
-                    anchor = i
-                    if s < 0:
-                        anchor = i + s * (dy * nw + dx)
-                    r = rest(rest_length, rest_uniform, d, anchor)
-                    e = position(xs, c + s * (dy * stride + dx)) - xi
-                    worst = wp.max(worst, wp.dot(e, e) - near * r * r)
+                anchor = i
+                if s < 0:
+                    anchor = i + s * (dy * nw + dx)
+                r = rest(rest_length, rest_uniform, d, anchor)
+                e = position(xs, c + s * (dy * stride + dx)) - xi
+                worst = wp.max(worst, wp.dot(e, e) - near * r * r)
         if worst > dtype(0.0):
             return edge_form_sums(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
         return vec3(dtype(0.0))

@@ -250,8 +250,8 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
                 if px >= nw or py >= nh:
                     return
             if wp.static(column > 1):
-                provot_column(x_in, copy * nw * nh + py * nw + px, px, py, nw, nh, copy, rest_length, rest_uniform,
-                              pinned, v_in, x_out, v_out)
+                provot_column(x_in, copy * nw * nh + py * nw + px, px, py, nw, nh, rest_length, rest_uniform, pinned,
+                              v_in, x_out, v_out)
             else:
                 provot_mass(x_in, copy * nw * nh + py * nw + px, nw, px, py, nw, nh, copy, rest_length,
                             rest_uniform, pinned, v_in, x_out, v_out)

@@ -195,7 +195,7 @@ def provot_step_func(dtype, has_pins: bool, provot_mean):
 
 @functools.cache
 def provot_column_func(dtype, uniform_rest: bool, has_pins: bool, v_in_place: bool, column: int):
-    """``provot_column(xs, c, px, py, nw, nh, copy, rest_length, rest_uniform, pinned, v_in, x_out, v_out)``: the
+    """``provot_column(xs, c, px, py, nw, nh, rest_length, rest_uniform, pinned, v_in, x_out, v_out)``: the
     Provot pass at a thread's ``column`` masses, as :func:`verlet_column_func` takes them (the interior form
     together where it applies, every result before any write), with :func:`provot_mass_func`'s arithmetic and
     ``v_in_place``."""
@@ -208,7 +208,7 @@ def provot_column_func(dtype, uniform_rest: bool, has_pins: bool, v_in_place: bo
                    for interior in (False, True))
 
     @wp.func
-    def provot_column(xs: wp.array(dtype=vec3), c: int, px: int, py: int, nw: int, nh: int, copy: int,
+    def provot_column(xs: wp.array(dtype=vec3), c: int, px: int, py: int, nw: int, nh: int,
                       rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32),
                       v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
         x_new = rows()
