@@ -38,7 +38,7 @@ CASES = [
 ]
 LAYOUTS = {
     "row-major": dict(tile_rows=0, fast_math=False),
-    "tiles of 4 rows": dict(tile_rows=4, fast_math=False),
+    "tiles of 8 rows": dict(tile_rows=8, fast_math=False),
     "tiles, Provot edge form": dict(tile_rows=4, fast_math=False, provot_split=False),
     "tiles, 2 masses a thread": dict(tile_rows=4, fast_math=False, column=2),
     "tiles, 3 masses a thread": dict(tile_rows=2, fast_math=False, column=3),

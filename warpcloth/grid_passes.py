@@ -28,11 +28,10 @@ UNIFORM_REST_TOLERANCE = 1e-12
 # 4 rows and fast math 0.0709 / 0.2597 (8 rows: no better). Fast math (approximate float32 square roots and divisions
 # in the spring forces and Provot) changes float32 trajectories by a few ulp per step; set it False for CUDA results
 # that match the CPU's rounding (float64 is never affected). The differentiable solver and the CPU always run the
-# exact row-major form. Again in the sixth session, with the pointer reads and reciprocal-root springs, before the
-# Provot pass's two steps (H100, fused, docs/gpu/h100-passes-direct-reads.log): 4 rows 0.0545 / 0.1959, 8 rows
-# 0.0533 / 0.1926, 2 rows 0.0576 / 0.2039, row-major 0.0639 / 0.2184; 8 rows was 2% faster there, but the Provot
-# pass changed since, untimed, so the tiles stay at 4 rows until the next GPU run.
-CUDA_TILE_ROWS = 4
+# exact row-major form. Seventh session, with the pointer reads, reciprocal-root springs and the Provot pass's two
+# steps (H100, fused, docs/gpu/h100-passes-two-step.log): 8 rows 0.0430 / 0.1441, 4 rows 0.0434 / 0.1445,
+# row-major 0.0460 / 0.1568. 8 rows was the fastest at 1024^2 (by 1%, as in the sixth session's run: 2%), so 8.
+CUDA_TILE_ROWS = 8
 CUDA_FAST_MATH = True
 # (Positions padded to 16-byte vec4 were tried as well: slower, 0.0752 against 0.0711 ms at 1024^2,
 # docs/gpu/h100-passes-padded.log.)
@@ -61,18 +60,19 @@ CUDA_FUSED_PASSES = True
 # mass two or more inside every edge, a test of all twelve springs without a branch, and the exact sums only where
 # one is near its limit, reading the positions again (volatile reads, so ptxas keeps none of the test's values:
 # 48 registers in place); near the edges the exact sums alone. False: the edge form everywhere (46 registers).
-# Measured on an H100 (docs/gpu/h100-passes-direct-reads.log, ms at 1024^2 / 2048^2, fused, tiles of 4 rows, with
-# the pointer reads and reciprocal-root springs) before the two steps, when the split form was the interior stencil
-# of the exact sums (128 registers: its loads and the exact sums' shared registers): split 0.0545 / 0.1959, edge
-# form 0.0519 / 0.1858. The two-step form has not been timed on a GPU (no machine could be had for the rest of that
-# session); ptxas's counts (kernels/grid_step.py, register note) and its SASS, the twelve springs' tests without a
-# branch, are why it is the default. An earlier branch-free first test (137 registers, before the volatile reads)
-# was slower, 0.0785 / 0.2909 against 0.0630 / 0.2196 (docs/gpu/h100-passes-fused.log).
+# Measured on an H100 (docs/gpu/h100-passes-two-step.log, ms at 1024^2 / 2048^2, fused, tiles of 4 rows): the
+# two-step split form 0.0434 / 0.1445 against the edge form's 0.0513 / 0.1809 (ncu, 8 rows, 1024^2: the Provot pass
+# 22 us against the Verlet pass's 26 us, at ncu's locked clock). Before the two steps, when the split form was the
+# interior stencil of the exact sums (128 registers), it was the slower: 0.0545 / 0.1959 against the edge form's
+# 0.0519 / 0.1858 (docs/gpu/h100-passes-direct-reads.log); an earlier branch-free first test (137 registers, before
+# the volatile reads) was slower still, 0.0785 / 0.2909 against 0.0630 / 0.2196 (docs/gpu/h100-passes-fused.log).
 CUDA_PROVOT_SPLIT = True
 # Masses a thread of the forward CUDA passes takes down its column, in tiles of CUDA_TILE_ROWS bands of that many
 # rows (kernels/grid_thread.py ``column``): the masses' stencils share positions, which the thread then reads once
 # (SASS, sm_90: 62 global loads for two masses in the Verlet pass against 2 x 38; 317 instructions a mass against
-# 394; 64 registers against 48). Not yet timed on a GPU, so 1.
+# 394; 64 registers against 48). On an H100 (docs/gpu/h100-passes-two-step.log, fused, ms at 1024^2 / 2048^2): 2 a
+# thread in tiles of 8 rows 0.0445 / 0.1381 and of 4 rows 0.0449 / 0.1384, 4 a thread 0.0538 / 0.1546, against one
+# a thread's 0.0430 / 0.1441 (8 rows): 4% faster at 2048^2, 3% slower at 1024^2, so 1.
 CUDA_COLUMN_MASSES = 1
 
 

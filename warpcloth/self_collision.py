@@ -3,7 +3,7 @@
 - Differentiable solver: candidate pairs off the tape, pushes on it (warpcloth/diff/self_collision_pairs.py).
 - CUDA: a ``wp.HashGrid`` built every step and one query kernel; the step stays a fixed list of launches that a
   CUDA graph replays. With ``CUDA_KEEP_LIST``, a neighbour list built in parallel and rebuilt only when stale
-  instead (warpcloth/parallel_list.py; not yet timed on a GPU, so off).
+  instead (warpcloth/parallel_list.py; off: on an H100 and an H200 its CUDA graph fails to instantiate).
 - CPU: a neighbour list with a skin (kernels/neighbour_list.py), built a few steps ahead of the masses and rebuilt
   only when they have moved so much from the build's positions that it may miss a pair (see ``stale_list_kernel``),
   but for up to ``FAST_CAPACITY`` fast masses that the check exempts, whose pairs are looked up in the build's
