@@ -61,8 +61,9 @@ LIST_CAPACITY = 16  # listed neighbours j > i per mass; a mass with more looks t
 FAST_CAPACITY = 128
 # CUDA: a neighbour list kept over steps (warpcloth/parallel_list.py) instead of a hash grid built every step. Off:
 # on an H100 and an H200 a CUDA graph with it fails to instantiate ("invalid argument"; its rebuild sits in a
-# conditional node), so it has never been timed there (docs/benchmarks.md, fifth session;
-# benchmarks/gpu_kept_list_probe.py finds which part of the rebuild the graph refuses; the CPU tests run it).
+# conditional node), so it has never been timed there (docs/benchmarks.md, fifth session). The part a conditional
+# body refuses is the wp.HashGrid build: a body of kernel launches or copies alone instantiates on an H100
+# (benchmarks/gpu_kept_list_probe.py, docs/benchmarks.md seventh session). The CPU tests run it.
 CUDA_KEEP_LIST = False
 
 
