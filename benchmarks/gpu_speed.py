@@ -151,9 +151,20 @@ def main(argv=None) -> int:
     parser.add_argument("--cloths", default="plane", help="shipped scenes whose cloth to scale, e.g. plane,selfCollision")
     parser.add_argument("--layout", default=None,
                         help="JSON file from benchmarks.gpu_passes --best: the step's layout and fast-math setting")
+    parser.add_argument("--hash-cells", type=int, default=None,
+                        help="cap on the self-collision hash grid's cells along each axis "
+                             "(warpcloth.parallel_list.MAX_HASH_CELLS)")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
+    if args.hash_cells is not None:
+        from warpcloth import parallel_list
+
+        if args.hash_cells < 32:
+            parser.error(f"--hash-cells must be at least 32 (the smallest grid spanning_hash_grid makes); got "
+                         f"{args.hash_cells}")
+        parallel_list.MAX_HASH_CELLS = args.hash_cells
+        print(f"hash grid: at most {args.hash_cells} cells an axis", flush=True)
     sizes = [int(s) for s in args.sizes.split(",") if s]
     layout = load_cuda_layout(args.layout)
     print(f"layout: {layout}", flush=True)

@@ -19,16 +19,21 @@ from .kernels.self_collision_list import BOX_BLOCK, displacement_box_kernel, lis
 LIST_PAIRS = 32
 
 
+# The most cells a hash grid has along each axis: its build clears 2 x 4 bytes a cell (256: 134 MB, about 0.05 ms
+# at 3 TB/s; 512: 1.07 GB, about 0.36 ms), so a larger grid trades that clearing against fewer wrapped candidates.
+MAX_HASH_CELLS = 256
+
+
 def spanning_hash_grid(solver, cell_width: float) -> wp.HashGrid:
     """A hash grid of cells ``cell_width`` wide with room for the solver's masses, spanning its cloth.
 
     The grid wraps around every ``cells`` cells, so it must span the cloth: with too few, distant parts of a large
     cloth share cells (at 1024 x 1024, 48 cells gave ~120 times the candidates and a 9.8 ms step on an H100).
-    Capped at 256^3 cells (134 MB of cell bounds, cleared at each build).
+    Capped at ``MAX_HASH_CELLS`` cells along each axis.
     """
     cloth = solver.scene.cloth
     span = max(cloth.width, cloth.height) / cell_width
-    cells = int(min(256, max(32, math.ceil(span) + 2)))
+    cells = int(min(MAX_HASH_CELLS, max(32, math.ceil(span) + 2)))
     grid = wp.HashGrid(cells, cells, cells, device=solver.device)
     grid.reserve(solver.copies * solver.num_points)
     return grid
