@@ -152,8 +152,8 @@ def main(argv=None) -> int:
     parser.add_argument("--layout", default=None,
                         help="JSON file from benchmarks.gpu_passes --best: the step's layout and fast-math setting")
     parser.add_argument("--hash-cells", type=int, default=None,
-                        help="cap on the self-collision hash grid's cells along each axis "
-                             "(warpcloth.parallel_list.MAX_HASH_CELLS)")
+                        help="a fixed cap on the self-collision hash grid's cells along each axis, in place of "
+                             "its rule (warpcloth.parallel_list.HASH_CELLS_CAP)")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -163,7 +163,7 @@ def main(argv=None) -> int:
         if args.hash_cells < 32:
             parser.error(f"--hash-cells must be at least 32 (the smallest grid spanning_hash_grid makes); got "
                          f"{args.hash_cells}")
-        parallel_list.MAX_HASH_CELLS = args.hash_cells
+        parallel_list.HASH_CELLS_CAP = args.hash_cells
         print(f"hash grid: at most {args.hash_cells} cells an axis", flush=True)
     sizes = [int(s) for s in args.sizes.split(",") if s]
     layout = load_cuda_layout(args.layout)

@@ -1,6 +1,7 @@
 """The self-collision stage over a neighbour list built in parallel and kept over many steps
 (kernels/self_collision_list.py): an option for the CUDA forward solver (``warpcloth.self_collision.CUDA_KEEP_LIST``),
-off until it is timed on a GPU; it runs on the CPU too (tests). Also the sizing of the CUDA hash grids."""
+off because its CUDA graph fails to instantiate on an H100 and an H200; it runs on the CPU too (tests). Also the
+sizing of the CUDA hash grids."""
 
 from __future__ import annotations
 
@@ -19,9 +20,28 @@ from .kernels.self_collision_list import BOX_BLOCK, displacement_box_kernel, lis
 LIST_PAIRS = 32
 
 
-# The most cells a hash grid has along each axis: its build clears 2 x 4 bytes a cell (256: 134 MB, about 0.05 ms
-# at 3 TB/s; 512: 1.07 GB, about 0.36 ms), so a larger grid trades that clearing against fewer wrapped candidates.
-MAX_HASH_CELLS = 256
+# How many cells along each axis a hash grid may have. Its build clears 2 x 4 bytes a cell (256^3: 134 MB, about
+# 0.05 ms at 3 TB/s; 512^3: 1.07 GB, about 0.36 ms), while a grid narrower than the cloth wraps it, so that distant
+# parts share cells and every query reads their masses too. The best trade grows with the masses: on an H100, flat
+# cloth with self-collision, ms per step (docs/gpu/h100-hash-cells.log):
+#   1024^2 (the cloth spans 549 cells): 256 cells 0.648, 320 0.561, 363 0.570, 384 0.568, 448 0.603, 512 0.684;
+#   2048^2 (1099 cells): 256 6.27, 320 4.36, 384 3.16, 448 2.77, 512 2.41, 586 2.26, 640 2.27.
+# Hence a cap of (HASH_CELLS_PER_MASS x masses)^(1/3) cells rounded up to a multiple of 64 (1024^2: 384, 2048^2:
+# 640, both timed above: 1.3% and 0.5% off the best timed), never below 256 (the earlier fixed cap; smaller cloths
+# were not timed against it) nor above MAX_HASH_CELLS (8.6 GB of cell bounds; 640 cells take 2.1 GB).
+HASH_CELLS_PER_MASS = 48
+MAX_HASH_CELLS = 1024
+# A fixed cap in place of that rule (benchmarks/gpu_speed.py --hash-cells), or None.
+HASH_CELLS_CAP: int | None = None
+
+
+def hash_grid_cells(span: float, masses: int) -> int:
+    """Cells along each axis of a hash grid over ``masses`` masses of a cloth ``span`` cells wide: enough to span
+    it (two more for the cells a query reaches past its edges), within the cap above, and at least 32."""
+    cap = HASH_CELLS_CAP
+    if cap is None:
+        cap = min(MAX_HASH_CELLS, max(256, 64 * math.ceil((HASH_CELLS_PER_MASS * masses) ** (1.0 / 3.0) / 64)))
+    return int(max(32, min(cap, math.ceil(span) + 2)))
 
 
 def spanning_hash_grid(solver, cell_width: float) -> wp.HashGrid:
@@ -29,13 +49,13 @@ def spanning_hash_grid(solver, cell_width: float) -> wp.HashGrid:
 
     The grid wraps around every ``cells`` cells, so it must span the cloth: with too few, distant parts of a large
     cloth share cells (at 1024 x 1024, 48 cells gave ~120 times the candidates and a 9.8 ms step on an H100).
-    Capped at ``MAX_HASH_CELLS`` cells along each axis.
+    Its size is :func:`hash_grid_cells`'.
     """
     cloth = solver.scene.cloth
-    span = max(cloth.width, cloth.height) / cell_width
-    cells = int(min(MAX_HASH_CELLS, max(32, math.ceil(span) + 2)))
+    masses = solver.copies * solver.num_points
+    cells = hash_grid_cells(max(cloth.width, cloth.height) / cell_width, masses)
     grid = wp.HashGrid(cells, cells, cells, device=solver.device)
-    grid.reserve(solver.copies * solver.num_points)
+    grid.reserve(masses)
     return grid
 
 
