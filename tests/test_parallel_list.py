@@ -59,7 +59,6 @@ def test_a_still_cloth_builds_once():
     assert stage.builds == 1
 
 
-
 def test_hash_grid_cells_span_the_cloth_within_a_cap_that_grows_with_the_masses(monkeypatch):
     cells = parallel_list.hash_grid_cells
     # Below the smallest cap (256): the cloth's span and the two cells a query reaches past it, at least 32.

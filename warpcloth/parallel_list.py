@@ -27,8 +27,8 @@ LIST_PAIRS = 32
 #   1024^2 (the cloth spans 549 cells): 256 cells 0.648, 320 0.561, 363 0.570, 384 0.568, 448 0.603, 512 0.684;
 #   2048^2 (1099 cells): 256 6.27, 320 4.36, 384 3.16, 448 2.77, 512 2.41, 586 2.26, 640 2.27.
 # Hence a cap of (HASH_CELLS_PER_MASS x masses)^(1/3) cells rounded up to a multiple of 64 (1024^2: 384, 2048^2:
-# 640, both timed above: 1.3% and 0.5% off the best timed), never below 256 (the earlier fixed cap; smaller cloths
-# were not timed against it) nor above MAX_HASH_CELLS (8.6 GB of cell bounds; 640 cells take 2.1 GB).
+# 640, both timed above: 1% and 0.5% slower than the best cap timed), never below 256 (the earlier fixed cap;
+# smaller cloths were not timed against it) nor above MAX_HASH_CELLS (8.6 GB of cell bounds; 640 cells: 2.1 GB).
 HASH_CELLS_PER_MASS = 48
 MAX_HASH_CELLS = 1024
 # A fixed cap in place of that rule (benchmarks/gpu_speed.py --hash-cells), or None.
@@ -49,7 +49,7 @@ def spanning_hash_grid(solver, cell_width: float) -> wp.HashGrid:
 
     The grid wraps around every ``cells`` cells, so it must span the cloth: with too few, distant parts of a large
     cloth share cells (at 1024 x 1024, 48 cells gave ~120 times the candidates and a 9.8 ms step on an H100).
-    Its size is :func:`hash_grid_cells`'.
+    Its cells along each axis: :func:`hash_grid_cells`.
     """
     cloth = solver.scene.cloth
     masses = solver.copies * solver.num_points
