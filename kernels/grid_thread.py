@@ -8,9 +8,38 @@ from typing import Any
 
 import warp as wp
 
-from .grid_mass import (advance_func, direct_read_func, position_func, provot_mean_func, provot_mean_two_step_func,
-                        state_access_funcs, vec6)
+from .grid_mass import (advance_func, position_func, provot_mean_func, provot_mean_two_step_func, state_access_funcs,
+                        vec6)
 from .stencil import pinned_func, stencil_inside, vector_type
+
+
+@functools.cache
+def verlet_step_func(dtype, has_pins: bool, advance, flat: bool, split: bool):
+    """``step(xs, c, stride, m, px, py, nw, nh, copy, ..., v_in) -> (x, v)``: the Verlet pass's result at mass
+    (px, py) of ``copy``, state index ``m``, its position read from ``xs`` at ``c`` (rows ``stride`` apart) with
+    ``advance`` (an :func:`advance_func` reading ``xs`` as ``flat`` says); ``split``: a forward layout, whose global
+    arrays are read through their pointers (:func:`position_func`)."""
+    vec3 = vector_type(dtype)
+    is_pinned = pinned_func(has_pins)
+    position = position_func(dtype, flat, split and not flat)
+    read = state_access_funcs(dtype, split)[0]
+
+    @wp.func
+    def step(xs: Any, c: int, stride: int, m: int, px: int, py: int, nw: int, nh: int, copy: int,
+             rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32),
+             ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype), mass: wp.array(dtype=dtype), gravity: vec3,
+             dt: dtype, plane_point: vec3, plane_normal: vec3, plane_offset: dtype,
+             plane_friction: wp.array(dtype=dtype), sphere_origin: vec3, sphere_radius: dtype,
+             sphere_friction: wp.array(dtype=dtype), v_in: wp.array(dtype=vec3)):
+        i = py * nw + px
+        xi = position(xs, c)
+        if is_pinned(pinned, i) != 0:
+            return xi, vec3(dtype(0.0))
+        return advance(xs, c, stride, xi, read(v_in, m), px, py, nw, nh, i, copy, rest_length, rest_uniform, ks,
+                       damping, mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
+                       sphere_origin, sphere_radius, sphere_friction)
+
+    return step
 
 
 @functools.cache
@@ -20,13 +49,10 @@ def verlet_mass_func(dtype, directions: tuple[int, ...], uniform_rest: bool, has
     position read from ``xs`` at ``c`` (as :func:`advance_func` reads them, ``split`` as it says); writes its x and
     v."""
     vec3 = vector_type(dtype)
-    is_pinned = pinned_func(has_pins)
-    # The forward layouts' global arrays are read through their pointers (:func:`position_func`).
-    direct = split and not flat
-    position = position_func(dtype, flat, direct)
-    advance = advance_func(dtype, directions, uniform_rest, plane, sphere, flat, split, direct=direct,
+    advance = advance_func(dtype, directions, uniform_rest, plane, sphere, flat, split, direct=split and not flat,
                            reciprocal_root=reciprocal_root)
-    read, write = state_access_funcs(dtype, split)
+    step = verlet_step_func(dtype, has_pins, advance, flat, split)
+    write = state_access_funcs(dtype, split)[1]
 
     @wp.func
     def verlet_mass(xs: Any, c: int, stride: int, px: int, py: int, nw: int, nh: int, copy: int,
@@ -36,86 +62,79 @@ def verlet_mass_func(dtype, directions: tuple[int, ...], uniform_rest: bool, has
                     plane_friction: wp.array(dtype=dtype), sphere_origin: vec3, sphere_radius: dtype,
                     sphere_friction: wp.array(dtype=dtype), v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3),
                     v_out: wp.array(dtype=vec3)):
-        i = py * nw + px
-        m_index = copy * nw * nh + i
-        xi = position(xs, c)
-        if is_pinned(pinned, i) != 0:
-            write(x_out, m_index, xi)
-            write(v_out, m_index, vec3(dtype(0.0)))
-            return
-        x, v = advance(xs, c, stride, xi, read(v_in, m_index), px, py, nw, nh, i, copy, rest_length, rest_uniform,
-                       ks, damping, mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
-                       sphere_origin, sphere_radius, sphere_friction)
-        write(x_out, m_index, x)
-        write(v_out, m_index, v)
+        m = copy * nw * nh + py * nw + px
+        x, v = step(xs, c, stride, m, px, py, nw, nh, copy, rest_length, rest_uniform, pinned, ks, damping, mass,
+                    gravity, dt, plane_point, plane_normal, plane_offset, plane_friction, sphere_origin,
+                    sphere_radius, sphere_friction, v_in)
+        write(x_out, m, x)
+        write(v_out, m, v)
 
     return verlet_mass
 
 
 @functools.cache
+def provot_step_func(dtype, has_pins: bool, provot_mean, flat: bool, split: bool):
+    """``step(xs, c, stride, px, py, nw, nh, rest_length, rest_uniform, pinned) -> (x, delta)``: the Provot pass's
+    position at mass (px, py), read from ``xs`` at ``c`` (rows ``stride`` apart; ``flat`` and ``split`` as in
+    :func:`verlet_step_func`) with ``provot_mean`` (a :func:`provot_mean_func` form), and its correction (zero for
+    a pinned mass)."""
+    vec3 = vector_type(dtype)
+    is_pinned = pinned_func(has_pins)
+    position = position_func(dtype, flat, split and not flat)
+
+    @wp.func
+    def step(xs: Any, c: int, stride: int, px: int, py: int, nw: int, nh: int, rest_length: wp.array2d(dtype=dtype),
+             rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32)):
+        i = py * nw + px
+        xi = position(xs, c)
+        if is_pinned(pinned, i) != 0:
+            return xi, vec3(dtype(0.0))
+        delta = provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+        return xi + delta, delta
+
+    return step
+
+
+@functools.cache
+def provot_write_func(dtype, split: bool, v_in_place: bool):
+    """``write_mass(m, x, delta, v_in, x_out, v_out)``: the Provot pass's writes at state index ``m``, x and v
+    corrected by ``delta``. ``v_in_place``: ``v_out`` is ``v_in``, and only a corrected mass's v is read and
+    written (a mass's v is its own: no neighbour reads it); most masses need no correction, so the pass mostly
+    moves x alone."""
+    vec3 = vector_type(dtype)
+    read, write = state_access_funcs(dtype, split)
+
+    @wp.func
+    def write_mass(m: int, x: vec3, delta: vec3, v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3),
+                   v_out: wp.array(dtype=vec3)):
+        write(x_out, m, x)
+        if wp.static(v_in_place):
+            if delta[0] != dtype(0.0) or delta[1] != dtype(0.0) or delta[2] != dtype(0.0):
+                write(v_out, m, read(v_out, m) + delta)
+        else:
+            write(v_out, m, read(v_in, m) + delta)
+
+    return write_mass
+
+
+@functools.cache
 def provot_mass_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool, split: bool, v_in_place: bool = False):
     """``provot_mass(xs, c, stride, px, py, nw, nh, copy, rest_length, rest_uniform, pinned, v_in, x_out, v_out)``:
-    the Provot pass at mass (px, py) of ``copy``, positions read (and ``split``) as in :func:`verlet_mass_func`.
-
-    ``v_in_place``: ``v_out`` is ``v_in``, and only a corrected mass's v is read and written (a mass's v is its own:
-    no neighbour reads it); most masses need no correction, so the pass mostly moves x alone."""
-    is_pinned = pinned_func(has_pins)
-    direct = split and not flat  # as in verlet_mass_func
-    position = position_func(dtype, flat, direct)
-    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins, flat, split, direct=direct)
-    read, write = state_access_funcs(dtype, split)
+    the Provot pass at mass (px, py) of ``copy``, positions read (and ``split``) as in :func:`verlet_mass_func`,
+    written as :func:`provot_write_func` says."""
     vec3 = vector_type(dtype)
+    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins, flat, split, direct=split and not flat)
+    step = provot_step_func(dtype, has_pins, provot_mean, flat, split)
+    write_mass = provot_write_func(dtype, split, v_in_place)
 
     @wp.func
     def provot_mass(xs: Any, c: int, stride: int, px: int, py: int, nw: int, nh: int, copy: int,
                     rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32),
                     v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
-        i = py * nw + px
-        m_index = copy * nw * nh + i
-        xi = position(xs, c)
-        if wp.static(v_in_place):
-            if is_pinned(pinned, i) == 0:
-                delta = provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
-                xi = xi + delta
-                if delta[0] != dtype(0.0) or delta[1] != dtype(0.0) or delta[2] != dtype(0.0):
-                    write(v_out, m_index, read(v_out, m_index) + delta)
-            write(x_out, m_index, xi)
-            return
-        vi = read(v_in, m_index)
-        if is_pinned(pinned, i) == 0:
-            delta = provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
-            xi = xi + delta
-            vi = vi + delta
-        write(x_out, m_index, xi)
-        write(v_out, m_index, vi)
+        x, delta = step(xs, c, stride, px, py, nw, nh, rest_length, rest_uniform, pinned)
+        write_mass(copy * nw * nh + py * nw + px, x, delta, v_in, x_out, v_out)
 
     return provot_mass
-
-
-@functools.cache
-def verlet_step_func(dtype, has_pins: bool, advance):
-    """``step(xs, c, px, py, nw, nh, copy, ...) -> (x, v)``: the Verlet pass's result at mass (px, py) of ``copy``,
-    state index ``c``, with ``advance`` (an :func:`advance_func` over the state's arrays, read directly)."""
-    vec3 = vector_type(dtype)
-    is_pinned = pinned_func(has_pins)
-    read = direct_read_func(dtype)
-
-    @wp.func
-    def step(xs: wp.array(dtype=vec3), c: int, px: int, py: int, nw: int, nh: int, copy: int,
-             rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32),
-             ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype), mass: wp.array(dtype=dtype), gravity: vec3,
-             dt: dtype, plane_point: vec3, plane_normal: vec3, plane_offset: dtype,
-             plane_friction: wp.array(dtype=dtype), sphere_origin: vec3, sphere_radius: dtype,
-             sphere_friction: wp.array(dtype=dtype), v_in: wp.array(dtype=vec3)):
-        i = py * nw + px
-        xi = read(xs, c)
-        if is_pinned(pinned, i) != 0:
-            return xi, vec3(dtype(0.0))
-        return advance(xs, c, nw, xi, read(v_in, c), px, py, nw, nh, i, copy, rest_length, rest_uniform, ks, damping,
-                       mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction, sphere_origin,
-                       sphere_radius, sphere_friction)
-
-    return step
 
 
 @functools.cache
@@ -135,7 +154,7 @@ def verlet_column_func(dtype, directions: tuple[int, ...], uniform_rest: bool, h
     write = state_access_funcs(dtype, True)[1]
     edge, inner = (verlet_step_func(dtype, has_pins, advance_func(dtype, directions, uniform_rest, plane, sphere,
                                                                   interior=interior, direct=True,
-                                                                  reciprocal_root=reciprocal_root))
+                                                                  reciprocal_root=reciprocal_root), False, True)
                    for interior in (False, True))
 
     @wp.func
@@ -150,17 +169,17 @@ def verlet_column_func(dtype, directions: tuple[int, ...], uniform_rest: bool, h
         v_new = rows()
         if stencil_inside(px, py, nw, nh) and stencil_inside(px, py + wp.static(column - 1), nw, nh):
             for m in range(wp.static(column)):
-                x, v = inner(xs, c + m * nw, px, py + m, nw, nh, copy, rest_length, rest_uniform, pinned, ks, damping,
-                             mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
-                             sphere_origin, sphere_radius, sphere_friction, v_in)
+                x, v = inner(xs, c + m * nw, nw, c + m * nw, px, py + m, nw, nh, copy, rest_length, rest_uniform,
+                             pinned, ks, damping, mass, gravity, dt, plane_point, plane_normal, plane_offset,
+                             plane_friction, sphere_origin, sphere_radius, sphere_friction, v_in)
                 x_new[m] = x
                 v_new[m] = v
         else:
             for m in range(wp.static(column)):
                 if py + m < nh:
-                    x, v = edge(xs, c + m * nw, px, py + m, nw, nh, copy, rest_length, rest_uniform, pinned, ks,
-                                damping, mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
-                                sphere_origin, sphere_radius, sphere_friction, v_in)
+                    x, v = edge(xs, c + m * nw, nw, c + m * nw, px, py + m, nw, nh, copy, rest_length,
+                                rest_uniform, pinned, ks, damping, mass, gravity, dt, plane_point, plane_normal,
+                                plane_offset, plane_friction, sphere_origin, sphere_radius, sphere_friction, v_in)
                     x_new[m] = x
                     v_new[m] = v
         for m in range(wp.static(column)):
@@ -172,39 +191,16 @@ def verlet_column_func(dtype, directions: tuple[int, ...], uniform_rest: bool, h
 
 
 @functools.cache
-def provot_step_func(dtype, has_pins: bool, provot_mean):
-    """``step(xs, c, px, py, nw, nh, rest_length, rest_uniform, pinned) -> (x, delta, free)``: the Provot pass's
-    position at mass (px, py), state index ``c``, with ``provot_mean`` (a :func:`provot_mean_func` form over the
-    state's array, read directly), its correction and whether it is free (1) or pinned (0)."""
-    vec3 = vector_type(dtype)
-    is_pinned = pinned_func(has_pins)
-    read = direct_read_func(dtype)
-
-    @wp.func
-    def step(xs: wp.array(dtype=vec3), c: int, px: int, py: int, nw: int, nh: int,
-             rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32)):
-        i = py * nw + px
-        xi = read(xs, c)
-        if is_pinned(pinned, i) != 0:
-            return xi, vec3(dtype(0.0)), 0
-        delta = provot_mean(xs, c, nw, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
-        return xi + delta, delta, 1
-
-    return step
-
-
-@functools.cache
 def provot_column_func(dtype, uniform_rest: bool, has_pins: bool, v_in_place: bool, column: int):
     """``provot_column(xs, c, px, py, nw, nh, rest_length, rest_uniform, pinned, v_in, x_out, v_out)``: the
     Provot pass at a thread's ``column`` masses, as :func:`verlet_column_func` takes them (the interior form
     together where it applies, every result before any write), with :func:`provot_mass_func`'s arithmetic and
-    ``v_in_place``."""
+    writes (``v_in_place``)."""
     vec3 = vector_type(dtype)
     rows = wp.types.matrix(shape=(column, 3), dtype=dtype)
-    flags = wp.types.vector(column, wp.int32)
-    read, write = state_access_funcs(dtype, True)
+    write_mass = provot_write_func(dtype, True, v_in_place)
     edge, inner = (provot_step_func(dtype, has_pins, provot_mean_two_step_func(dtype, uniform_rest, has_pins, False,
-                                                                               True, interior=interior))
+                                                                               True, interior=interior), False, True)
                    for interior in (False, True))
 
     @wp.func
@@ -213,32 +209,19 @@ def provot_column_func(dtype, uniform_rest: bool, has_pins: bool, v_in_place: bo
                       v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
         x_new = rows()
         delta = rows()
-        free = flags()
         if stencil_inside(px, py, nw, nh) and stencil_inside(px, py + wp.static(column - 1), nw, nh):
             for m in range(wp.static(column)):
-                x, d, f = inner(xs, c + m * nw, px, py + m, nw, nh, rest_length, rest_uniform, pinned)
+                x, d = inner(xs, c + m * nw, nw, px, py + m, nw, nh, rest_length, rest_uniform, pinned)
                 x_new[m] = x
                 delta[m] = d
-                free[m] = f
         else:
             for m in range(wp.static(column)):
                 if py + m < nh:
-                    x, d, f = edge(xs, c + m * nw, px, py + m, nw, nh, rest_length, rest_uniform, pinned)
+                    x, d = edge(xs, c + m * nw, nw, px, py + m, nw, nh, rest_length, rest_uniform, pinned)
                     x_new[m] = x
                     delta[m] = d
-                    free[m] = f
         for m in range(wp.static(column)):
             if py + m < nh:
-                j = c + m * nw
-                write(x_out, j, x_new[m])
-                d = delta[m]
-                if wp.static(v_in_place):
-                    if d[0] != dtype(0.0) or d[1] != dtype(0.0) or d[2] != dtype(0.0):
-                        write(v_out, j, read(v_out, j) + d)
-                else:
-                    vi = read(v_in, j)
-                    if free[m] != 0:
-                        vi = vi + d
-                    write(v_out, j, vi)
+                write_mass(c + m * nw, x_new[m], delta[m], v_in, x_out, v_out)
 
     return provot_column
