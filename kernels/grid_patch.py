@@ -42,6 +42,29 @@ def patch_launch_size(nw: int, nh: int, copies: int, patch: tuple[int, ...]) -> 
 
 
 @functools.cache
+def block_tile_func(block: int, batched: bool):
+    """``tile_of(tid, tiles_x, tiles_per_copy) -> (copy, tx, ty, lane)``, all unsigned: the copy and the tile of a
+    launch in blocks of ``block`` threads (``tiles_x`` tiles a row of tiles, ``tiles_per_copy`` a copy, as
+    :func:`blocks_launch_size` counts them) that thread ``tid`` works on, and its lane in the block. In unsigned
+    arithmetic (tid >= 0): a signed division by a run-time divisor costs about 30 instructions (SASS, sm_90), an
+    unsigned one 15, and by a power of two such as ``block``, a shift."""
+
+    @wp.func
+    def tile_of(tid: int, tiles_x: int, tiles_per_copy: int):
+        t = wp.uint32(tid)
+        tile = t // wp.uint32(wp.static(block))
+        lane = t - tile * wp.uint32(wp.static(block))
+        copy = wp.uint32(0)
+        if wp.static(batched):
+            copy = tile // wp.uint32(tiles_per_copy)
+            tile = tile - copy * wp.uint32(tiles_per_copy)
+        ty = tile // wp.uint32(tiles_x)
+        return copy, tile - ty * wp.uint32(tiles_x), ty, lane
+
+    return tile_of
+
+
+@functools.cache
 def stage_patch_func(dtype, block: int, out_w: int, out_h: int, pad_x: int, pad_y: int, batched: bool):
     """``stage(tid, nw, nh, tiles_x, tiles_per_copy, x_rows) -> (xs, copy, tx, ty, lane, x0, y0)``: the old
     positions around a block's tile of ``out_w x out_h`` masses, ``pad_x`` and ``pad_y`` more on each side, in
@@ -52,17 +75,12 @@ def stage_patch_func(dtype, block: int, out_w: int, out_h: int, pad_x: int, pad_
     lies inside the grid and its corner's column is a multiple of 4 (``out_w`` and ``pad_x`` multiples of 4). Every
     thread of the block must call it (the load ends in a barrier)."""
     staged_rows, staged_w = out_h + 2 * pad_y, out_w + 2 * pad_x
+    tile_of = block_tile_func(block, batched)
 
     @wp.func
     def stage(tid: int, nw: int, nh: int, tiles_x: int, tiles_per_copy: int, x_rows: wp.array2d(dtype=dtype)):
-        tile = tid // wp.static(block)
-        lane = tid - tile * wp.static(block)
-        copy = int(0)
-        if wp.static(batched):
-            copy = tile // tiles_per_copy
-            tile = tile - copy * tiles_per_copy
-        ty = tile // tiles_x
-        tx = tile - ty * tiles_x
+        c, tile_x, tile_y, thread = tile_of(tid, tiles_x, tiles_per_copy)
+        copy, tx, ty, lane = int(c), int(tile_x), int(tile_y), int(thread)
         # Clamped at the grid's first row and column: the patch is as wide as the stencil needs beyond the tile on
         # both sides, so there it covers what the stencil reads, and a tile load reads nothing before its offset.
         x0 = wp.max(tx * wp.static(out_w) - wp.static(pad_x), 0)

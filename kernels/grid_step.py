@@ -42,7 +42,7 @@ import functools
 import warp as wp
 
 from .grid_mass import advance_func, position_func, provot_mean_func, reciprocal_root_springs, vec6
-from .grid_patch import blocks_launch_size, patch_block, patch_masses_func, stage_patch_func
+from .grid_patch import blocks_launch_size, block_tile_func, patch_block, patch_masses_func, stage_patch_func
 from .grid_thread import provot_column_func, provot_mass_func, verlet_column_func, verlet_mass_func
 from .stencil import STENCIL_REACH, in_grid, pinned_func, vector_type
 
@@ -54,9 +54,7 @@ def launch_size(nw: int, nh: int, copies: int, tile_rows: int, column: int = 1) 
     ``column`` masses a thread (:func:`mass_of_thread_func`)."""
     if tile_rows == 0:
         return copies * nw * nh, 0, 0
-    tiles_x = -(-nw // (TILE // tile_rows))
-    tiles_per_copy = tiles_x * -(-nh // (tile_rows * column))
-    return copies * tiles_per_copy * TILE, tiles_x, tiles_per_copy
+    return blocks_launch_size(nw, nh, copies, TILE, TILE // tile_rows, tile_rows * column)
 
 
 @functools.cache
@@ -70,6 +68,7 @@ def mass_of_thread_func(tile_rows: int, batched: bool, column: int = 1):
     32 consecutive masses of one row. Threads of a tile that overhangs the grid get a px or py outside it.
     """
     width = TILE // tile_rows if tile_rows else 1
+    tile_of = block_tile_func(TILE, batched)
 
     @wp.func
     def mass_of(tid: int, nw: int, nh: int, tiles_x: int, tiles_per_copy: int):
@@ -80,19 +79,9 @@ def mass_of_thread_func(tile_rows: int, batched: bool, column: int = 1):
                 copy = tid // (nw * nh)
                 i = tid - copy * nw * nh
             return copy, i % nw, i // nw
-        # In unsigned arithmetic (tid >= 0): a signed division by a run-time divisor costs about 30 instructions
-        # (SASS, sm_90), an unsigned one 15, and by the powers of two TILE and width, a shift.
-        t = wp.uint32(tid)
-        tile = t // wp.uint32(wp.static(TILE))
-        lane = t - tile * wp.uint32(wp.static(TILE))
-        if wp.static(batched):
-            c = tile // wp.uint32(tiles_per_copy)
-            tile = tile - c * wp.uint32(tiles_per_copy)
-            copy = int(c)
-        ty = tile // wp.uint32(tiles_x)
-        tx = tile - ty * wp.uint32(tiles_x)
+        c, tx, ty, lane = tile_of(tid, tiles_x, tiles_per_copy)  # unsigned, as are the divisions by width
         band = ty * wp.uint32(wp.static(tile_rows)) + lane // wp.uint32(wp.static(width))
-        return (copy, int(tx * wp.uint32(wp.static(width)) + lane % wp.uint32(wp.static(width))),
+        return (int(c), int(tx * wp.uint32(wp.static(width)) + lane % wp.uint32(wp.static(width))),
                 int(band * wp.uint32(wp.static(column))))
 
     return mass_of
