@@ -123,7 +123,8 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, h
     fast = reciprocal_root_springs(dtype, fast_math)
     verlet_mass = verlet_mass_func(dtype, directions, uniform_rest, has_pins, plane, sphere, patch is not None,
                                    not adjoint, fast)
-    verlet_column = verlet_column_func(dtype, directions, uniform_rest, has_pins, plane, sphere, fast, column)
+    verlet_column = (verlet_column_func(dtype, directions, uniform_rest, has_pins, plane, sphere, fast, column)
+                     if column > 1 else None)
     stage = patch_masses_func(dtype, patch, batched) if patch else None
     _, rows, per_thread = (*(patch or (1, 1)), 1)[:3]
     staged_w = patch_block(patch)[2] if patch else 0
@@ -205,7 +206,7 @@ def grid_provot_kernel(dtype, uniform_rest: bool, has_pins: bool, batched: bool 
     vec3 = vector_type(dtype)
     check_column(column, tile_rows, patch)
     mass_of = mass_of_thread_func(tile_rows, batched, column)
-    provot_column = provot_column_func(dtype, uniform_rest, has_pins, v_in_place, column)
+    provot_column = provot_column_func(dtype, uniform_rest, has_pins, v_in_place, column) if column > 1 else None
     # Never differentiated in place (a tape keeps each state).
     adjoint = differentiated_layout(tile_rows, fast_math, patch) and not v_in_place
     provot_mass = provot_mass_func(dtype, uniform_rest, has_pins, patch is not None, split and not adjoint,
