@@ -41,10 +41,11 @@ import functools
 
 import warp as wp
 
-from .grid_mass import advance_func, position_func, provot_mean_func, reciprocal_root_springs, vec6
+from .grid_mass import advance_func, provot_mean_func, reciprocal_root_springs, vec6
 from .grid_patch import blocks_launch_size, block_tile_func, patch_block, patch_masses_func, stage_patch_func
-from .grid_thread import provot_column_func, provot_mass_func, verlet_column_func, verlet_mass_func
-from .stencil import STENCIL_REACH, in_grid, pinned_func, vector_type
+from .grid_thread import (provot_column_func, provot_mass_func, provot_step_func, verlet_column_func,
+                          verlet_mass_func, verlet_step_func)
+from .stencil import STENCIL_REACH, in_grid, vector_type
 
 TILE = 256  # masses of a tile in the tiled layout: one CUDA block (launched with block_dim=TILE)
 
@@ -278,15 +279,15 @@ def step_launch_size(nw: int, nh: int, copies: int, region: tuple[int, ...]) -> 
 
 
 # Register note: registers per thread as ptxas (CUDA 13.0, sm_90) allots them to the float32 fast-math kernels of a
-# flat cloth without pins, uncapped: in tiles, the Verlet pass 48 and the Provot pass 48 in place (fused passes),
-# 56 as a separate stage, 46 in its edge form everywhere; with two masses a thread down its column, 64 and 64; in
-# the patch layout (32 x 8 masses) 54 and 64; the one-pass step 80 for 32 x 32 masses 4 a thread, 95 for 36 x 36
-# and 79 for 32 x 16 one a thread. Before the Provot pass tested all springs first and reread the positions for the
-# exact sums (kernels/grid_mass.py ``provot_mean_two_step_func``), ptxas kept the twelve neighbours live through both
-# and the pass took 127 (80 in its edge form). An SM holds 65536 registers and 2048 threads, so only 32 or fewer
-# let every thread slot fill; at 48, 1280 threads an SM. Caps (``max_registers``,
-# warpcloth.grid_passes.CUDA_MAX_REGISTERS: 64, 80, 96) made every layout slower when the Provot pass took 127
-# (docs/benchmarks.md, fifth session).
+# flat cloth without pins, one copy, uncapped: in tiles, the Verlet pass 48 and the Provot pass 48 (in place, as in
+# the fused passes, or as a separate stage), 46 in its edge form everywhere; with two masses a thread down its
+# column, 64 and 64; in the patch layout (32 x 8 masses) 48 and 64; the one-pass step 88 for 32 x 32 masses 4 a
+# thread, 86 for 36 x 36 4 a thread and 80 for 32 x 16 one a thread. Before the Provot pass tested all springs
+# first and reread the positions for the exact sums (kernels/grid_mass.py ``provot_mean_two_step_func``), ptxas
+# kept the twelve neighbours live through both and the pass took 127 (80 in its edge form). An SM holds 65536
+# registers and 2048 threads, so only 32 or fewer let every thread slot fill; at 48, 1280 threads an SM. Caps
+# (``max_registers``, warpcloth.grid_passes.CUDA_MAX_REGISTERS: 64, 80, 96) made every layout slower when the
+# Provot pass took 127 (docs/benchmarks.md, fifth session).
 
 
 # How far the stencil reaches (bending springs: two masses). Provot at a mass needs its neighbours' new positions,
@@ -315,11 +316,12 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
     ``wp.config.enable_cpu_blocks`` (the blocks' threads as fibers); the results are the two passes', bit for bit.
     """
     vec3 = vector_type(dtype)
-    is_pinned = pinned_func(has_pins)
-    position = position_func(dtype, True)
     advance = advance_func(dtype, directions, uniform_rest, plane, sphere, True, split=True,
                            reciprocal_root=reciprocal_root_springs(dtype, fast_math))
-    provot_mean = provot_mean_func(dtype, uniform_rest, has_pins, split=True)
+    verlet_step = verlet_step_func(dtype, has_pins, advance, True, True)  # from the staged floats
+    # Provot over the shared tile of new positions, read through Warp's indexing (a tile has no pointer).
+    provot_step = provot_step_func(dtype, has_pins, provot_mean_func(dtype, uniform_rest, has_pins, split=True),
+                                   False, False)
     block, out_w, out_h = step_block(region)
     width, rows, per_thread = (*region, 1)[:3]
     halo = STEP_HALO
@@ -378,17 +380,13 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
         while m < wp.static(per_thread):
             ly = band + m * wp.static(rows // per_thread)
             py = oy + ly
-            i = py * nw + px
             x = vec3(dtype(0.0))
             v = vec3(dtype(0.0))
             if in_grid(px, py, nw, nh):
-                c = (py - y0) * wp.static(staged_w) + px - x0
-                x = position(xs, c)
-                if is_pinned(pinned, i) == 0:
-                    x, v = advance(xs, c, wp.static(staged_w), x, v_in[base + i], px, py, nw, nh, i, copy,
-                                   rest_length, rest_uniform, ks, damping, mass, gravity, dt, plane_point,
-                                   plane_normal, plane_offset, plane_friction, sphere_origin, sphere_radius,
-                                   sphere_friction)
+                x, v = verlet_step(xs, (py - y0) * wp.static(staged_w) + px - x0, wp.static(staged_w),
+                                   base + py * nw + px, px, py, nw, nh, copy, rest_length, rest_uniform, pinned, ks,
+                                   damping, mass, gravity, dt, plane_point, plane_normal, plane_offset,
+                                   plane_friction, sphere_origin, sphere_radius, sphere_friction, v_in)
             new[ly * wp.static(width) + lx] = x
             new_v[ly * wp.static(width) + lx] = v
             m += 1
@@ -400,17 +398,11 @@ def grid_step_kernel(dtype, directions: tuple[int, ...], uniform_rest: bool, has
                 ly = band + m * wp.static(rows // per_thread)
                 py = oy + ly
                 if in_grid(px, py, nw, nh) and ly >= halo and ly < wp.static(rows - halo):
-                    i = py * nw + px
                     k = ly * wp.static(width) + lx
-                    x = new[k]
-                    v = new_v[k]
-                    if is_pinned(pinned, i) == 0:
-                        delta = provot_mean(new, k, wp.static(width), x, px, py, nw, nh, i, rest_length,
-                                            rest_uniform, pinned)
-                        x = x + delta
-                        v = v + delta
-                    x_out[base + i] = x
-                    v_out[base + i] = v
+                    x, delta = provot_step(new, k, wp.static(width), px, py, nw, nh, rest_length, rest_uniform,
+                                           pinned)
+                    x_out[base + py * nw + px] = x
+                    v_out[base + py * nw + px] = new_v[k] + delta
                 m += 1
 
     return grid_step
