@@ -2,7 +2,7 @@
 
 Run: ``python benchmarks/accuracy.py [--scenes pinned2 ...] [--substeps 5,10,...] [--jobs 2] [--out docs]``; the
 options are those of ``warpcloth bench accuracy`` (see ``--help``), which runs the same code
-(:mod:`warpcloth.accuracy` and :mod:`warpcloth.accuracy_report`). The default sweep takes about 20 minutes on
+(:mod:`warpcloth.apps.accuracy.sweep` and :mod:`warpcloth.apps.accuracy.report`). The default sweep takes about 20 minutes on
 one CPU core: the float64 reference at 960 substeps per frame dominates.
 """
 
@@ -13,7 +13,7 @@ import sys
 
 import warp as wp
 
-from warpcloth.accuracy_cli import add_bench_arguments
+from warpcloth.apps.accuracy.cli import add_bench_arguments
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,7 +6,7 @@ import json
 import subprocess
 
 from warpcloth import load_scene
-from warpcloth.machine import cpu_name  # noqa: F401  (the benchmark scripts import it from here)
+from warpcloth.apps.machine import cpu_name  # noqa: F401  (the benchmark scripts import it from here)
 from warpcloth.scene import Scene
 from importlib.resources import files
 

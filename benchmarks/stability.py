@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from warpcloth import Simulator, load_scene, stable_timestep
-from warpcloth.machine import cpu_name as _cpu_name
+from warpcloth.apps.machine import cpu_name as _cpu_name
 from warpcloth.model import build_grid
 
 SUBSTEPS = 10
@@ -124,7 +124,7 @@ def main() -> int:
         "pinned grid is never stiffer (adding springs only stiffens), and a 16 x 16 grid's stiffest mode is within 10%",
         "of it (`tests/test_accuracy.py`). `scene_warnings` warns when a scene's dt exceeds the prediction, the",
         "divergence",
-        "message names it, and `warpcloth.accuracy.choose_substeps` (`--substeps auto`) starts from 90% of it.",
+        "message names it, and `warpcloth.apps.accuracy.sweep.choose_substeps` (`--substeps auto`) starts from 90% of it.",
         "The earlier prediction, a Gershgorin bound over the 12 springs of one mass (`omega^2 <= 2 * 8.8 ks / m`), was",
         "1.48x too small: it warned about settings that run fine (ks = 1e5 at CS184's 30 substeps, for one).",
         "",

@@ -16,19 +16,6 @@ from .stencil import vector_type
 SURFACE_OFFSET = 1e-4  # CS184 leaves a mass this far off the plane, on the side it came from, at its 1/2700 s step
 
 
-def surface_offset(dt: float) -> float:
-    """The plane offset for a substep of ``dt`` seconds: CS184's 1e-4 at its own substep, scaled with dt.
-
-    CS184 moves a crossing mass to 1e-4 above the plane, which Verlet turns into a normal velocity of
-    ``(1 - friction) * 1e-4 / dt``: fixed in distance, the offset kicks harder at more substeps (a resting cloth
-    hops 5 cm at 240 substeps and 0.9 m at 960). Scaled with dt, the kick is the same at every substep count and
-    equal to CS184's at its default, so runs at different substeps model the same contact.
-    """
-    from warpcloth.scene import REFERENCE_DT
-
-    return SURFACE_OFFSET * dt / REFERENCE_DT
-
-
 @functools.cache
 def sphere_contact_func(dtype):
     """``contact(p, v, last, origin, radius, keep) -> (x, v)``: CS184's sphere response of one free mass.
@@ -57,7 +44,7 @@ def plane_contact_func(dtype):
     """``contact(p, v, last, point, normal, offset, keep) -> (x, v)``: CS184's plane response of one free mass.
 
     Arguments as for :func:`sphere_contact_func`; ``offset``: how far off the plane a crossing mass is left, on the
-    side it came from (see :func:`surface_offset`).
+    side it came from (see ``warpcloth.model.surface_offset``).
     """
     vec3 = vector_type(dtype)
 

@@ -14,12 +14,11 @@ import functools
 
 import warp as wp
 
-from warpcloth.model import BENDING_KS_SCALE
 
+from .collide import SURFACE_OFFSET
 from .provot import MAX_STRETCH
-from .stencil import vector_type
+from .stencil import BENDING_KS_SCALE, vector_type
 
-SURFACE_OFFSET = 1e-4
 
 
 @functools.cache

@@ -19,9 +19,7 @@ import functools
 
 import warp as wp
 
-from .stencil import pinned_func, vector_type
-
-from warpcloth.model import BENDING_KS_SCALE
+from .stencil import BENDING_KS_SCALE, SPRING_DIRECTIONS, pinned_func, vector_type
 
 
 def enabled_directions(structural: bool, shearing: bool, bending: bool) -> tuple[int, ...]:
@@ -29,7 +27,7 @@ def enabled_directions(structural: bool, shearing: bool, bending: bool) -> tuple
     return tuple(d for d in range(6) if kinds[d])
 
 
-KS_SCALES = tuple(float(BENDING_KS_SCALE) if d >= 4 else 1.0 for d in range(6))  # per direction
+KS_SCALES = tuple(BENDING_KS_SCALE if kind == 2 else 1.0 for _, _, kind in SPRING_DIRECTIONS)  # per direction
 
 
 # nvcc does not fuse 1 / sqrt(x) into one reciprocal square root, even with fast math; CUDA's rsqrtf does (2 ulp).

@@ -12,8 +12,12 @@ import functools
 
 import warp as wp
 
-# (dx, dy) of the six directions, in the order of warpcloth.model.SPRING_DIRECTIONS.
-DIRECTION_OFFSETS = ((-1, 0), (0, -1), (-1, -1), (1, -1), (-2, 0), (0, -2))
+# (dx, dy, kind) of the six spring directions a mass anchors, in CS184's order; kind 0 structural, 1 shearing,
+# 2 bending: structural to (x-1, y) and (x, y-1), shearing to (x-1, y-1) and (x+1, y-1), bending to (x-2, y) and
+# (x, y-2). The one table of the stencil: the model, the kernels and the renderer all read it.
+SPRING_DIRECTIONS = ((-1, 0, 0), (0, -1, 0), (-1, -1, 1), (1, -1, 1), (-2, 0, 2), (0, -2, 2))
+DIRECTION_OFFSETS = tuple((dx, dy) for dx, dy, _ in SPRING_DIRECTIONS)
+BENDING_KS_SCALE = 0.2  # CS184 uses 0.2 * ks for bending springs
 
 
 @functools.cache

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from warpcloth import load_scene
-from warpcloth.accuracy import (
+from warpcloth.apps.accuracy.sweep import (
     SweepSettings,
     choose_substeps,
     errors,
@@ -150,7 +150,7 @@ def test_sweep_records_refusals_divergences_and_errors(tmp_path):
     assert set(ref["self"]) == set(result["times"]) and all(v["rms"] >= 0.0 for v in ref["self"].values())
 
     pytest.importorskip("matplotlib")
-    from warpcloth.accuracy_report import write_all
+    from warpcloth.apps.accuracy.report import write_all
 
     paths = write_all(str(tmp_path), result, command="test")
     assert [Path(p).name for p in paths] == ["accuracy.json", "accuracy.md", "accuracy.png"]

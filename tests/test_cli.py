@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from warpcloth.cli import main
+from warpcloth.apps.cli import main
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 

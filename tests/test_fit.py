@@ -11,7 +11,7 @@ import pytest
 import warpcloth
 from test_grad_rollout import small
 from warpcloth.diff import fit, scene_with
-from warpcloth.diff.cli import add_fit_command
+from warpcloth.apps.fit_cli import add_fit_command
 from warpcloth.diff.fit import horizon_stages
 
 TRUTH = {"ks": 2000.0, "damping": 0.5}  # the scenes start at ks 5000, damping 0.2: 2.5 times off each

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from warpcloth import DivergenceError, PrecisionError, Simulator, load_scene, parse_scene, scene_warnings
-from warpcloth.accuracy import stable_substeps
+from warpcloth.apps.accuracy.sweep import stable_substeps
 from warpcloth.model import build_grid
 from warpcloth.stability import stable_timestep
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from warpcloth import parse_scene
-from warpcloth.render import Camera, default_camera, render_frame
-from warpcloth.render.meshes import cloth_mesh, grid_triangles, spring_pairs, uv_sphere, vertex_normals
-from warpcloth.render.textures import checker, solid_cubemap
+from warpcloth.apps.render import Camera, default_camera, render_frame
+from warpcloth.apps.render.meshes import cloth_mesh, grid_triangles, spring_pairs, uv_sphere, vertex_normals
+from warpcloth.apps.render.textures import checker, solid_cubemap
 
 SIZE = (160, 120)
 BLACK = (0.0, 0.0, 0.0)
@@ -270,7 +270,7 @@ def _render_cli(tmp_path, input_path, name: str, *extra: str) -> tuple[int, np.n
 
     from PIL import Image
 
-    from warpcloth.render.cli import add_render_arguments, run_render
+    from warpcloth.apps.render_cli import add_render_arguments, run_render
 
     parser = argparse.ArgumentParser()
     add_render_arguments(parser)
@@ -309,7 +309,7 @@ def test_study_writes_every_sheet(tmp_path):
     from PIL import Image
 
     from warpcloth import load_scene
-    from warpcloth.study import SHEETS, run_study
+    from warpcloth.apps.study import SHEETS, run_study
 
     # The shipped scenes on a 6 x 6 grid, a few frames each: every sheet is built, quickly.
     small = {}

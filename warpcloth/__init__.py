@@ -1,5 +1,11 @@
 """warpcloth: a differentiable CS184 mass-spring cloth simulator on NVIDIA Warp."""
 
+from ._source_tree import mount_top_level_packages
+
+# Installed, ``warpcloth.kernels``, ``.shaders`` and ``.scenes`` are subpackages; in a source checkout they are the
+# repository's top-level folders, mounted here before anything imports them.
+mount_top_level_packages()
+
 from .diff import FitResult, fit, loss_and_grad
 from .scene import Cloth, Plane, Scene, SceneError, SimulationSettings, Sphere, load_scene, parse_scene
 from .simulator import Simulator

@@ -13,14 +13,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scene import HORIZONTAL, Scene
+from .kernels.collide import SURFACE_OFFSET
+from .kernels.stencil import BENDING_KS_SCALE, SPRING_DIRECTIONS
+from .scene import HORIZONTAL, REFERENCE_DT, Scene
 
-__all__ = ["SPRING_DIRECTIONS", "SPRING_KINDS", "ClothGrid", "grid_positions", "build_grid"]
+__all__ = ["BENDING_KS_SCALE", "SPRING_DIRECTIONS", "SPRING_KINDS", "ClothGrid", "surface_offset", "build_grid", "grid_positions", "grid_springs",
+           "grid_triangles", "grid_uvs"]
 
-# (dx, dy, kind) for the six spring directions a mass anchors; kind 0 structural, 1 shearing, 2 bending.
-SPRING_DIRECTIONS = ((-1, 0, 0), (0, -1, 0), (-1, -1, 1), (1, -1, 1), (-2, 0, 2), (0, -2, 2))
-SPRING_KINDS = ("structural", "shearing", "bending")
-BENDING_KS_SCALE = 0.2  # CS184 uses 0.2 * ks for bending springs
+SPRING_KINDS = ("structural", "shearing", "bending")  # the kinds of kernels/stencil.py's SPRING_DIRECTIONS
+
+
+def surface_offset(dt: float) -> float:
+    """The plane offset for a substep of ``dt`` seconds: CS184's 1e-4 at its own substep, scaled with dt.
+
+    CS184 moves a crossing mass to 1e-4 above the plane, which Verlet turns into a normal velocity of
+    ``(1 - friction) * 1e-4 / dt``: fixed in distance, the offset kicks harder at more substeps (a resting cloth
+    hops 5 cm at 240 substeps and 0.9 m at 960). Scaled with dt, the kick is the same at every substep count and
+    equal to CS184's at its default, so runs at different substeps model the same contact.
+    """
+    return SURFACE_OFFSET * dt / REFERENCE_DT
 
 
 def grid_positions(scene: Scene) -> np.ndarray:
@@ -76,18 +87,47 @@ class ClothGrid:
         return i_idx, b, kinds, self.rest_length[d_idx, i_idx]
 
 
+def grid_springs(nw: int, nh: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The springs of an ``nw`` x ``nh`` grid per direction of :data:`SPRING_DIRECTIONS`: for direction ``d``, the
+    anchoring masses ``i`` and the other ends ``j`` (int64 point indices ``y * nw + x``)."""
+    px, py = np.meshgrid(np.arange(nw), np.arange(nh))
+    px, py = px.ravel(), py.ravel()
+    springs = []
+    for dx, dy, _ in SPRING_DIRECTIONS:
+        i = np.nonzero((px + dx >= 0) & (px + dx < nw) & (py + dy >= 0) & (py + dy < nh))[0]
+        springs.append((i, i + dy * nw + dx))
+    return springs
+
+
+def grid_triangles(nw: int, nh: int) -> np.ndarray:
+    """Two triangles per grid cell, as CS184's ``buildClothMesh``: (A, C, B) and (B, C, D).
+
+    With A = (x, y), B = (x + 1, y), C = (x, y + 1), D = (x + 1, y + 1), the normal of a horizontal cloth points
+    up (+y).
+
+    Returns:
+        (2 (nw - 1) (nh - 1), 3) int32 point indices ``y * nw + x``.
+    """
+    x, y = np.meshgrid(np.arange(nw - 1), np.arange(nh - 1))
+    a = (y * nw + x).ravel()
+    b, c = a + 1, a + nw
+    d = c + 1
+    return np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)]).astype(np.int32)
+
+
+def grid_uvs(nw: int, nh: int) -> np.ndarray:
+    """(nw * nh, 2) texture coordinates ``(x / (nw - 1), y / (nh - 1))`` as CS184; 0 along a single row or column."""
+    u, v = np.meshgrid(np.arange(nw) / max(nw - 1, 1), np.arange(nh) / max(nh - 1, 1))
+    return np.stack([u.ravel(), v.ravel()], axis=1)
+
+
 def build_grid(scene: Scene) -> ClothGrid:
     c = scene.cloth
     nw, nh = c.num_width_points, c.num_height_points
     x0 = grid_positions(scene)
-    px, py = np.meshgrid(np.arange(nw), np.arange(nh))
-    px, py = px.ravel(), py.ravel()
     rest = np.zeros((6, nw * nh))
     has = np.zeros((6, nw * nh), dtype=bool)
-    for d, (dx, dy, _) in enumerate(SPRING_DIRECTIONS):
-        ok = (px + dx >= 0) & (px + dx < nw) & (py + dy >= 0) & (py + dy < nh)
-        i = np.nonzero(ok)[0]
-        j = i + dy * nw + dx
+    for d, (i, j) in enumerate(grid_springs(nw, nh)):
         has[d, i] = True
         rest[d, i] = np.linalg.norm(x0[i] - x0[j], axis=1)
     pinned = np.zeros(nw * nh, dtype=bool)

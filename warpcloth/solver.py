@@ -17,13 +17,13 @@ import numpy as np
 import warp as wp
 
 from .kernels.accumulate import apply_mean_kernel
-from .kernels.collide import plane_kernel, sphere_kernel, surface_offset
+from .kernels.collide import plane_kernel, sphere_kernel
 from .kernels.integrate import rest_lengths_type, spring_force_kernel, verlet_update_kernel
 from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot import provot_scatter_kernel
 from .kernels.stencil import vector_type
 
-from .model import ClothGrid, build_grid
+from .model import ClothGrid, build_grid, surface_offset
 from .scene import Scene
 from .grid_passes import GridPasses
 from .self_collision import make_self_collision_stage

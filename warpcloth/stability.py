@@ -48,7 +48,7 @@ def stable_timestep(scene: Scene) -> float:
     Measured on pinned2 for ks 1e2 to 1e6 (benchmarks/stability.py, docs/stability.md), runs stay stable up to 1.00
     to 1.11 times this limit and blow up just beyond; the earlier Gershgorin bound over one mass's springs was 1.48x
     too small. Tension in a stretched cloth adds a little stiffness that the limit at rest leaves out, so callers
-    keep a margin (``warpcloth.accuracy.choose_substeps`` uses 90%). Returns ``inf`` for a cloth with no spring or
+    keep a margin (``warpcloth.apps.accuracy.sweep.choose_substeps`` uses 90%). Returns ``inf`` for a cloth with no spring or
     ks = 0.
     """
     c = scene.cloth

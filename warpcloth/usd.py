@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .render.meshes import grid_triangles, grid_uvs, plane_quad, vertex_normals
+from .geometry import plane_square, vertex_normals
+from .model import grid_triangles, grid_uvs
 from .scene import Scene, SceneError, parse_scene
 
 __all__ = ["UsdTrajectory", "read_trajectory", "write_usd"]
@@ -91,7 +92,7 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
             sphere.AddTranslateOp().Set(Gf.Vec3d(*scene.sphere.origin))
         if scene.plane is not None:
             # The square the renderer draws, its corners in counter-clockwise order about the normal.
-            quad = plane_quad(scene.plane.point, scene.plane.normal).positions[[0, 1, 3, 2]]
+            quad = plane_square(scene.plane.point, scene.plane.normal)[2][[0, 1, 3, 2]]
             plane = UsdGeom.Mesh.Define(stage, "/World/Plane")
             plane.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(quad.astype(np.float32)))
             plane.CreateFaceVertexCountsAttr(Vt.IntArray([4]))

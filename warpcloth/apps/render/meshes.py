@@ -11,14 +11,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..model import SPRING_DIRECTIONS, SPRING_KINDS
+from ...geometry import PLANE_HALF_SIZE, plane_square, vertex_normals
+from ...model import SPRING_DIRECTIONS, SPRING_KINDS, grid_springs, grid_triangles, grid_uvs
 
 __all__ = ["Mesh", "cloth_mesh", "grid_triangles", "grid_uvs", "plane_quad", "spring_pairs", "uv_sphere", "vertex_normals"]
 
 # CS184 draws the sphere slightly smaller than it collides, so the cloth resting on it never dips into it on screen.
 SPHERE_DRAW_SCALE = 0.92
-# CS184 draws a plane as a square reaching 2 scene units from its point along both in-plane axes.
-PLANE_HALF_SIZE = 2.0
 
 
 @dataclass(frozen=True)
@@ -44,48 +43,6 @@ class Mesh:
     def interleaved(self) -> np.ndarray:
         """(V, 14) float32 rows ``position, normal, uv, dp_du, dp_dv`` for one vertex buffer."""
         return np.hstack([self.positions, self.normals, self.uvs, self.dp_du, self.dp_dv]).astype(np.float32)
-
-
-def grid_triangles(nw: int, nh: int) -> np.ndarray:
-    """Two triangles per grid cell, as CS184's ``buildClothMesh``: (A, C, B) and (B, C, D).
-
-    With A = (x, y), B = (x + 1, y), C = (x, y + 1), D = (x + 1, y + 1), the normal of a horizontal cloth points
-    up (+y).
-
-    Returns:
-        (2 (nw - 1) (nh - 1), 3) int32 point indices ``y * nw + x``.
-    """
-    x, y = np.meshgrid(np.arange(nw - 1), np.arange(nh - 1))
-    a = (y * nw + x).ravel()
-    b, c = a + 1, a + nw
-    d = c + 1
-    return np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)]).astype(np.int32)
-
-
-def grid_uvs(nw: int, nh: int) -> np.ndarray:
-    """(nw * nh, 2) texture coordinates ``(x / (nw - 1), y / (nh - 1))`` as CS184; 0 along a single row or column."""
-    u, v = np.meshgrid(np.arange(nw) / max(nw - 1, 1), np.arange(nh) / max(nh - 1, 1))
-    return np.stack([u.ravel(), v.ravel()], axis=1)
-
-
-def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals: the sum of the unnormalised face normals around each vertex, normalised.
-
-    Args:
-        positions: (V, 3) vertex positions.
-        triangles: (T, 3) vertex indices.
-
-    Returns:
-        (V, 3) float64 unit normals; a vertex with no area around it gets (0, 1, 0).
-    """
-    p = np.asarray(positions, dtype=np.float64)
-    face = np.cross(p[triangles[:, 1]] - p[triangles[:, 0]], p[triangles[:, 2]] - p[triangles[:, 0]])
-    normals = np.zeros_like(p)
-    for k in range(3):
-        for axis in range(3):
-            normals[:, axis] += np.bincount(triangles[:, k], weights=face[:, axis], minlength=len(p))
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return np.where(length > 1e-20, normals / np.maximum(length, 1e-20), np.array([0.0, 1.0, 0.0]))
 
 
 def cloth_mesh(positions: np.ndarray, nw: int, nh: int) -> Mesh:
@@ -155,16 +112,8 @@ def uv_sphere(origin: tuple, radius: float, num_lat: int = 40, num_lon: int = 40
 
 def plane_quad(point: tuple, normal: tuple, half_size: float = PLANE_HALF_SIZE) -> Mesh:
     """The square CS184 draws for a plane, with one texture repeat per scene unit."""
-    n = np.asarray(normal, dtype=np.float64)
-    n = n / np.linalg.norm(n)
-    # CS184's in-plane axis; any vector not parallel to n would do.
-    parallel = np.array([n[1] - n[2], n[2] - n[0], n[0] - n[1]])
-    if np.linalg.norm(parallel) < 1e-9:  # n along (1, 1, 1) / sqrt(3)
-        parallel = np.cross(n, [1.0, 0.0, 0.0])
-    parallel /= np.linalg.norm(parallel)
-    cross = np.cross(n, parallel)
+    n, (parallel, cross), p = plane_square(point, normal, half_size)
     corners = np.array([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]])  # (along parallel, along cross)
-    p = np.asarray(point) + half_size * (corners[:, :1] * parallel + corners[:, 1:] * cross)
     # (parallel, cross, n) is right-handed, so (0, 1, 3) and (0, 3, 2) are counter-clockwise about n.
     triangles = np.array([[0, 1, 3], [0, 3, 2]], dtype=np.int32)
     return Mesh(
@@ -183,11 +132,7 @@ def spring_pairs(nw: int, nh: int) -> dict[str, np.ndarray]:
     Returns:
         ``{"structural": (M, 2), "shearing": (M, 2), "bending": (M, 2)}`` int32 point index pairs.
     """
-    x, y = np.meshgrid(np.arange(nw), np.arange(nh))
-    x, y = x.ravel(), y.ravel()
     pairs: dict[str, list] = {kind: [] for kind in SPRING_KINDS}
-    for dx, dy, kind in SPRING_DIRECTIONS:
-        ok = (x + dx >= 0) & (x + dx < nw) & (y + dy >= 0) & (y + dy < nh)
-        i = (y * nw + x)[ok]
-        pairs[SPRING_KINDS[kind]].append(np.stack([i, i + dy * nw + dx], 1))
+    for (_, _, kind), (i, j) in zip(SPRING_DIRECTIONS, grid_springs(nw, nh)):
+        pairs[SPRING_KINDS[kind]].append(np.stack([i, j], 1))
     return {kind: np.concatenate(p).astype(np.int32) for kind, p in pairs.items()}

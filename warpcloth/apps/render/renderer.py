@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ..scene import Scene
+from ...scene import Scene
 from . import textures
 from .camera import Camera, framing_camera
 from .meshes import SPHERE_DRAW_SCALE, Mesh, cloth_mesh, plane_quad, spring_pairs, uv_sphere
@@ -85,7 +85,7 @@ def render_frame(
         positions: (N, 3) cloth point positions, scene units, index ``y * nw + x``.
         shader: one of :data:`SHADERS`.
         size: (width, height) in pixels.
-        camera: the view; default :func:`~warpcloth.render.camera.framing_camera`, which fits the cloth and
+        camera: the view; default :func:`~warpcloth.apps.render.camera.framing_camera`, which fits the cloth and
             the sphere in the frame.
         **options: fields of :class:`RenderOptions`.
 

@@ -28,8 +28,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .scene import Scene
-from .stability import DivergenceError, PrecisionError, check_precision, stable_timestep
+from ...scene import Scene
+from ...stability import DivergenceError, PrecisionError, check_precision, stable_timestep
 
 __all__ = [
     "DEFAULT_SUBSTEPS",
@@ -105,7 +105,7 @@ def run_samples(
     """
     from unittest import mock
 
-    from . import simulator
+    from ... import simulator
 
     wanted = sorted(set(int(f) for f in frames))
     scene = scene.with_simulation(simulation_steps=int(substeps))
@@ -458,7 +458,7 @@ def choose_substeps(
 
 
 def _float32_refuses(scene: Scene, substeps: int) -> bool:
-    from .model import grid_positions
+    from ...model import grid_positions
 
     try:
         check_precision(scene.with_simulation(simulation_steps=substeps), "float32", grid_positions(scene))

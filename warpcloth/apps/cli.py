@@ -58,10 +58,10 @@ def _add_simulate(sub) -> None:
 
 
 def _run_simulate(args) -> int:
-    from .scene import load_scene
-    from .simulator import Simulator
-    from .stability import scene_warnings
-    from .usd import write_usd
+    from ..scene import load_scene
+    from ..simulator import Simulator
+    from ..stability import scene_warnings
+    from ..usd import write_usd
 
     if args.frames < 0:
         return _bad_input(f"--frames must be >= 0, got {args.frames}")
@@ -72,7 +72,7 @@ def _run_simulate(args) -> int:
         return _bad_input(f"--out {args.out}: the folder {out_dir} does not exist")
     scene = load_scene(args.scene)
     if args.substeps == "auto":
-        from .accuracy import choose_substeps
+        from .accuracy.sweep import choose_substeps
 
         if not args.tolerance > 0:
             return _bad_input(f"--tolerance must be > 0, got {args.tolerance}")
@@ -116,16 +116,16 @@ def _bad_input(message: str) -> int:
 # Subcommands that live with their features: (module, function adding the subparser). Imported when the parser is
 # built, but each module keeps its heavy imports (moderngl, pxr) inside the functions that run the command.
 _FEATURE_COMMANDS: tuple[tuple[str, str], ...] = (
-    (".render.cli", "add_render_command"),
-    (".render.cli", "add_study_command"),
-    (".diff.cli", "add_fit_command"),
+    (".render_cli", "add_render_command"),
+    (".render_cli", "add_study_command"),
+    (".fit_cli", "add_fit_command"),
     (".cli", "add_bench_command"),
 )
 
 
 def add_bench_command(sub) -> None:
     """``warpcloth bench accuracy``: benchmarks that write reports (speed benchmarks live in benchmarks/)."""
-    from .accuracy_cli import add_bench_arguments
+    from .accuracy.cli import add_bench_arguments
 
     bench = sub.add_parser("bench", help="benchmarks: bench accuracy (error against wall time)",
                            description="Benchmarks that write reports.")
@@ -151,8 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .scene import SceneError
-    from .stability import DivergenceError, PrecisionError
+    from ..scene import SceneError
+    from ..stability import DivergenceError, PrecisionError
 
     args = build_parser().parse_args(argv)
     import warp as wp

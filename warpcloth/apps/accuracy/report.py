@@ -1,6 +1,6 @@
 """The accuracy sweep's outputs: a JSON file, a Markdown report with the tables and the advice, and a plot.
 
-All three are written from the dictionary :func:`warpcloth.accuracy.sweep` returns; matplotlib is imported only
+All three are written from the dictionary :func:`warpcloth.apps.accuracy.sweep.sweep` returns; matplotlib is imported only
 for the plot.
 """
 
@@ -11,8 +11,8 @@ import math
 import os
 import platform
 
-from .accuracy import CS184_DEFAULT
-from .stability import PrecisionError, check_precision
+from .sweep import CS184_DEFAULT
+from ...stability import PrecisionError, check_precision
 
 __all__ = ["recommend", "write_json", "write_markdown", "write_plot"]
 
@@ -130,7 +130,7 @@ def _refusal_substeps(scale: float = 1.0, g: float = 9.8, fps: float = 90.0) -> 
     """Smallest substep count float32 refuses for a cloth with coordinates up to ``scale`` (check_precision)."""
     import numpy as np
 
-    from .scene import parse_scene
+    from ...scene import parse_scene
 
     base = {"cloth": {"width": 1, "height": 1, "num_width_points": 2, "num_height_points": 2, "thickness": 0.01,
                       "orientation": 0, "enable_structural": True, "enable_shearing": True, "enable_bending": True,
@@ -355,7 +355,7 @@ def _advice(result: dict) -> str:
     parts.append("More substeps cost wall time in proportion and buy accuracy at about first order (twice the "
                  "substeps, half the error) early in the motion, less once the stretch limit and contacts act. "
                  "`warpcloth simulate --substeps auto --tolerance T` picks the count for a scene from pilot runs "
-                 "(`warpcloth.accuracy.choose_substeps`).")
+                 "(`warpcloth.apps.accuracy.sweep.choose_substeps`).")
     return " ".join(parts)
 
 

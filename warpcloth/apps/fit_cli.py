@@ -57,11 +57,11 @@ def run_fit(args) -> int:
     """Runs ``warpcloth fit``; returns the exit code (0 done, 2 bad input, 3 diverged)."""
     import numpy as np
 
-    from ..cli import EXIT_BAD_INPUT, EXIT_OK
+    from .cli import EXIT_BAD_INPUT, EXIT_OK
     from ..scene import load_scene
-    from .fit import fit
-    from .loss import load_target
-    from .params import resolve_parameters
+    from ..diff.fit import fit
+    from ..diff.loss import load_target
+    from ..diff.params import resolve_parameters
 
     def bad(message: str) -> int:
         print(f"warpcloth: error: {message}", file=sys.stderr)

@@ -1,4 +1,4 @@
-"""The ``warpcloth render`` and ``warpcloth study`` subcommands, wired into :mod:`warpcloth.cli`.
+"""The ``warpcloth render`` and ``warpcloth study`` subcommands, wired into :mod:`warpcloth.apps.cli`.
 
 ``add_render_command`` / ``add_study_command`` take the subparsers object of the main parser; the four functions
 they use (``add_*_arguments``, ``run_render``, ``run_study_cli``) work on any parser too.
@@ -41,7 +41,7 @@ def add_study_command(subparsers) -> None:
 
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``warpcloth render``."""
-    from .renderer import SHADERS
+    from .render.renderer import SHADERS
 
     parser.add_argument("input", help="scene JSON (simulated to --frame first) or a .usda/.usdc stage")
     parser.add_argument("--out", required=True, help="output PNG file")
@@ -82,7 +82,7 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_study_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``warpcloth study``."""
-    from ..study import SHEETS, StudySettings
+    from .study import SHEETS, StudySettings
 
     d = StudySettings()
     parser.add_argument("--out", default="study", help="output folder (default ./study)")
@@ -105,8 +105,8 @@ def add_study_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_render(args: argparse.Namespace) -> int:
     """Runs ``warpcloth render``; returns the exit code."""
-    from .camera import default_camera, framing_camera, parse_camera
-    from .renderer import render_frame, save_png
+    from .render.camera import default_camera, framing_camera, parse_camera
+    from .render.renderer import render_frame, save_png
 
     try:
         size = parse_size(args.size)
@@ -146,7 +146,7 @@ def run_render(args: argparse.Namespace) -> int:
 
 def run_study_cli(args: argparse.Namespace) -> int:
     """Runs ``warpcloth study``; returns the exit code."""
-    from ..study import SHEETS, run_study
+    from .study import SHEETS, run_study
 
     try:
         sheets = [s.strip() for s in args.sheets.split(",")] if args.sheets else list(SHEETS)
@@ -241,7 +241,7 @@ def _numbers(values) -> str:
 
 
 def _progress_factory():
-    from ..cli import progress_printer  # the bar `simulate` draws: on a terminal only
+    from .cli import progress_printer  # the bar `simulate` draws: on a terminal only
 
     return progress_printer
 

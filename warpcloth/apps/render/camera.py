@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..scene import Scene
+from ...scene import Scene
 
 __all__ = ["Camera", "default_camera", "framing_camera", "parse_camera"]
 
@@ -82,7 +82,7 @@ def default_camera(scene: Scene | None = None, positions: np.ndarray | None = No
         positions: (N, 3) positions used without a scene.
     """
     if scene is not None:
-        from ..model import grid_positions
+        from ...model import grid_positions
 
         reference = grid_positions(scene)
         size = max(scene.cloth.width, scene.cloth.height)

@@ -10,7 +10,7 @@ import os
 import sys
 import time
 
-from .machine import cpu_name as _cpu_name
+from ..machine import cpu_name as _cpu_name
 
 __all__ = ["add_bench_arguments", "run_bench"]
 
@@ -43,7 +43,7 @@ def _float_list(text: str) -> tuple[float, ...]:
 
 def add_bench_arguments(subparsers) -> None:
     """Adds the ``accuracy`` parser to the ``bench`` subcommand's subparsers."""
-    from .accuracy import DEFAULT_SUBSTEPS, REFERENCE_SUBSTEPS, REST_TIME, SAMPLE_TIMES
+    from .sweep import DEFAULT_SUBSTEPS, REFERENCE_SUBSTEPS, REST_TIME, SAMPLE_TIMES
 
     p = subparsers.add_parser(
         "accuracy", help="error against wall time of the CS184 scenes at a range of substep counts",
@@ -74,13 +74,13 @@ def add_bench_arguments(subparsers) -> None:
 def _resolve_scene(name: str):
     from importlib.resources import files
 
-    from .scene import load_scene
+    from ...scene import load_scene
 
     if os.path.exists(name):
         return os.path.splitext(os.path.basename(name))[0], load_scene(name)
     shipped = files("warpcloth.scenes") / f"{name}.json"
     if not shipped.is_file():
-        from .scene import SceneError
+        from ...scene import SceneError
 
         raise SceneError(f"{name}: neither a scene file nor a shipped scene (shipped: {', '.join(CS184_SCENES)})")
     return name, load_scene(shipped)
@@ -107,8 +107,8 @@ def run_bench(args) -> int:
 
     import warp as wp
 
-    from .accuracy import SweepSettings, sweep
-    from .accuracy_report import write_all
+    from .sweep import SweepSettings, sweep
+    from .report import write_all
 
     for p in args.precisions:
         if p not in ("float32", "float64"):
@@ -134,7 +134,7 @@ def run_bench(args) -> int:
         from concurrent.futures import ProcessPoolExecutor
 
         # Compile every kernel once here, so that the workers find them in the kernel cache.
-        from .accuracy import run_samples
+        from .sweep import run_samples
 
         for scene in scenes.values():
             for precision in settings.precisions:
@@ -157,7 +157,7 @@ def run_bench(args) -> int:
 
 
 def _command_line(args) -> list[str]:
-    from .accuracy import DEFAULT_SUBSTEPS, REFERENCE_SUBSTEPS, REST_TIME, SAMPLE_TIMES
+    from .sweep import DEFAULT_SUBSTEPS, REFERENCE_SUBSTEPS, REST_TIME, SAMPLE_TIMES
 
     out = []
     if list(args.scenes) != list(CS184_SCENES):

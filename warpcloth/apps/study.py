@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .scene import Scene, load_scene
+from ..scene import Scene, load_scene
 
 __all__ = ["SHEETS", "StudySettings", "run_study"]
 
@@ -122,7 +122,7 @@ class _Study:
 
     def trajectory(self, name: str, frames: int, **cloth: Any) -> np.ndarray:
         """(frames + 1, N, 3) positions of scene ``name`` with the cloth parameters ``cloth`` changed."""
-        from .simulator import Simulator
+        from ..simulator import Simulator
 
         key = self._key(name, cloth)
         if key not in self._done or len(self._done[key]) <= frames:
@@ -223,7 +223,7 @@ def _damping_sheet(study: _Study, plan: bool) -> dict | None:
 
 
 def _springs_sheet(study: _Study, plan: bool) -> dict | None:
-    from .model import grid_positions
+    from ..model import grid_positions
     from .render import Camera
 
     if plan:
