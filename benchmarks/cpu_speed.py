@@ -88,21 +88,19 @@ def stage_ms(scene, precision: str, frames: int) -> tuple[dict[str, float], int 
     """Median over frames of each stage's thread CPU time per step, stepping without a graph; and list rebuilds."""
     sim = warmed(lambda s: Simulator(s, device="cpu", precision=precision, graph=False), scene)
     solver, mat = sim.solver, sim.material
-    names = solver.stage_names
+    names = ["+".join(p.stages) for p in solver.passes]  # "self_collision+plane" where it resolves the colliders
     steps = scene.simulation.simulation_steps
     per_frame = {name: np.zeros(frames) for name in names}
-    state, scratch = sim.state, solver.scratch()
+    state, scratch = sim.state, solver.new_intermediates()
     for f in range(frames):
         for _ in range(steps):
             chain = [state, *scratch, state]
             for k, name in enumerate(names):
                 t0 = time.thread_time()
-                solver.run_stage(name, mat, state, chain[k], chain[k + 1])
+                solver.run_pass(k, mat, state, chain[k], chain[k + 1])
                 per_frame[name][f] += time.thread_time() - t0
-    # The neighbour-list stage ("self_collision", or "self_collision+plane" where it resolves the colliders too)
-    # counts its builds.
-    self_collision = next((run for name, run in solver._stages if name.startswith("self_collision")), None)
-    rebuilds = getattr(self_collision, "rebuilds", None)
+    # The neighbour-list stage counts its builds.
+    rebuilds = getattr(solver.self_collision, "rebuilds", None)
     return {name: float(np.median(t)) * 1e3 / steps for name, t in per_frame.items()}, rebuilds
 
 

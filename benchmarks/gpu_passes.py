@@ -1,11 +1,10 @@
 """GPU: what each pass of a step costs, against the copy bandwidth, per thread layout and with or without fast math.
 
 Run on a CUDA machine: ``python -m benchmarks.gpu_passes [--sizes 1024,2048] [--cloths plane,selfCollision]``. For
-each grid and layout (two passes, row-major or in tiles, or one pass in blocks of a given shape; fast math or not:
-kernels/grid_step.py, warpcloth/grid_passes.py) it replays 200 launches of each pass alone in a CUDA graph and
-prints the time per launch, the bytes the pass must move (read x and v, write x and v: 48 per mass) and the
-bandwidth that makes, next to the device's copy bandwidth measured in the same run; ``--staged`` also times one
-kernel per stage.
+each grid and layout (``SolverOptions`` tile_rows and fast_math: kernels/grid_step.py, warpcloth/grid_passes.py)
+it replays 200 launches of each pass alone in a CUDA graph and prints the time per launch, the bytes the step must
+move (read x and v, write x and v: 48 per mass) and the bandwidth that makes, next to the device's copy bandwidth
+measured in the same run; ``--staged`` also times one kernel per stage.
 """
 
 from __future__ import annotations
@@ -16,31 +15,26 @@ import time
 
 import warp as wp
 
-from .common import (LAYOUT_DEFAULTS, LAYOUT_KEYS, cuda_layout, gpu_name, grid_scene, layout_label, parse_layout,
-                     set_cuda_layout, shipped_scene)
+from .common import gpu_name, grid_scene, layout_label, layout_of, parse_layout, shipped_scene
 from .gpu_speed import FLOOR_BYTES_PER_MASS, copy_bandwidth
 
 REPEATS = 200
-# The shipped layout first (the in-run baseline), then the two passes as separate stages, the Provot pass's edge
-# form, tiles of 8 rows, two and four masses a thread down their column, row-major threads, the one-pass step and
-# the patch layout.
-DEFAULT_LAYOUTS = ";".join([
-    "4,true", "4,true,none,none,none,separate", "4,true,none,none,none,fused,edges", "8,true", "4x2,true",
-    "8x2,true", "4x4,true", "0,true", "4,true,32x32x4", "4,true,none,none,32x8", "4,true,none,none,32x32x4",
-])
+# The shipped layout first (the in-run baseline), then tiles of 4 rows, row-major threads, and exact math.
+DEFAULT_LAYOUTS = "8,true;4,true;0,true;8,false"
 
 
 def stage_times(solver) -> dict[str, float]:
-    """Seconds per launch of each stage alone, replayed from a graph of ``REPEATS`` launches."""
+    """Seconds per launch of each pass alone, replayed from a graph of ``REPEATS`` launches."""
     mat, state = solver.material(), solver.initial_state()
     out = solver.new_state()
     times = {}
-    for name in solver.stage_names:
-        solver.run_stage(name, mat, state, state, out)  # compile / load
+    for k, p in enumerate(solver.passes):
+        name = "+".join(p.stages)
+        solver.run_pass(k, mat, state, state, out)  # compile / load
         wp.synchronize_device(solver.device)
         with wp.ScopedCapture(device=solver.device) as capture:
             for _ in range(REPEATS):
-                solver.run_stage(name, mat, state, state, out)
+                solver.run_pass(k, mat, state, state, out)
         wp.capture_launch(capture.graph)
         wp.synchronize_device(solver.device)
         t = time.perf_counter()
@@ -57,15 +51,15 @@ def profile_launches(args) -> int:
     points = int(args.sizes.split(",")[0])
     scene = grid_scene(shipped_scene(args.cloths.split(",")[0]), points, self_collision=False)
     for text in args.layouts.split(";"):
-        set_cuda_layout(*parse_layout(text))
-        solver = Solver(scene, device=args.device, grid_passes=True)
+        solver = Solver(scene, device=args.device, options=parse_layout(text))
         mat, state = solver.material(), solver.initial_state()
         out = solver.new_state()
         for _ in range(2):
-            for name in solver.stage_names:
-                solver.run_stage(name, mat, state, state, out)
+            for k in range(len(solver.passes)):
+                solver.run_pass(k, mat, state, state, out)
         wp.synchronize_device(solver.device)
-        print(f"  launched {' | '.join(solver.stage_names)} twice: {layout_label(parse_layout(text))}", flush=True)
+        print(f"  launched {' | '.join('+'.join(p.stages) for p in solver.passes)} twice: "
+              f"{layout_label(parse_layout(text))}", flush=True)
     return 0
 
 
@@ -74,11 +68,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", default="1024,2048")
     parser.add_argument("--cloths", default="plane")
     parser.add_argument("--layouts", default=DEFAULT_LAYOUTS,
-                        help="';'-separated layouts to time: tile_rows[xM],fast_math (tile_rows 0: row-major; xM: M "
-                             "masses a thread down its column), then "
-                             "optionally the one-pass step's blocks, a register cap per thread, the two passes' "
-                             "patches, fused|separate and the Provot pass's split (benchmarks/common.py "
-                             "parse_layout)")
+                        help="';'-separated layouts to time: tile_rows,fast_math (tile_rows 0: row-major), the "
+                             "first the baseline")
     parser.add_argument("--staged", action="store_true", help="also time one kernel per stage")
     parser.add_argument("--self-collision", action="store_true",
                         help="also time the stages of the step with self-collision (first layout only)")
@@ -91,9 +82,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
+    from warpcloth.options import SolverOptions
     from warpcloth.solver import Solver
 
-    shipped_layout = cuda_layout()
     if args.profile:
         return profile_launches(args)
     bandwidth = copy_bandwidth(args.device)
@@ -105,13 +96,13 @@ def main(argv=None) -> int:
             scene = grid_scene(shipped_scene(cloth), points, self_collision=False)
             nbytes = points * points * FLOOR_BYTES_PER_MASS
             configs = [(True, layout, False) for layout in layouts]
-            configs += [(False, LAYOUT_DEFAULTS, False)] if args.staged else []
+            configs += [(False, layouts[0], False)] if args.staged else []
             configs += [(True, layouts[0], True)] if args.self_collision else []
             for two_passes, layout, self_collision in configs:
-                set_cuda_layout(*layout)
                 try:
                     stepped = scene.with_simulation(self_collision=self_collision)
-                    times = stage_times(Solver(stepped, device=args.device, grid_passes=two_passes))
+                    options = SolverOptions(**{**layout.__dict__, "grid_passes": two_passes})
+                    times = stage_times(Solver(stepped, device=args.device, options=options))
                 except Exception as e:  # e.g. a block shape the kernel's registers do not allow
                     print(f"  {cloth} {points}x{points} {layout_label(layout)}: failed: {e}", flush=True)
                     continue
@@ -122,13 +113,12 @@ def main(argv=None) -> int:
                 label = (layout_label(layout) if two_passes else "staged") + (", self-collision" if self_collision else "")
                 print(f"  {cloth} {points}x{points} {label}: {cells}; sum {total * 1e3:.4f} ms "
                       f"({total / (nbytes / (bandwidth * 1e9)):.2f}x the floor)", flush=True)
-    set_cuda_layout(**shipped_layout)
     if args.best and sums:
         first = sums[min(sums)]
         best = min(first, key=first.get)
         with open(args.best, "w") as f:
-            json.dump({**dict(zip(LAYOUT_KEYS, best)), "sum_ms": first[best] * 1e3}, f)
-        print(f"fastest at {min(sums)}x{min(sums)}: {dict(zip(LAYOUT_KEYS, best))}")
+            json.dump({**layout_of(best), "sum_ms": first[best] * 1e3}, f)
+        print(f"fastest at {min(sums)}x{min(sums)}: {layout_label(best)}")
     return 0
 
 

@@ -16,9 +16,9 @@ import numpy as np
 import warp as wp
 
 from warpcloth import Simulator
-from warpcloth import self_collision as sc
+from warpcloth.options import SolverOptions
 
-from .common import gpu_name, grid_scene, load_cuda_layout, shipped_scene
+from .common import gpu_name, grid_scene, layout_of, parse_layout, shipped_scene
 
 FLOOR_BYTES_PER_MASS = 48  # float32 x and v, read once and written once
 
@@ -54,11 +54,10 @@ def frames_for(points: int) -> int:
     return max(2, min(60, int(3e7 / (points * points * 30))))
 
 
-def our_grids(sizes, device, bandwidth, modes=(False, True), cloths=("plane",), kept_list=True):
+def our_grids(sizes, device, bandwidth, modes=(False, True), cloths=("plane",), options=None):
     """Each grid size with and without self-collision; without it, also one kernel per stage (the in-run baseline).
 
-    ``kept_list``: with self-collision, also the kept neighbour list (a form that fails to capture can leave the
-    CUDA context unusable for the rest of the run, so it can be left out).
+    ``options``: the :class:`~warpcloth.SolverOptions` to time (default: the shipped ones).
 
     ``cloths``: shipped scenes whose cloth to scale; ``plane`` is a flat cloth (uniform rest lengths, no pins),
     ``selfCollision`` a vertical one (rest lengths read per spring, see kernels/grid_step.py).
@@ -69,29 +68,24 @@ def our_grids(sizes, device, bandwidth, modes=(False, True), cloths=("plane",), 
         for points in sizes:
             for self_collision in modes:
                 scene = grid_scene(base, points, self_collision)
-                # Without self-collision: the shipped step and one kernel per stage (the in-run baseline); with
-                # it: the hash grid built every step (the default) and the kept neighbour list (CUDA_KEEP_LIST).
-                forms = ([(True, False), (False, False)] if not self_collision
-                         else [(True, False)] + [(True, True)] * kept_list)
-                for grid_passes, keep_list in forms:
-                    sc.CUDA_KEEP_LIST = keep_list
+                # Without self-collision: the shipped step and one kernel per stage (the in-run baseline).
+                for grid_passes in ((True, False) if not self_collision else (True,)):
                     try:
-                        sim = Simulator(scene, device=device, graph=True, grid_passes=grid_passes)
+                        chosen = SolverOptions(**{**(options or SolverOptions()).__dict__, "grid_passes": grid_passes})
+                        sim = Simulator(scene, device=device, graph=True, options=chosen)
                         per_step = time_simulator(sim, frames_for(points))
                     except Exception as e:  # a form that cannot run here is a result too
                         print(f"  warpcloth {cloth} {points}x{points} self_collision={self_collision} "
-                              f"keep_list={keep_list}: failed ({type(e).__name__}: {e})", flush=True)
+                              f"grid_passes={grid_passes}: failed ({type(e).__name__}: {e})", flush=True)
                         continue
-                    finally:
-                        sc.CUDA_KEEP_LIST = False
                     floor = points * points * FLOOR_BYTES_PER_MASS / (bandwidth * 1e9)
+                    passes = ["+".join(p.stages) for p in sim.solver.passes]
                     rows.append({"cloth": cloth, "grid": points, "self_collision": self_collision,
-                                 "grid_passes": grid_passes, "keep_list": keep_list, "stages": sim.solver.stage_names,
+                                 "grid_passes": grid_passes, "passes": passes,
                                  "ms_per_step": per_step * 1e3, "floor_ms": floor * 1e3, "x_floor": per_step / floor,
                                  "sim_s_per_wall_s": scene.simulation.dt / per_step})
-                    print(f"  warpcloth {cloth} {points}x{points} self_collision={self_collision}"
-                          f"{' (kept list)' if keep_list else ''} "
-                          f"{' | '.join(sim.solver.stage_names)}: {per_step * 1e3:.4f} ms/step, "
+                    print(f"  warpcloth {cloth} {points}x{points} self_collision={self_collision} "
+                          f"{' | '.join(passes)}: {per_step * 1e3:.4f} ms/step, "
                           f"{per_step / floor:.1f}x the bandwidth floor", flush=True)
     return rows
 
@@ -146,27 +140,22 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     parser.add_argument("--self-collision-only", action="store_true", help="time only the self-collision grids")
     parser.add_argument("--no-peers", action="store_true", help="skip the batches and Newton")
-    parser.add_argument("--no-kept-list", action="store_true",
-                        help="with self-collision, skip the kept neighbour list (warpcloth.self_collision.CUDA_KEEP_LIST)")
     parser.add_argument("--cloths", default="plane", help="shipped scenes whose cloth to scale, e.g. plane,selfCollision")
     parser.add_argument("--layout", default=None,
-                        help="JSON file from benchmarks.gpu_passes --best: the step's layout and fast-math setting")
+                        help="the forward passes' layout as tile_rows,fast_math (default: the shipped SolverOptions)")
     parser.add_argument("--hash-cells", type=int, default=None,
-                        help="a fixed cap on the self-collision hash grid's cells along each axis, in place of "
-                             "its rule (warpcloth.parallel_list.HASH_CELLS_CAP)")
+                        help="a fixed number of cells along each axis of the self-collision hash grid, in place of "
+                             "its rule (SolverOptions.hash_grid_cells)")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
-    if args.hash_cells is not None:
-        from warpcloth import parallel_list
-
-        if args.hash_cells < 32:
-            parser.error(f"--hash-cells must be at least 32 (the smallest grid spanning_hash_grid makes); got "
-                         f"{args.hash_cells}")
-        parallel_list.HASH_CELLS_CAP = args.hash_cells
-        print(f"hash grid: at most {args.hash_cells} cells an axis", flush=True)
+    options = parse_layout(args.layout) if args.layout else SolverOptions()
+    try:
+        options = SolverOptions(**{**options.__dict__, "hash_grid_cells": args.hash_cells})
+    except ValueError as e:
+        parser.error(str(e))
     sizes = [int(s) for s in args.sizes.split(",") if s]
-    layout = load_cuda_layout(args.layout)
+    layout = layout_of(options)
     print(f"layout: {layout}", flush=True)
     device = args.device
     print(f"device: {gpu_name()} ({device}), warp {wp.__version__}", flush=True)
@@ -175,7 +164,7 @@ def main(argv=None) -> int:
     results = {"gpu": gpu_name(), "warp": wp.__version__, "copy_bandwidth_gbs": bandwidth,
                "layout": layout,
                "grids": our_grids(sizes, device, bandwidth, (True,) if args.self_collision_only else (False, True),
-                                  tuple(args.cloths.split(",")), kept_list=not args.no_kept_list)}
+                                  tuple(args.cloths.split(",")), options=options)}
     if not args.no_peers:
         results["batches"] = batches(device)
         results["newton"] = newton_rows([int(s) for s in args.newton_sizes.split(",") if s], device)

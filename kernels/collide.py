@@ -66,33 +66,58 @@ def plane_contact_func(dtype):
 
 
 @functools.cache
-def colliders_func(dtype, plane: bool, sphere: bool):
-    """``resolve(x, v, last, copy, plane..., sphere...) -> (x, v)``: the plane, then the sphere (CS184's order), for
-    the colliders a scene has (decided when the kernel is built); a fused pass calls it for each free mass.
+def colliders_struct(dtype):
+    """The scene's collider geometry as one kernel argument (zeros for a collider the scene lacks, never read then).
 
-    The colliders' arguments are those of :func:`plane_contact_func` and :func:`sphere_contact_func`, with the
-    frictions as per-copy arrays read only for the colliders present.
+    Attributes:
+        plane_point: a point of the plane, scene units.
+        plane_normal: the plane's unit normal.
+        plane_offset: how far off the plane a crossing mass is left, scene units (``warpcloth.model.surface_offset``).
+        sphere_origin: the sphere's centre, scene units.
+        sphere_radius: scene units.
+    """
+    vec3 = vector_type(dtype)
+
+    @wp.struct
+    class Colliders:
+        plane_point: vec3
+        plane_normal: vec3
+        plane_offset: dtype
+        sphere_origin: vec3
+        sphere_radius: dtype
+
+    return Colliders
+
+
+@functools.cache
+def colliders_func(dtype, *, plane: bool, sphere: bool):
+    """``resolve(x, v, last, copy, colliders, plane_friction, sphere_friction) -> (x, v)``: the plane, then the
+    sphere (CS184's order), for the colliders a scene has (decided when the kernel is built); a fused pass calls it
+    for each free mass.
+
+    ``colliders`` is a :func:`colliders_struct`; the frictions are per-copy arrays, read only for the colliders
+    present.
     """
     vec3 = vector_type(dtype)
     plane_contact = plane_contact_func(dtype)
     sphere_contact = sphere_contact_func(dtype)
 
     @wp.func
-    def resolve(x: vec3, v: vec3, last: vec3, copy: int, plane_point: vec3, plane_normal: vec3, plane_offset: dtype,
-                plane_friction: wp.array(dtype=dtype), sphere_origin: vec3, sphere_radius: dtype,
-                sphere_friction: wp.array(dtype=dtype)):
+    def resolve(x: vec3, v: vec3, last: vec3, copy: int, colliders: colliders_struct(dtype),
+                plane_friction: wp.array(dtype=dtype), sphere_friction: wp.array(dtype=dtype)):
         if wp.static(plane):
-            x, v = plane_contact(x, v, last, plane_point, plane_normal, plane_offset,
+            x, v = plane_contact(x, v, last, colliders.plane_point, colliders.plane_normal, colliders.plane_offset,
                                  dtype(1.0) - plane_friction[copy])
         if wp.static(sphere):
-            x, v = sphere_contact(x, v, last, sphere_origin, sphere_radius, dtype(1.0) - sphere_friction[copy])
+            x, v = sphere_contact(x, v, last, colliders.sphere_origin, colliders.sphere_radius,
+                                  dtype(1.0) - sphere_friction[copy])
         return x, v
 
     return resolve
 
 
 @functools.cache
-def sphere_kernel(dtype, batched: bool = True):
+def sphere_kernel(dtype, *, batched: bool = True):
     """``batched``: several copies, whose friction is looked up per mass (a division a mass; CPU copies=1 skip it)."""
     vec3 = vector_type(dtype)
     contact = sphere_contact_func(dtype)
@@ -128,7 +153,7 @@ def sphere_kernel(dtype, batched: bool = True):
 
 
 @functools.cache
-def plane_kernel(dtype, batched: bool = True):
+def plane_kernel(dtype, *, batched: bool = True):
     """``batched``: as for :func:`sphere_kernel`."""
     vec3 = vector_type(dtype)
     contact = plane_contact_func(dtype)

@@ -1,15 +1,14 @@
 """What the gather kernels of a regular cloth grid compute at one mass (kernels/grid_step.py): the positions they
-read, the Verlet step of a mass with its springs and colliders, and Provot's correction, in the forms the layouts
-need (neighbour tests or none, global arrays read directly or through Warp's indexing, shared-memory patches).
+read, the Verlet step of a mass with its springs and colliders, and Provot's correction, in the forms the passes
+need (neighbour tests or none; the state read through its pointer in the forward passes, through Warp's indexing
+where the tape differentiates them).
 """
 
 
 import functools
-from typing import Any
-
 import warp as wp
 
-from .collide import colliders_func
+from .collide import colliders_func, colliders_struct
 from .integrate import KS_SCALES, hooke_func
 from .provot import MAX_STRETCH, share_func
 from .stencil import DIRECTION_OFFSETS, neighbour_test_func, pinned_func, stencil_inside, vector_type
@@ -18,7 +17,7 @@ vec6 = functools.cache(lambda dtype: wp.types.vector(6, dtype))
 
 
 @functools.cache
-def rest_length_func(dtype, uniform_rest: bool):
+def rest_length_func(dtype, *, uniform_rest: bool):
     """``rest(rest_length, rest_uniform, d, anchor)``: the rest length of the spring ``anchor`` holds in direction d."""
 
     @wp.func
@@ -31,34 +30,27 @@ def rest_length_func(dtype, uniform_rest: bool):
 
 
 @functools.cache
-def position_func(dtype, flat: bool, direct: bool = False):
-    """``position(xs, j)``: the position ``j`` of ``xs``, an array or tile of vectors, or (``flat``) of their
-    coordinates, three a position (a block's patch staged as floats, see :func:`grid_verlet_kernel`).
+def position_func(dtype, *, direct: bool = False):
+    """``position(xs, j)``: the position ``j`` of the state array ``xs``.
 
-    ``direct``: ``xs`` is a contiguous array in memory, read through its pointer. Warp's array indexing wraps a
-    negative index and multiplies by the array's run-time stride in 64 bits, about eight instructions a read; a
-    pointer offset is one, and ptxas folds the neighbours' constant offsets into the loads (forward kernels only:
-    a native read has no adjoint)."""
+    ``direct``: read through the array's pointer. Warp's array indexing wraps a negative index and multiplies by
+    the array's run-time stride in 64 bits, about eight instructions a read; a pointer offset is one, and the
+    compiler folds the neighbours' constant offsets into the loads (forward kernels only: a native read has no
+    adjoint)."""
     vec3 = vector_type(dtype)
 
     @wp.func
-    def coordinates(xs: Any, j: int):
-        return vec3(xs[3 * j], xs[3 * j + 1], xs[3 * j + 2])
-
-    @wp.func
-    def vector(xs: Any, j: int):
+    def vector(xs: wp.array(dtype=vec3), j: int):
         return xs[j]
 
-    if direct:
-        return direct_read_func(dtype)
-    return coordinates if flat else vector
+    return direct_read_func(dtype) if direct else vector
 
 
 VOLATILE_READ = "const volatile auto* p = xs.data + j; return {p->c[0], p->c[1], p->c[2]};"
 
 
 @functools.cache
-def direct_read_func(dtype, again: bool = False):
+def direct_read_func(dtype, *, again: bool = False):
     """``read(xs, j)``: ``xs[j]`` of a contiguous array of vectors, through its pointer (see :func:`position_func`).
 
     ``again``: a volatile read, which the compiler may neither merge with an earlier read of the same position nor
@@ -76,7 +68,7 @@ def direct_read_func(dtype, again: bool = False):
 
 
 @functools.cache
-def state_access_funcs(dtype, direct: bool):
+def state_access_funcs(dtype, *, direct: bool):
     """``(read, write)``: ``read(xs, j)`` is ``xs[j]`` and ``write(xs, j, value)`` sets it, for the state's arrays of
     vectors; ``direct``: through the array's pointer (:func:`position_func`; forward kernels only)."""
     vec3 = vector_type(dtype)
@@ -88,63 +80,56 @@ def state_access_funcs(dtype, direct: bool):
     @wp.func_native("xs.data[j] = value;")
     def write_direct(xs: wp.array(dtype=vec3), j: int, value: vec3): ...
 
-    return position_func(dtype, False, direct), write_direct if direct else write
+    return position_func(dtype, direct=direct), write_direct if direct else write
 
 
 @functools.cache
-def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: bool, sphere: bool,
-                 flat: bool = False, split: bool = False, interior: bool = False, direct: bool = False,
-                 reciprocal_root: bool = False):
-    """``advance(xs, c, stride, xi, vi, px, py, nw, nh, i, copy, ...) -> (x, v)``: one free mass's step, gravity and
-    the springs of ``directions``, Verlet, then the plane and the sphere where set.
+def advance_func(dtype, directions: tuple[int, ...], *, uniform_rest: bool, plane: bool, sphere: bool,
+                 split: bool = False, interior: bool = False, direct: bool = False, reciprocal_root: bool = False):
+    """``advance(xs, c, xi, vi, px, py, nw, nh, i, copy, ...) -> (x, v)``: one free mass's step, gravity and the
+    springs of ``directions``, Verlet, then the plane and the sphere where set.
 
-    ``xs`` holds the positions, mass (px, py) at ``c`` and its rows ``stride`` apart: the state array in global
-    memory (``c`` the mass's index, ``stride = nw``) or a block's tile of it in shared memory, of vectors or
-    (``flat``) of their coordinates; ``i`` is the mass's index in one copy (rest lengths), ``copy`` its copy
-    (material).
+    ``xs`` holds the positions, mass (px, py) at ``c`` (its index in the state of all copies); ``i`` is the mass's
+    index in one copy (rest lengths), ``copy`` its copy (material).
 
     ``interior``: for masses where ``stencil_inside`` holds, which need no test of their neighbours; ``split``: test
     that once per mass and take the ``interior`` form where it holds (the same sums in the same order, so the same
-    result bit for bit; every layout but the differentiated one, :func:`differentiated_layout`). ``direct``: ``xs``
-    is a global array read through its pointer (:func:`position_func`); ``reciprocal_root``: the springs in
-    :func:`~warpcloth.kernels.integrate.hooke_func`'s reciprocal-root form (:func:`reciprocal_root_springs`).
+    result bit for bit; the forward passes). ``direct``: ``xs`` is read through its pointer (:func:`position_func`);
+    ``reciprocal_root``: the springs in :func:`~warpcloth.kernels.integrate.hooke_func`'s reciprocal-root form
+    (:func:`reciprocal_root_springs`).
     """
     vec3 = vector_type(dtype)
+    Colliders = colliders_struct(dtype)
     if split:
-        checked = advance_func(dtype, directions, uniform_rest, plane, sphere, flat, direct=direct,
-                               reciprocal_root=reciprocal_root)
-        inner = advance_func(dtype, directions, uniform_rest, plane, sphere, flat, interior=True, direct=direct,
-                             reciprocal_root=reciprocal_root)
+        checked, inner = (advance_func(dtype, directions, uniform_rest=uniform_rest, plane=plane, sphere=sphere,
+                                       interior=inside, direct=direct, reciprocal_root=reciprocal_root)
+                          for inside in (False, True))
 
         @wp.func
-        def advance_split(xs: Any, c: int, stride: int, xi: vec3, vi: vec3, px: int, py: int, nw: int, nh: int,
+        def advance_split(xs: wp.array(dtype=vec3), c: int, xi: vec3, vi: vec3, px: int, py: int, nw: int, nh: int,
                           i: int, copy: int, rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype),
                           ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype), mass: wp.array(dtype=dtype),
-                          gravity: vec3, dt: dtype, plane_point: vec3, plane_normal: vec3, plane_offset: dtype,
-                          plane_friction: wp.array(dtype=dtype), sphere_origin: vec3, sphere_radius: dtype,
+                          gravity: vec3, dt: dtype, colliders: Colliders, plane_friction: wp.array(dtype=dtype),
                           sphere_friction: wp.array(dtype=dtype)):
             if stencil_inside(px, py, nw, nh):
-                return inner(xs, c, stride, xi, vi, px, py, nw, nh, i, copy, rest_length, rest_uniform, ks, damping,
-                             mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction,
-                             sphere_origin, sphere_radius, sphere_friction)
-            return checked(xs, c, stride, xi, vi, px, py, nw, nh, i, copy, rest_length, rest_uniform, ks, damping,
-                           mass, gravity, dt, plane_point, plane_normal, plane_offset, plane_friction, sphere_origin,
-                           sphere_radius, sphere_friction)
+                return inner(xs, c, xi, vi, px, py, nw, nh, i, copy, rest_length, rest_uniform, ks, damping, mass,
+                             gravity, dt, colliders, plane_friction, sphere_friction)
+            return checked(xs, c, xi, vi, px, py, nw, nh, i, copy, rest_length, rest_uniform, ks, damping, mass,
+                           gravity, dt, colliders, plane_friction, sphere_friction)
 
         return advance_split
 
     hooke = hooke_func(dtype, branch_free=interior, reciprocal_root=reciprocal_root)
-    position = position_func(dtype, flat, direct)
-    rest = rest_length_func(dtype, uniform_rest)
-    resolve_colliders = colliders_func(dtype, plane, sphere)
+    position = position_func(dtype, direct=direct)
+    rest = rest_length_func(dtype, uniform_rest=uniform_rest)
+    resolve_colliders = colliders_func(dtype, plane=plane, sphere=sphere)
     has_neighbour = neighbour_test_func(interior)
 
     @wp.func
-    def advance(xs: Any, c: int, stride: int, xi: vec3, vi: vec3, px: int, py: int, nw: int, nh: int, i: int,
+    def advance(xs: wp.array(dtype=vec3), c: int, xi: vec3, vi: vec3, px: int, py: int, nw: int, nh: int, i: int,
                 copy: int, rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), ks: wp.array(dtype=dtype),
                 damping: wp.array(dtype=dtype), mass: wp.array(dtype=dtype), gravity: vec3, dt: dtype,
-                plane_point: vec3, plane_normal: vec3, plane_offset: dtype, plane_friction: wp.array(dtype=dtype),
-                sphere_origin: vec3, sphere_radius: dtype, sphere_friction: wp.array(dtype=dtype)):
+                colliders: Colliders, plane_friction: wp.array(dtype=dtype), sphere_friction: wp.array(dtype=dtype)):
         m = mass[copy]
         k = ks[copy]
         f = gravity * m
@@ -154,23 +139,22 @@ def advance_func(dtype, directions: tuple[int, ...], uniform_rest: bool, plane: 
             dy = wp.static(DIRECTION_OFFSETS[directions[s]][1])
             kd = k * dtype(wp.static(KS_SCALES[directions[s]]))
             if has_neighbour(px + dx, py + dy, nw, nh):  # i anchors the spring towards (px+dx, py+dy)
-                f += hooke(xi, position(xs, c + dy * stride + dx), rest(rest_length, rest_uniform, d, i), kd)
+                f += hooke(xi, position(xs, c + dy * nw + dx), rest(rest_length, rest_uniform, d, i), kd)
             if has_neighbour(px - dx, py - dy, nw, nh):  # i is the far end of the spring anchored at (px-dx, py-dy)
-                f += hooke(xi, position(xs, c - dy * stride - dx), rest(rest_length, rest_uniform, d, i - dy * nw - dx),
+                f += hooke(xi, position(xs, c - dy * nw - dx), rest(rest_length, rest_uniform, d, i - dy * nw - dx),
                            kd)
         # Sum the small terms first: they are far below the scale of x (kernels/integrate.py).
         v = (dtype(1.0) - damping[copy]) * vi + f * (dt * dt / m)
         x = xi + v
         if wp.static(plane or sphere):
-            x, v = resolve_colliders(x, v, xi, copy, plane_point, plane_normal, plane_offset, plane_friction,
-                                     sphere_origin, sphere_radius, sphere_friction)
+            x, v = resolve_colliders(x, v, xi, copy, colliders, plane_friction, sphere_friction)
         return x, v
 
     return advance
 
 
 @functools.cache
-def spring_correction_func(dtype, has_pins: bool):
+def spring_correction_func(dtype, *, has_pins: bool):
     """``correction(e, limit, pinned, j) -> (delta, 1)`` for a spring from a free mass to mass j along ``e`` longer
     than ``limit``: the mass's share of bringing it back to ``limit`` (all of it if j is pinned, else half);
     ``(0, 0)`` for one that is not."""
@@ -192,55 +176,56 @@ def spring_correction_func(dtype, has_pins: bool):
 
 
 @functools.cache
-def spring_correction_at_func(dtype, uniform_rest: bool, has_pins: bool, read):
-    """``correction_at(xs, c, stride, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform, pinned) -> (delta, n)``:
+def spring_correction_at_func(dtype, read, *, uniform_rest: bool, has_pins: bool):
+    """``correction_at(xs, c, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform, pinned) -> (delta, n)``:
     :func:`spring_correction_func` for the spring of direction d, offset (dx, dy), that mass i (at ``c`` in ``xs``,
-    rows ``stride`` apart, position ``xi``) anchors (``s = 1``) or is the far end of (``s = -1``), its other end's
-    position read with ``read`` (a :func:`position_func` or :func:`direct_read_func`)."""
+    position ``xi``) anchors (``s = 1``) or is the far end of (``s = -1``), its other end's position read with
+    ``read`` (a :func:`position_func` or :func:`direct_read_func`)."""
     vec3 = vector_type(dtype)
-    correction = spring_correction_func(dtype, has_pins)
-    rest = rest_length_func(dtype, uniform_rest)
+    correction = spring_correction_func(dtype, has_pins=has_pins)
+    rest = rest_length_func(dtype, uniform_rest=uniform_rest)
 
     @wp.func
-    def correction_at(xs: Any, c: int, stride: int, xi: vec3, nw: int, i: int, d: int, s: int, dx: int, dy: int,
+    def correction_at(xs: wp.array(dtype=vec3), c: int, xi: vec3, nw: int, i: int, d: int, s: int, dx: int, dy: int,
                       rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype),
                       pinned: wp.array(dtype=wp.int32)):
         j = i + s * (dy * nw + dx)
         anchor = i
         if s < 0:
             anchor = j
-        e = read(xs, c + s * (dy * stride + dx)) - xi
+        e = read(xs, c + s * (dy * nw + dx)) - xi
         return correction(e, dtype(MAX_STRETCH) * rest(rest_length, rest_uniform, d, anchor), pinned, j)
 
     return correction_at
 
 
 @functools.cache
-def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool = False, split: bool = False,
-                     interior: bool = False, direct: bool = False):
-    """``provot_mean(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned) -> delta``: the mean
+def provot_mean_func(dtype, *, uniform_rest: bool, has_pins: bool, split: bool = False, interior: bool = False,
+                     direct: bool = False):
+    """``provot_mean(xs, c, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned) -> delta``: the mean
     correction of a free mass's over-stretched springs (zero if none), positions read, and ``split`` and
-    ``interior`` meant, as in :func:`advance_func`."""
+    ``interior`` meant, as in :func:`advance_func`; ``split`` takes :func:`provot_mean_two_step_func`'s forms."""
     vec3 = vector_type(dtype)
     if split:
-        checked = provot_mean_two_step_func(dtype, uniform_rest, has_pins, flat, direct, interior=False)
-        inner = provot_mean_two_step_func(dtype, uniform_rest, has_pins, flat, direct, interior=True)
+        checked, inner = (provot_mean_two_step_func(dtype, uniform_rest=uniform_rest, has_pins=has_pins,
+                                                    direct=direct, interior=inside) for inside in (False, True))
 
         @wp.func
-        def provot_mean_split(xs: Any, c: int, stride: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
+        def provot_mean_split(xs: wp.array(dtype=vec3), c: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
                               rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype),
                               pinned: wp.array(dtype=wp.int32)):
             if stencil_inside(px, py, nw, nh):
-                return inner(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
-            return checked(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+                return inner(xs, c, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+            return checked(xs, c, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
 
         return provot_mean_split
 
     has_neighbour = neighbour_test_func(interior)
-    correction_at = spring_correction_at_func(dtype, uniform_rest, has_pins, position_func(dtype, flat, direct))
+    correction_at = spring_correction_at_func(dtype, position_func(dtype, direct=direct), uniform_rest=uniform_rest,
+                                              has_pins=has_pins)
 
     @wp.func
-    def provot_mean(xs: Any, c: int, stride: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
+    def provot_mean(xs: wp.array(dtype=vec3), c: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
                     rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32)):
         total = vec3(dtype(0.0))
         count = int(0)
@@ -250,8 +235,7 @@ def provot_mean_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool = Fal
             for sign in range(2):
                 s = 1 - 2 * sign  # +1: i anchors the spring; -1: i is its far end
                 if has_neighbour(px + s * dx, py + s * dy, nw, nh):
-                    delta, n = correction_at(xs, c, stride, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform,
-                                             pinned)
+                    delta, n = correction_at(xs, c, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform, pinned)
                     total += delta
                     count += n
         if count > 0:
@@ -267,30 +251,29 @@ DIRECTION_DY = wp.constant(wp.types.vector(6, wp.int32)(*(d[1] for d in DIRECTIO
 
 
 @functools.cache
-def provot_mean_two_step_func(dtype, uniform_rest: bool, has_pins: bool, flat: bool, direct: bool, interior: bool):
-    """The ``split`` layouts' forms of :func:`provot_mean_func` (``interior``: for a mass with every neighbour in
-    the grid; else for any mass): the edge form's result bit for bit, in two steps.
+def provot_mean_two_step_func(dtype, *, uniform_rest: bool, has_pins: bool, direct: bool, interior: bool):
+    """The forward passes' forms of :func:`provot_mean_func` (``interior``: for a mass with every neighbour in the
+    grid; else for any mass): the edge form's result bit for bit, in two steps.
 
     First a test of every spring against a bound just below the edge form's first test, as a running maximum:
     most masses have no spring near its limit, and for them the result is zero. Only a mass with one goes on to
     the edge form's sums, in a loop over the springs that reads the positions again (from the cache, through a
-    volatile read where ``direct``). Without ``interior`` (masses near the edges) only that second step runs.
-    Where the second step shared the first's reads, ptxas kept all twelve positions live through both, 123-128
-    registers a thread (sm_90); with the edge form's sums for the masses near the edges, which sets the whole
-    kernel's count, 80. With the volatile rereads and the second step alone near the edges, the interior form takes
-    40 and the in-place Provot kernel 48, as the Verlet pass."""
+    volatile read where ``direct``). Without ``interior`` (masses near the edges) only that second step runs. The
+    rereads are volatile so that the compiler keeps none of the first step's twelve positions live into the second,
+    which would cost registers, and with them resident threads, on every mass for the sake of a few (docs/gpu.md).
+    """
     vec3 = vector_type(dtype)
-    position = position_func(dtype, flat, direct)
+    position = position_func(dtype, direct=direct)
     reread = direct_read_func(dtype, again=True) if direct else position
     has_neighbour = neighbour_test_func(interior)
-    correction_at = spring_correction_at_func(dtype, uniform_rest, has_pins, reread)
-    rest = rest_length_func(dtype, uniform_rest)
+    correction_at = spring_correction_at_func(dtype, reread, uniform_rest=uniform_rest, has_pins=has_pins)
+    rest = rest_length_func(dtype, uniform_rest=uniform_rest)
     # The edge form's first test (squared length > 0.99 * limit^2), with a margin of 1% for the different rounding:
     # every spring that the edge form could correct passes it.
     near = dtype(0.98 * MAX_STRETCH * MAX_STRETCH)
 
     @wp.func
-    def edge_form_sums(xs: Any, c: int, stride: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
+    def edge_form_sums(xs: wp.array(dtype=vec3), c: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
                        rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype),
                        pinned: wp.array(dtype=wp.int32)):
         # provot_mean_func's arithmetic, in its order (directions, then the anchor before the far end).
@@ -303,7 +286,7 @@ def provot_mean_two_step_func(dtype, uniform_rest: bool, has_pins: bool, flat: b
             dx = DIRECTION_DX[d]
             dy = DIRECTION_DY[d]
             if has_neighbour(px + s * dx, py + s * dy, nw, nh):
-                delta, n = correction_at(xs, c, stride, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform, pinned)
+                delta, n = correction_at(xs, c, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform, pinned)
                 total += delta
                 count += n
             k += 1
@@ -312,12 +295,12 @@ def provot_mean_two_step_func(dtype, uniform_rest: bool, has_pins: bool, flat: b
         return total
 
     @wp.func
-    def provot_mean_two_step(xs: Any, c: int, stride: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
+    def provot_mean_two_step(xs: wp.array(dtype=vec3), c: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
                              rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype),
                              pinned: wp.array(dtype=wp.int32)):
         if wp.static(not interior):
             # Masses near the edges, a few in a large grid: the second step alone, which needs the fewest registers.
-            return edge_form_sums(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+            return edge_form_sums(xs, c, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
         # How far the nearest spring is past the first step's bound (> 0: it may be over-stretched).
         worst = dtype(-1.0)
         for d in range(wp.static(len(DIRECTION_OFFSETS))):
@@ -329,10 +312,10 @@ def provot_mean_two_step_func(dtype, uniform_rest: bool, has_pins: bool, flat: b
                 if s < 0:
                     anchor = i + s * (dy * nw + dx)
                 r = rest(rest_length, rest_uniform, d, anchor)
-                e = position(xs, c + s * (dy * stride + dx)) - xi
+                e = position(xs, c + s * (dy * nw + dx)) - xi
                 worst = wp.max(worst, wp.dot(e, e) - near * r * r)
         if worst > dtype(0.0):
-            return edge_form_sums(xs, c, stride, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+            return edge_form_sums(xs, c, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
         return vec3(dtype(0.0))
 
     return provot_mean_two_step

@@ -22,7 +22,7 @@ import functools
 
 import warp as wp
 
-from .collide import colliders_func
+from .collide import colliders_func, colliders_struct
 from .neighbour_list import cell_func, row_range, stencil_pair
 from .stencil import box_funcs, pinned_func, vector_type
 
@@ -172,7 +172,7 @@ def near_func(dtype):
 
 
 @functools.cache
-def add_pair_func(dtype, has_pins: bool):
+def add_pair_func(dtype, *, has_pins: bool):
     """``add_pair(pinned, first, i, j, c, acc)``: the push c on i and -c on j, each with a count of 1, into ``acc``.
 
     Only to the masses that may move; nothing for c = 0 (out of reach). ``first``: index of the copy's first mass.
@@ -193,7 +193,7 @@ def add_pair_func(dtype, has_pins: bool):
 
 
 @functools.cache
-def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphere: bool = False,
+def listed_self_collision_kernel(dtype, capacity: int, *, plane: bool = False, sphere: bool = False,
                                  has_pins: bool = True):
     """Kernel moving every mass by the mean push of the pairs within reach; one thread per grid row, in order.
 
@@ -218,15 +218,15 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)
     is_pinned = pinned_func(has_pins)
-    resolve_colliders = colliders_func(dtype, plane, sphere)
+    resolve_colliders = colliders_func(dtype, plane=plane, sphere=sphere)
     push = push_func(dtype)
     near = near_func(dtype)
-    add_pair = add_pair_func(dtype, has_pins)
+    add_pair = add_pair_func(dtype, has_pins=has_pins)
 
     @wp.func
     def move(i: int, first: int, copy: int, pinned: wp.array(dtype=wp.int32), inv_substeps: dtype,
-             plane_point: vec3, plane_normal: vec3, plane_offset: dtype, plane_friction: wp.array(dtype=dtype),
-             sphere_origin: vec3, sphere_radius: dtype, sphere_friction: wp.array(dtype=dtype),
+             colliders: colliders_struct(dtype), plane_friction: wp.array(dtype=dtype),
+             sphere_friction: wp.array(dtype=dtype),
              x_last: wp.array(dtype=vec3), x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
              acc: wp.array(dtype=vec4), x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
         # Mass i by the mean of its pushes, then the colliders; clears its entry of acc for the next call.
@@ -240,8 +240,7 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
             v = v + delta
         if wp.static(plane or sphere):
             if is_pinned(pinned, i - first) == 0:
-                x, v = resolve_colliders(x, v, x_last[i], copy, plane_point, plane_normal, plane_offset,
-                                         plane_friction, sphere_origin, sphere_radius, sphere_friction)
+                x, v = resolve_colliders(x, v, x_last[i], copy, colliders, plane_friction, sphere_friction)
         x_out[i] = x
         v_out[i] = v
 
@@ -264,12 +263,8 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
         # 1 for a mass exempted from the list's bound (``stale_list_kernel``): its pairs are done before this pass.
         is_fast: wp.array(dtype=wp.int32),
         # Colliders (unused where the scene has none, or the stage does not resolve them):
-        plane_point: vec3,
-        plane_normal: vec3,
-        plane_offset: dtype,
+        colliders: colliders_struct(dtype),
         plane_friction: wp.array(dtype=dtype),
-        sphere_origin: vec3,
-        sphere_radius: dtype,
         sphere_friction: wp.array(dtype=dtype),
         # State in:
         x_last: wp.array(dtype=vec3),
@@ -303,9 +298,8 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
                 if near(p, down, reach):
                     add_pair(pinned, first, i, i + nw, push(p, down, reach), acc)
             if py >= 1:
-                move(i - nw, first, copy, pinned, inv_substeps, plane_point, plane_normal, plane_offset,
-                     plane_friction, sphere_origin, sphere_radius, sphere_friction, x_last, x_in, v_in, acc, x_out,
-                     v_out)
+                move(i - nw, first, copy, pinned, inv_substeps, colliders, plane_friction, sphere_friction,
+                     x_last, x_in, v_in, acc, x_out, v_out)
         k = row_start[row]
         end = row_start[row + 1]
         while k < end:  # a while loop: range() steps either way, which costs instructions here
@@ -332,9 +326,8 @@ def listed_self_collision_kernel(dtype, capacity: int, plane: bool = False, sphe
             k += 1
         if py == nh - 1:  # the copy's last row: no thread comes after it to move it
             for px in range(nw):
-                move(base + px, first, copy, pinned, inv_substeps, plane_point, plane_normal, plane_offset,
-                     plane_friction, sphere_origin, sphere_radius, sphere_friction, x_last, x_in, v_in, acc, x_out,
-                     v_out)
+                move(base + px, first, copy, pinned, inv_substeps, colliders, plane_friction, sphere_friction,
+                     x_last, x_in, v_in, acc, x_out, v_out)
 
     return listed_self_collide
 
@@ -470,7 +463,7 @@ def stale_list_kernel(dtype, fast_capacity: int):
 
 
 @functools.cache
-def fast_pairs_kernel(dtype, has_pins: bool = True):
+def fast_pairs_kernel(dtype, *, has_pins: bool = True):
     """One-thread kernel adding the pushes of every pair with a mass in F (``stale_list_kernel``) into ``acc``.
 
     For the pushes of :func:`listed_self_collision_kernel`, which skips these pairs, launched before it (it moves each
@@ -487,7 +480,7 @@ def fast_pairs_kernel(dtype, has_pins: bool = True):
     vec4 = wp.types.vector(4, dtype)
     push = push_func(dtype)
     near = near_func(dtype)
-    add_pair = add_pair_func(dtype, has_pins)
+    add_pair = add_pair_func(dtype, has_pins=has_pins)
     cell_of = cell_func(dtype)
 
     @wp.func

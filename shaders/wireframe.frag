@@ -1,8 +1,9 @@
 #version 330
 
-in vec3 v_color;
+uniform vec3 u_color;  // colour of the spring's type
+
 out vec4 out_color;
 
 void main() {
-    out_color = vec4(v_color, 1.0);
+    out_color = vec4(u_color, 1.0);
 }

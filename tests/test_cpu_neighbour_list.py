@@ -8,16 +8,23 @@ import pytest
 import warp as wp
 
 import oracle
-from test_kernels_vs_oracle import F64_ATOL, oracle_stage, perturbed_start, state_of, variant
+from cases import F64_ATOL, oracle_stage, perturbed_start, state_of, variant
 from warpcloth import self_collision
 from warpcloth.kernels.launch import CachedLaunch
 from warpcloth.kernels.neighbour_list import FLAT_SLOTS, build_list_kernel
 from warpcloth.self_collision import NeighbourList
+from warpcloth.options import SolverOptions
 from warpcloth.solver import Solver
 
 
 def _stage(solver):
-    return next(run for name, run in solver._stages if name.startswith("self_collision"))
+    return solver.self_collision
+
+
+def _named_stage(solver):
+    """``(name, run)`` of the pass that holds the self-collision, its name as ``oracle_stage`` takes it."""
+    p = next(p for p in solver.passes if p.stages[0] == "self_collision")
+    return "+".join(p.stages), p.run
 
 
 def _listed(nl) -> set[tuple[int, int]]:
@@ -63,7 +70,7 @@ def _crumpled_list(capacity: int | None = None, seed: int = 3):
     solver = Solver(scene, device="cpu", precision="float64")
     nl = _stage(solver).list
     if capacity is not None:
-        nl = NeighbourList(solver, float(nl.radius), capacity)
+        nl = NeighbourList(solver.model, float(nl.radius), capacity)
     x, _ = perturbed_start(scene, seed)
     return solver, nl, x
 
@@ -118,8 +125,9 @@ def test_a_build_given_displacements_lists_the_pairs_where_the_masses_will_be(sp
     v = np.array([0.3, -0.2, 0.1]) * skin + rng.uniform(-0.5, 0.5, x.shape) * spread * skin
     nl.build(wp.array(x, dtype=solver.vec3, device=solver.device), wp.array(v, dtype=solver.vec3, device=solver.device))
     centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
-    h = min(self_collision.LEAD, self_collision.LEAD_SHARE * skin / (2.0 * np.linalg.norm(v - centre, axis=1).max()))
-    assert (h == self_collision.LEAD) == (spread < 0.1)
+    lead = SolverOptions().neighbour_list_lead
+    h = min(lead, self_collision.LEAD_SHARE * skin / (2.0 * np.linalg.norm(v - centre, axis=1).max()))
+    assert (h == lead) == (spread < 0.1)
     ahead = x + h * v
     np.testing.assert_allclose(nl.x_built.numpy(), ahead, rtol=0, atol=1e-15)
     np.testing.assert_allclose(nl.centre.numpy()[:2], [-h * centre, -(h + 1) * centre], rtol=0, atol=1e-15)
@@ -128,7 +136,7 @@ def test_a_build_given_displacements_lists_the_pairs_where_the_masses_will_be(sp
     assert _within(x, 2.0 * scene.cloth.thickness, nl.nw) <= _listed(nl)
 
 
-def test_a_list_built_ahead_gives_the_oracles_pushes_and_lasts_longer(monkeypatch):
+def test_a_list_built_ahead_gives_the_oracles_pushes_and_lasts_longer():
     # The crumpled cloth's masses move steadily (a common displacement per step and a scatter of 0.08 skin about it).
     # The stage must give the oracle's pushes at every step, from lists built ahead as from lists built where the
     # masses are (LEAD 0), and build fewer of them.
@@ -137,11 +145,10 @@ def test_a_list_built_ahead_gives_the_oracles_pushes_and_lasts_longer(monkeypatc
     x, x_last = perturbed_start(scene)
     rng = np.random.default_rng(9)
     v = np.array([0.2, 0.1, 0.0]) * skin + rng.uniform(-0.04, 0.04, x.shape) * skin
-    builds, ahead = {}, self_collision.LEAD
+    builds, ahead = {}, SolverOptions().neighbour_list_lead
     for lead in (ahead, 0.0):
-        monkeypatch.setattr(self_collision, "LEAD", lead)
-        solver = Solver(scene, device="cpu", precision="float64")
-        name, stage = next((name, run) for name, run in solver._stages if name.startswith("self_collision"))
+        solver = Solver(scene, device="cpu", precision="float64", options=SolverOptions(neighbour_list_lead=lead))
+        name, stage = _named_stage(solver)
         mat = solver.material()
         for k in range(80):
             positions = x + k * v
@@ -221,12 +228,12 @@ def _fast(stage) -> set[int]:
     return listed
 
 
-def _stage_case(case: str):
+def _stage_case(case: str, options: SolverOptions | None = None):
     # The float64 self-collision stage of a scene, a crumpled start, and a call that checks the stage's output
     # against the oracle's on the same inputs (the self-collision, and the colliders the stage resolves too).
     scene = variant(case)
-    solver = Solver(scene, device="cpu", precision="float64")
-    name, stage = next((name, run) for name, run in solver._stages if name.startswith("self_collision"))
+    solver = Solver(scene, device="cpu", precision="float64", options=options)
+    name, stage = _named_stage(solver)
     mat = solver.material()
     x, x_last = perturbed_start(scene)
 
@@ -243,7 +250,7 @@ def _stage_case(case: str):
 
 @pytest.mark.parametrize("slide,list_capacity", [((0.0, 0.0, 0.0), None), ((3.0, -1.5, 2.0), None),
                                                  ((0.0, 0.0, 0.0), 1)])
-def test_fast_masses_are_exempted_and_their_pairs_found_in_the_cells(slide, list_capacity, monkeypatch):
+def test_fast_masses_are_exempted_and_their_pairs_found_in_the_cells(slide, list_capacity):
     # After a build on the crumpled cloth (with a pinned row and column), a few masses move by 0.8-0.9 skin, each
     # towards a mass it was not listed with (1.51-1.56 reach away at the build, beyond the list's 1.5), or
     # towards a pinned mass, or two towards each other; the others move by less than 0.3 skin. The list must be kept
@@ -252,9 +259,8 @@ def test_fast_masses_are_exempted_and_their_pairs_found_in_the_cells(slide, list
     # also slides as a whole by that many skins, which the centre of the displacements follows (the fast masses'
     # cells are looked up from their positions less that centre). ``list_capacity`` 1: most masses have more pairs
     # than the list holds, and the pushes skip the fast masses in the cells too.
-    if list_capacity is not None:
-        monkeypatch.setattr(self_collision, "LIST_CAPACITY", list_capacity)
-    scene, solver, stage, x, run = _stage_case("selfCollision:small14:pins")
+    options = SolverOptions(neighbour_list_capacity=list_capacity) if list_capacity is not None else None
+    scene, solver, stage, x, run = _stage_case("selfCollision:small14:pins", options)
     nw = scene.cloth.num_width_points
     reach = 2.0 * scene.cloth.thickness
     skin = self_collision.SKIN * reach

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from test_kernels_vs_oracle import grid_passes_of, grid_passes_start, separate_passes, unwritten_state
+from cases import grid_passes_of, grid_passes_start, separate_passes, unwritten_state
 from warpcloth.kernels.integrate import hooke_func
 
 
@@ -69,10 +69,10 @@ def test_fast_math_passes_follow_the_exact_ones(case, precision):
     # the same crumpled start (springs far from rest, Provot corrections, collider contacts). float64 keeps the
     # exact spring force, so it is the same bit for bit; float32 differs in the rounding of the forces only.
     scene, solver, mat, x, start = grid_passes_start(case, 1, precision)
-    _, want = separate_passes(grid_passes_of(solver, scene, fused=False, step_region=False), mat, start, solver)
-    fast = grid_passes_of(solver, scene, fused=True, step_region=False, tile_rows=4, fast_math=True)
+    _, want = separate_passes(grid_passes_of(solver), mat, start, solver)
+    fast = grid_passes_of(solver, tile_rows=4, fast_math=True)
     got = unwritten_state(solver)
-    fast.run_passes(mat, start, start, got)
+    fast.run_fused(mat, start, start, got)
     if precision == "float64":
         np.testing.assert_array_equal(got.x.numpy(), want.x.numpy())
         np.testing.assert_array_equal(got.v.numpy(), want.v.numpy())

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import warpcloth
-from test_grad_rollout import small
+from cases import small
 from warpcloth.diff import fit, scene_with
 from warpcloth.apps.fit_cli import add_fit_command
 from warpcloth.diff.fit import horizon_stages

@@ -21,10 +21,11 @@ import pytest
 import warp as wp
 
 import warpcloth
+from cases import small
 from warpcloth.diff import Objective, finite_difference_check, load_target, loss_and_grad, scene_with
 from warpcloth.diff.rollout import Rollout
 from warpcloth.model import build_grid
-from warpcloth.scene import Scene, parse_scene
+from warpcloth.scene import Scene
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 N = 12
@@ -35,24 +36,6 @@ def _verify_access():
     wp.config.verify_autograd_array_access = True
     yield
     wp.config.verify_autograd_array_access = False
-
-
-def small(name: str, n: int = N) -> Scene:
-    size = (n - 1) / 49.0
-    data = warpcloth.load_scene(SCENES / f"{name}.json").to_dict()
-    c = data["cloth"]
-    c.update(num_width_points=n, num_height_points=n, width=size, height=size)
-    c["pinned"] = {"pinned2": [[0, 0], [n - 1, 0]], "pinned4": [[0, 0], [n - 1, 0], [0, n - 1], [n - 1, n - 1]]}.get(
-        name, [])
-    if "sphere" in data:  # its top 1 cm below the cloth: contact from frame 5
-        data["sphere"].update(origin=[size / 2, 1.0 - 0.01 - 0.08, size / 2], radius=0.08)
-    if name == "plane":  # 1 cm below the cloth: contact from frame 7
-        data["plane"]["point"] = [0.0, 0.99, 0.0]
-    if name == "selfCollision":
-        # Reach 0.025: structural neighbours (0.0204 apart) push each other from the first step, diagonal ones
-        # (0.0289) stay out of reach, so pairs are in contact all along without entering and leaving it.
-        c["thickness"] = 0.0125
-    return parse_scene(data, source=f"{name} {n}x{n}")
 
 
 CASES = {  # scene: (frames, parameters)

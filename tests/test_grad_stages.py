@@ -17,7 +17,6 @@ import pytest
 import warp as wp
 
 from warpcloth.scene import Scene, load_scene, parse_scene
-from warpcloth.diff.self_collision_pairs import pair_stage_of
 from warpcloth.solver import Solver, State
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
@@ -97,7 +96,7 @@ def test_stage_gradient_matches_finite_differences(name, stage):
     scene = small(name)
     solver = Solver(scene, precision="float64", differentiable=True)
     if max_pairs:
-        pair_stage_of(solver).set_max_pairs(int(max_pairs))
+        solver.self_collision.set_max_pairs(int(max_pairs))
     assert stage in solver.stage_names
     rng = np.random.default_rng(7)
     last, x, v = inputs(scene, stage, rng)

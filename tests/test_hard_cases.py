@@ -88,83 +88,83 @@ def close_pairs(x, reach):
 
 
 @pytest.mark.parametrize("ks", [1e2, 1e3, 1e4, 1e5, 1e6])
-def test_ks_range_is_stable_at_the_predicted_substeps(ks):
+def test_ks_range_is_stable_at_the_predicted_substeps(ks, device):
     # Stable: at CS184's 30 substeps, or the count from the predicted limit where ks needs more (77 for 1e6),
     # any ks from 1e2 to 1e6 stays finite, the pins hold and the Provot constraint keeps the stretch near 1.1.
     sc = small("pinned2", ks=ks)
     sc = sc.with_simulation(simulation_steps=max(30, stable_substeps(sc)))
     assert scene_warnings(sc) == []
-    assert_stable(sc, Simulator(sc).rollout(30))
+    assert_stable(sc, Simulator(sc, device=device).rollout(30))
 
 
-def test_stiff_cloth_beyond_the_limit_is_warned_and_stops_at_divergence():
+def test_stiff_cloth_beyond_the_limit_is_warned_and_stops_at_divergence(device):
     # Stopped: ks = 1e6 at CS184's 30 substeps is 2.1x beyond the predicted limit (measured limit: 1.04-1.09x).
     sc = small("pinned2", ks=1e6)
     assert sc.simulation.dt > 2.0 * stable_timestep(sc)
     assert any("stability limit" in w and "substeps per frame" in w for w in scene_warnings(sc))
     with pytest.raises(DivergenceError, match=r"diverged \(non-finite positions\) at frame \d+.*stability limit") as e:
-        Simulator(sc).rollout(10)
+        Simulator(sc, device=device).rollout(10)
     assert e.value.frame >= 1
 
 
 @pytest.mark.parametrize("density", [1.0, 10.0, 1e3, 1e4])
-def test_density_range_is_stable_at_the_predicted_substeps(density):
+def test_density_range_is_stable_at_the_predicted_substeps(density, device):
     # Stable: from a very light (1) to a very heavy (1e4) cloth. Heavy cloth hangs on the Provot constraint
     # (stretch near 1.1, bounded by 1.3); light cloth needs more substeps (ks / m is larger).
     sc = small("pinned2", density=density * N * N / CS184_POINTS)
     sc = sc.with_simulation(simulation_steps=max(30, stable_substeps(sc)))
-    assert_stable(sc, Simulator(sc).rollout(30))
+    assert_stable(sc, Simulator(sc, device=device).rollout(30))
 
 
-def test_light_cloth_at_cs184_substeps_stops_at_divergence():
+def test_light_cloth_at_cs184_substeps_stops_at_divergence(device):
     # Stopped: density 1 (0.0004 kg per point) at 30 substeps is 1.9x beyond the limit: warned, then a clear stop.
     sc = small("pinned2", density=1.0 * N * N / CS184_POINTS)
     assert any("stability limit" in w for w in scene_warnings(sc))
     with pytest.raises(DivergenceError, match="stability limit"):
-        Simulator(sc).rollout(10)
+        Simulator(sc, device=device).rollout(10)
 
 
 @pytest.mark.parametrize("substeps", [1, 2])
-def test_too_few_substeps_stop_at_divergence(substeps):
+def test_too_few_substeps_stop_at_divergence(substeps, device):
     # Stopped: 1 and 2 substeps per frame are 4.5x and 2.3x beyond the limit of CS184's cloth.
     sc = small("pinned2").with_simulation(simulation_steps=substeps)
     assert any("stability limit" in w for w in scene_warnings(sc))
     with pytest.raises(DivergenceError, match=r"at frame \d+ \(substep \d+\).*use more substeps"):
-        Simulator(sc).rollout(30)
+        Simulator(sc, device=device).rollout(30)
 
 
 @pytest.mark.parametrize("substeps", [5, 30, 150])
-def test_substeps_within_the_limit_are_stable(substeps):
+def test_substeps_within_the_limit_are_stable(substeps, device):
     # Stable: from 5 substeps (just inside the limit of 4.1) to 150, in float32.
     sc = small("pinned2").with_simulation(simulation_steps=substeps)
     assert scene_warnings(sc) == []
-    assert_stable(sc, Simulator(sc).rollout(20))
+    assert_stable(sc, Simulator(sc, device=device).rollout(20))
 
 
-def test_300_substeps_refused_in_float32_and_stable_in_float64():
+def test_300_substeps_refused_in_float32_and_stable_in_float64(device):
     # Refused: at 300 substeps one step of gravity (1.3e-8) is below a quarter of float32's resolution at 1.0;
     # the message says what to use instead. float64 runs it, stable.
     sc = small("pinned2").with_simulation(simulation_steps=300)
     with pytest.raises(PrecisionError, match=r"float32 cannot represent this motion.*Use precision float64"):
-        Simulator(sc, precision="float32")
-    assert_stable(sc, Simulator(sc, precision="float64").rollout(5))
+        Simulator(sc, precision="float32", device=device)
+    assert_stable(sc, Simulator(sc, precision="float64", device=device).rollout(5))
 
 
-def test_no_damping_stays_bounded():
+def test_no_damping_stays_bounded(device):
     # Stable: without damping the cloth swings on; Verlet and Provot add no energy, so the centre of mass never
     # rises above its start, and the stretch stays bounded.
     sc = small("pinned2", damping=0.0)
-    traj = Simulator(sc, precision="float64").rollout(90)
+    traj = Simulator(sc, precision="float64", device=device).rollout(90)
     assert_stable(sc, traj, stretch=1.5)
     assert traj[:, :, 1].mean(1).max() <= traj[0, :, 1].mean() + 1e-9
     assert traj[:, :, 1].mean(1).min() < 0.9  # and it did swing down (and back up: no damping)
 
 
-def test_full_damping_creeps_at_one_gravity_step_per_step():
+def test_full_damping_creeps_at_one_gravity_step_per_step(device):
     # Stable: damping 100% removes all velocity each step, so a mass moves at most by its acceleration times dt^2
     # per step: the cloth creeps down, by at most steps * g * dt^2 (3.6 mm in a second), and never swings.
     sc = small("pinned2", damping=100.0)
-    traj = Simulator(sc, precision="float64").rollout(90)
+    traj = Simulator(sc, precision="float64", device=device).rollout(90)
     assert_stable(sc, traj, stretch=1.01)
     steps = 90 * sc.simulation.simulation_steps
     bound = steps * 9.8 * sc.simulation.dt ** 2
@@ -177,14 +177,14 @@ def test_full_damping_creeps_at_one_gravity_step_per_step():
 
 
 @pytest.mark.parametrize("precision", ["float32", "float64"])
-def test_fast_drop_onto_the_plane_does_not_tunnel(precision):
+def test_fast_drop_onto_the_plane_does_not_tunnel(precision, device):
     # Stable: no damping, 100 g, a plane 200 units below: the cloth hits it at ~2000 units/s, 0.74 units per
     # substep (36 grid spacings). The plane test is a sign change of the signed distance between the step's start
     # and end, so no mass is ever below it, at any substep; the cloth ends flat on the plane (within the plane
     # rule's hop of up to 0.9 mm at 30 substeps, see test_mass_landing_on_the_plane_does_not_bounce).
     sc = edit(small("plane", damping=0.0), plane={"point": [0.0, -200.0, 0.0]},
               simulation={"gravity": [0.0, -9800.0, 0.0]})
-    sim = Simulator(sc, precision=precision, graph=False)
+    sim = Simulator(sc, precision=precision, graph=False, device=device)
     lowest = np.inf
     for _ in range(int(0.22 * 2700)):  # the fall takes 0.203 s
         sim.step()
@@ -231,14 +231,14 @@ def test_faster_drop_onto_the_sphere_is_warned_and_holds_at_the_substeps_asked(g
 
 
 @pytest.mark.parametrize("substeps", [30, 240])
-def test_mass_landing_on_the_plane_hops_the_same_at_any_substep_count(substeps):
+def test_mass_landing_on_the_plane_hops_the_same_at_any_substep_count(substeps, device):
     # CS184 puts a crossing mass 1e-4 above the plane, which Verlet turns into an upward speed of
     # (1 - friction) * 1e-4 / dt. With a fixed offset that hop grew from 0.9 mm at 30 substeps to 5.3 cm at 240
     # and 0.89 m at 960; warpcloth scales the offset with dt (CS184's exactly at 30), so the kick stays at
     # 0.5 * 1e-4 * 2700 = 0.135 m/s: a hop of 0.135^2 / (2 g) = 0.93 mm at every substep count.
     sc = edit(small("plane", n=1, damping=0.0), plane={"point": [0.0, 0.99, 0.0]},
               simulation={"simulation_steps": substeps})
-    sim = Simulator(sc, precision="float64", graph=False)
+    sim = Simulator(sc, precision="float64", graph=False, device=device)
     heights = []
     for _ in range(int(0.3 * 90 * substeps)):
         sim.step()
@@ -265,13 +265,13 @@ def _masses_crossing_sphere(sc, seconds):
             "held": bool(over.any() and (x[over, 1] > o[1]).all())}
 
 
-def test_cloth_starting_inside_the_sphere_is_pushed_out():
+def test_cloth_starting_inside_the_sphere_is_pushed_out(device):
     # Stable: the sphere (r = 0.3) is centred on the cloth, so 23% of the masses start inside. The first steps
     # push them to the surface; from the second frame on no mass is inside by more than 1% of r, nothing is NaN,
     # and the springs, violently deformed, stay within 2x their rest length.
     sc = edit(small("sphere"), sphere={"origin": [0.5, 1.0, 0.5], "radius": 0.3})
     o, r = np.array(sc.sphere.origin), sc.sphere.radius
-    traj = Simulator(sc).rollout(60)
+    traj = Simulator(sc, device=device).rollout(60)
     inside = np.linalg.norm(traj[0] - o, axis=1) < r
     assert inside.mean() > 0.2
     assert np.linalg.norm(traj[2:] - o, axis=2).min() > 0.99 * r
@@ -279,13 +279,13 @@ def test_cloth_starting_inside_the_sphere_is_pushed_out():
 
 
 @pytest.mark.parametrize("normal", [[1.0, 1.0, 0.0], [0.3, 1.0, 0.2], [1.0, 0.2, 0.0]])
-def test_tilted_plane_is_never_crossed(normal):
+def test_tilted_plane_is_never_crossed(normal, device):
     # Stable: a plane through (0, 0.2, 0) whose normal is not axis aligned (45, 20 and 79 degrees from vertical).
     # No mass reaches its far side at any frame; the cloth lands on it (masses within 1 mm of it at the end) and
     # slides downhill.
     sc = edit(small("plane"), plane={"point": [0.0, 0.2, 0.0], "normal": normal})
     n, p = np.array(sc.plane.normal), np.array(sc.plane.point)
-    traj = Simulator(sc).rollout(120)
+    traj = Simulator(sc, device=device).rollout(120)
     signed = (traj - p) @ n
     assert signed.min() >= -1e-6
     assert signed[-1].min() < 1e-3
@@ -298,18 +298,18 @@ def test_tilted_plane_is_never_crossed(normal):
 
 
 @pytest.mark.parametrize("ratio", [0.6, 2.0])
-def test_thickness_beyond_half_the_spacing_is_warned_and_stays_bounded(ratio):
+def test_thickness_beyond_half_the_spacing_is_warned_and_stays_bounded(ratio, device):
     # Stable but warned: with 2 * thickness beyond the grid spacing, neighbours push each other apart and fight the
     # springs. Said up front; the run stays finite, above the plane, and the stretch bounded (measured 1.14, 1.35).
     sc = small("selfCollision")
     sc = sc.with_cloth(thickness=ratio / (N - 1))
     assert any("2 * thickness" in w for w in scene_warnings(sc))
-    traj = Simulator(sc).rollout(60)
+    traj = Simulator(sc, device=device).rollout(60)
     assert traj[:, :, 1].min() >= 0.0
     assert_stable(sc, traj, stretch=1.5)
 
 
-def test_large_cloth_piling_onto_itself():
+def test_large_cloth_piling_onto_itself(device):
     # Stable: the selfCollision scene at 200 x 200 (thickness scaled with the spacing, 2t = 0.0047), 15 frames:
     # the lower rows fall on the plane and onto each other. Checks at frames 5, 10, 15: finite, above the plane,
     # stretch bounded, non-neighbouring masses in contact (it does pile) and not closer than 0.1 * 2t.
@@ -319,7 +319,7 @@ def test_large_cloth_piling_onto_itself():
     n = 200
     sc = small("selfCollision", n=n)
     reach = 2.0 * sc.cloth.thickness
-    sim = Simulator(sc, graph=True)
+    sim = Simulator(sc, graph=True, device=device)
     for frame in range(1, 16):
         sim.advance_frame()
         if frame % 5:
@@ -338,53 +338,53 @@ def test_large_cloth_piling_onto_itself():
 # --- pins, grids and gravity ----------------------------------------------------------------------------------
 
 
-def test_one_pinned_corner_swings_down():
+def test_one_pinned_corner_swings_down(device):
     # Stable: pinned at one corner the cloth swings down and round; the pin holds, the stretch stays bounded,
     # and with damping the centre of mass never rises above its start.
     sc = small("pinned2", pinned=[[0, 0]])
-    traj = Simulator(sc).rollout(90)
+    traj = Simulator(sc, device=device).rollout(90)
     assert_stable(sc, traj, stretch=1.3)
     assert traj[:, :, 1].mean(1).max() <= traj[0, :, 1].mean() + 1e-6
     assert traj[-1, :, 1].mean() < 0.6
 
 
 @pytest.mark.parametrize("precision", ["float32", "float64"])
-def test_all_masses_pinned_never_move(precision):
+def test_all_masses_pinned_never_move(precision, device):
     # Stable: every mass pinned, nothing moves, to the bit.
     sc = small("pinned2", pinned=[[x, y] for x in range(N) for y in range(N)])
-    traj = Simulator(sc, precision=precision).rollout(5)
+    traj = Simulator(sc, precision=precision, device=device).rollout(5)
     assert np.array_equal(traj, np.repeat(traj[:1], len(traj), axis=0))
 
 
-def test_single_mass_falls_as_verlet_predicts():
+def test_single_mass_falls_as_verlet_predicts(device):
     # Stable: a 1 x 1 grid has no spring (no stability limit); undamped, it falls as Verlet's exact discrete
     # solution for constant gravity, x_n = x_0 + g dt^2 n (n + 1) / 2, within 1 + 1/n of the continuous one.
     sc = small("pinned2", n=1, pinned=[], damping=0.0)
     assert stable_timestep(sc) == np.inf
-    traj = Simulator(sc, precision="float64").rollout(30)
+    traj = Simulator(sc, precision="float64", device=device).rollout(30)
     n = 30 * sc.simulation.simulation_steps
     expected = 1.0 - 9.8 * sc.simulation.dt ** 2 * n * (n + 1) / 2
     assert abs(traj[-1, 0, 1] - expected) < 1e-9
-    f32 = Simulator(sc, precision="float32").rollout(30)
+    f32 = Simulator(sc, precision="float32", device=device).rollout(30)
     assert abs(f32[-1, 0, 1] - expected) < 1e-5
 
 
 @pytest.mark.parametrize("shape", [(1, 12), (12, 1), (2, 2)])
-def test_degenerate_grids_hang_from_a_pin(shape):
+def test_degenerate_grids_hang_from_a_pin(shape, device):
     # Stable: a 1 x N or N x 1 chain (structural and bending springs along one axis only) and a 2 x 2 grid
     # (no bending springs), pinned at one end: finite, pin fixed, stretch bounded, hanging below the pin.
     nw, nh = shape
     sc = small("pinned2", pinned=[[0, 0]]).with_cloth(num_width_points=nw, num_height_points=nh)
-    traj = Simulator(sc).rollout(90)
+    traj = Simulator(sc, device=device).rollout(90)
     assert_stable(sc, traj, stretch=1.3)
     assert traj[-1, -1, 1] < 1.0 - 0.5 * max(sc.cloth.width, sc.cloth.height)
 
 
 @pytest.mark.parametrize("precision", ["float32", "float64"])
-def test_zero_gravity_keeps_the_cloth_still(precision):
+def test_zero_gravity_keeps_the_cloth_still(precision, device):
     # Stable: no gravity, springs at rest length: the cloth stays where it is (float64 exactly; float32 within
     # the rounding of its positions against the float64 rest lengths).
     sc = small("pinned2").with_simulation(gravity=[0.0, 0.0, 0.0])
-    traj = Simulator(sc, precision=precision).rollout(30)
+    traj = Simulator(sc, precision=precision, device=device).rollout(30)
     moved = np.abs(traj - traj[0]).max()
     assert moved == 0.0 if precision == "float64" else moved < 1e-6

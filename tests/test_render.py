@@ -233,6 +233,47 @@ def test_wireframe_colours_springs_by_type():
     assert len(set.union(*colours.values())) == 3
 
 
+def _near_segments(size: tuple[int, int], ends: np.ndarray, within: float, clear_of_ends: float) -> np.ndarray:
+    """(H, W) mask of pixel centres within ``within`` pixels of a segment of ``ends`` (M, 2, 2), away from its ends."""
+    width, height = size
+    rows, cols = np.mgrid[0:height, 0:width]
+    centre = np.stack([cols + 0.5, rows + 0.5], -1).reshape(-1, 1, 2)
+    a, b = ends[None, :, 0], ends[None, :, 1]
+    along = b - a
+    length = np.linalg.norm(along, axis=-1)
+    t = np.einsum("pmk,pmk->pm", centre - a, along) / length**2
+    distance = np.linalg.norm(centre - (a + np.clip(t, 0.0, 1.0)[..., None] * along), axis=-1)
+    inside = (t * length > clear_of_ends) & ((1.0 - t) * length > clear_of_ends)
+    return ((distance <= within) & inside).any(axis=1).reshape(height, width)
+
+
+def test_wireframe_shows_bending_springs_beside_the_collinear_structural_ones():
+    from warpcloth.apps.render.renderer import SPRING_COLORS
+
+    n = 12
+    scene = make_scene(n)
+    camera = Camera(eye=(0.5, 0.5, 1.8), target=(0.5, 0.5, 0.0))
+    positions = flat_positions(n, True)
+    image = render(scene, positions, "wireframe", camera)
+    rgb = {kind: np.round(np.array(c) * 255).astype(np.uint8) for kind, c in SPRING_COLORS.items()}
+    structural = spring_pairs(n, n)["structural"]
+    ends = camera.project(positions[structural], SIZE)  # (M, 2, 2) pixels
+    # Every structural spring lies on two bending ones. Between the points (where shearing springs end) the pixels
+    # on and beside each grid line must show both colours: a clean structural line flanked by the bending one, not
+    # one colour hiding the other or the two interleaved in z-fighting fragments.
+    lines = _near_segments(SIZE, ends, within=2.0, clear_of_ends=2.5)
+    line_pixels = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=-1).sum() - 2 * 2.5 * len(ends)
+    count = {kind: (lines & (image == rgb[kind]).all(axis=2)).sum() for kind in ("structural", "bending")}
+    assert count["structural"] > 0.9 * line_pixels  # one pixel wide along every line
+    assert count["bending"] > 1.8 * line_pixels  # one pixel on either side of it
+    # Spring by spring, so no stretch of grid line loses either colour (a pixel of slack for where it starts).
+    for k, segment in enumerate(ends):
+        near = _near_segments(SIZE, segment[None], within=2.0, clear_of_ends=2.5)
+        length = np.linalg.norm(segment[1] - segment[0]) - 2 * 2.5
+        for kind, pixels_across in (("structural", 1), ("bending", 2)):
+            assert (near & (image == rgb[kind]).all(axis=2)).sum() >= pixels_across * (length - 1), (k, kind)
+
+
 def test_colliders_are_drawn():
     scene = make_scene(sphere=True, plane=True)
     camera = Camera(eye=(0.5, 0.6, 1.6), target=(0.5, 0.1, 0.5))
@@ -303,6 +344,32 @@ def test_usd_stage_renders_the_same_frame_as_its_scene(tmp_path):
     assert code == 2 and image is None
 
 
+def test_cli_camera_cs184_is_the_fixed_initial_view_that_a_falling_cloth_leaves(tmp_path):
+    import argparse
+    import json
+
+    from warpcloth.apps.render_cli import add_render_arguments
+
+    parser = argparse.ArgumentParser()
+    add_render_arguments(parser)
+    (camera_option,) = [a for a in parser._actions if "--camera" in a.option_strings]
+    for words in ("CS184's initial", "fixed", "leave the frame", "EX,EY,EZ[,TX,TY,TZ[,FOV]]", "sphere fit"):
+        assert words in camera_option.help, words
+    # Undamped and free, the cloth falls about 2 units in 60 frames: out of CS184's initial view, in the default one.
+    scene_path = tmp_path / "falling.json"
+    scene_path.write_text(json.dumps(make_scene(n=6, orientation=0).with_cloth(damping=0.0).to_dict()))
+    background = round(0.25 * 255)
+    drawn = {}
+    for camera in ("cs184", None):
+        extra = ("--frame", "60") + (("--camera", camera) if camera else ())
+        code, image = _render_cli(tmp_path, scene_path, f"falling_{camera}", *extra)
+        assert code == 0
+        drawn[camera] = (np.abs(image.astype(int) - background).max(axis=2) > 0).mean()
+    assert drawn["cs184"] == 0.0 and drawn[None] > 0.05
+    code, first = _render_cli(tmp_path, scene_path, "first", "--frame", "0", "--camera", "cs184")
+    assert code == 0 and (np.abs(first.astype(int) - background).max(axis=2) > 0).mean() > 0.05
+
+
 def test_study_writes_every_sheet(tmp_path):
     from importlib.resources import files
 
@@ -323,3 +390,75 @@ def test_study_writes_every_sheet(tmp_path):
     for path in paths:
         image = np.asarray(Image.open(path))
         assert image.shape[0] > 36 and image.shape[1] > 48 and image.std() > 5
+
+
+def _inside(camera: Camera, points: np.ndarray, size: tuple[int, int]) -> bool:
+    pixels = camera.project(np.asarray(points, dtype=float).reshape(-1, 3), size)
+    return bool(((pixels >= 0) & (pixels <= size)).all())
+
+
+def test_row_camera_frames_the_union_of_two_different_cloths():
+    from warpcloth.apps.study import Panel, row_camera
+
+    scene = make_scene(sphere=True)
+    flat = flat_positions(12, vertical=False, level=1.0)  # spread out above the sphere
+    hanging = flat_positions(12, vertical=True, level=0.5) * [0.6, 1.0, 1.0] - [0.0, 0.9, 0.0]  # narrow and low
+    panels = [Panel(scene, flat), Panel(scene, hanging)]
+    size, aspect = (400, 300), 4.0 / 3.0
+    camera = row_camera(panels, aspect)
+    assert row_camera(panels[::-1], aspect) == camera
+    sphere_box = np.array(scene.sphere.origin) + scene.sphere.radius * np.array([[-1, -1, -1], [1, 1, 1]])
+    for points in (flat, hanging, sphere_box):
+        assert _inside(camera, points, size)
+    # Each cloth alone is framed nearer; the row's camera is the one that fits both.
+    alone = [row_camera([p], aspect) for p in panels]
+    distance = {c: np.linalg.norm(np.subtract(c.eye, c.target)) for c in (camera, *alone)}
+    assert all(distance[c] < distance[camera] for c in alone) and alone[0] != alone[1]
+    assert not _inside(alone[0], hanging, size) and not _inside(alone[1], flat, size)
+    # As near as it can be: without a sphere the outermost point lies on the margin (1.08) of the frame.
+    bare = make_scene()
+    fitted = row_camera([Panel(bare, flat), Panel(bare, hanging)], aspect)
+    ndc = np.abs(fitted.project(np.concatenate([flat, hanging]), size) / np.array(size) * 2.0 - 1.0)
+    assert ndc.max() == pytest.approx(1.0 / 1.08, abs=1e-6)
+    # A panel that does not draw its cloth does not widen the row.
+    assert row_camera([Panel(scene, flat), Panel(scene, hanging, options={"draw_cloth": False})], aspect) == alone[0]
+
+
+def test_study_panels_of_a_row_share_one_camera(tmp_path, monkeypatch):
+    from importlib.resources import files
+
+    from warpcloth import load_scene
+    from warpcloth.apps import render
+    from warpcloth.apps.render import sheet
+    from warpcloth.apps.render.camera import framing_camera
+    from warpcloth.apps.study import SHEETS, run_study
+
+    # Every panel rendered is recorded; a sheet receives the record numbers in its layout instead of images.
+    calls, sheets = [], []
+
+    def fake_render(scene, positions, shader="phong", size=(800, 600), camera=None, **options):
+        camera = camera if camera is not None else framing_camera(scene, positions)  # render_frame's default
+        calls.append((camera, np.asarray(positions), options.get("draw_cloth", True), tuple(size)))
+        return len(calls) - 1
+
+    def fake_sheet(title, panels, *args, **kwargs):
+        sheets.append([list(row) for row in panels])
+        return np.zeros((4, 4, 3), dtype=np.uint8)
+
+    monkeypatch.setattr(render, "render_frame", fake_render)
+    monkeypatch.setattr(sheet, "contact_sheet", fake_sheet)
+    small = {}
+    for name, pins in (("pinned2", [[0, 0], [5, 0]]), ("sphere", []), ("selfCollision", [])):
+        scene = load_scene(files("warpcloth.scenes").joinpath(f"{name}.json"))
+        small[name] = scene.with_cloth(num_width_points=6, num_height_points=6, pinned=pins)
+    run_study(tmp_path, frames=6, size=(48, 36), self_collision_frames=(1, 2, 3), scenes=small, damping_frames=(2, 6))
+    assert len(sheets) == len(SHEETS)
+    for name, rows in zip(SHEETS, sheets, strict=True):
+        for row in rows:
+            cameras = {calls[k][0] for k in row}
+            assert len(cameras) == 1, (name, row)
+            if name in ("ks", "density", "damping"):
+                # Rows that compare parameters or frames: fitted to every cloth of the row, none cut off.
+                (camera,) = cameras
+                assert all(_inside(camera, calls[k][1], calls[k][3]) for k in row), (name, row)
+                assert len({calls[k][1].tobytes() for k in row}) == len(row)  # the cloths do differ

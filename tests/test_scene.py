@@ -8,6 +8,7 @@ import pytest
 
 import warpcloth
 from warpcloth import SceneError, load_scene, parse_scene
+from warpcloth.scene import shipped_scenes
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 CS184 = ["pinned2", "pinned4", "plane", "selfCollision", "sphere"]
@@ -130,8 +131,10 @@ def test_malformed_json_and_missing_file(tmp_path):
     bad.write_text('{"cloth": {"width": 1,}}')
     with pytest.raises(SceneError, match=r"bad.json: malformed JSON at line 1, column \d+"):
         load_scene(bad)
-    with pytest.raises(SceneError, match="cannot read scene file"):
+    with pytest.raises(SceneError, match="absent.json: no such scene file"):
         load_scene(tmp_path / "absent.json")
+    with pytest.raises(SceneError, match="cannot read scene file"):
+        load_scene(tmp_path)  # a folder
     top = tmp_path / "top.json"
     top.write_text("[1, 2]")
     with pytest.raises(SceneError, match="the top level must be a JSON object"):
@@ -141,3 +144,35 @@ def test_malformed_json_and_missing_file(tmp_path):
 def test_public_api_names():
     for name in ["load_scene", "Simulator", "write_usd", "Scene", "SceneError", "DivergenceError"]:
         assert name in warpcloth.__all__ and hasattr(warpcloth, name)
+
+
+def test_shipped_scenes_are_the_five_cs184_ones():
+    assert shipped_scenes() == tuple(CS184)
+
+
+@pytest.mark.parametrize("name", CS184)
+def test_shipped_scene_by_name_from_any_folder(name, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    scene = load_scene(name)
+    assert scene.source == name
+    assert scene.to_dict() == load_scene(SCENES / f"{name}.json").to_dict()
+
+
+def test_a_file_wins_over_a_shipped_name(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sphere").write_text((SCENES / "pinned2.json").read_text())
+    assert load_scene("sphere").sphere is None  # the file (a pinned cloth), not the shipped sphere scene
+    (tmp_path / "plane").mkdir()  # a folder is not a scene file: the shipped scene is read
+    assert load_scene("plane").plane is not None
+
+
+@pytest.mark.parametrize("given, meant", [("sphre", "sphere"), ("Sphere", "sphere"), ("selfcollision", "selfCollision"),
+                                          ("pinned2.json", "pinned2"), ("cloth", None)])
+def test_unknown_scene_name_lists_the_shipped_ones(given, meant, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SceneError) as err:
+        load_scene(given)
+    message = str(err.value)
+    assert message.startswith(f"{given}: no such scene file, and not the name of a shipped scene")
+    assert "shipped scenes: pinned2, pinned4, plane, selfCollision, sphere" in message
+    assert (f"did you mean {meant!r}?" in message) if meant else ("did you mean" not in message)

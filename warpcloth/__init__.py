@@ -6,8 +6,10 @@ from ._source_tree import mount_top_level_packages
 # repository's top-level folders, mounted here before anything imports them.
 mount_top_level_packages()
 
+from . import _quiet  # noqa: F401  importing it quiets Warp unless WARPCLOTH_WARP_LOG=1 (see _quiet.py)
 from .diff import FitResult, fit, loss_and_grad
 from .scene import Cloth, Plane, Scene, SceneError, SimulationSettings, Sphere, load_scene, parse_scene
+from .options import SolverOptions
 from .simulator import Simulator
 from .stability import DivergenceError, PrecisionError, scene_warnings, stable_timestep
 
@@ -29,6 +31,7 @@ __all__ = [
     "SceneError",
     "SimulationSettings",
     "Simulator",
+    "SolverOptions",
     "Sphere",
     "fit",
     "load_scene",

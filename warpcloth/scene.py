@@ -8,13 +8,24 @@ our own, ``simulation``, whose defaults reproduce CS184. Units are the scene's o
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import os
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-__all__ = ["Cloth", "Plane", "Scene", "SceneError", "SimulationSettings", "Sphere", "load_scene", "parse_scene"]
+__all__ = [
+    "Cloth",
+    "Plane",
+    "Scene",
+    "SceneError",
+    "SimulationSettings",
+    "Sphere",
+    "load_scene",
+    "parse_scene",
+    "shipped_scenes",
+]
 
 HORIZONTAL = 0
 VERTICAL = 1
@@ -143,24 +154,57 @@ def _replace_in(data: dict[str, Any], key: str, changes: dict[str, Any]) -> dict
     return data
 
 
-def load_scene(path: str | os.PathLike) -> Scene:
-    """Reads and validates a CS184 scene JSON file.
+def load_scene(scene: str | os.PathLike) -> Scene:
+    """Reads and validates a CS184 scene: a scene JSON file, or the name of a scene shipped with warpcloth.
+
+    ``scene`` is read as a path first; only when no file exists there is it looked up among the shipped scenes
+    (CS184's five: ``pinned2``, ``pinned4``, ``plane``, ``selfCollision``, ``sphere``; see
+    :func:`shipped_scenes`), so ``load_scene("sphere")`` works from any folder. A file wins: if the current folder
+    holds a file named ``sphere``, ``load_scene("sphere")`` reads that file. A shipped scene's ``source`` (used in
+    messages) is its name.
 
     Raises:
-        SceneError: the file cannot be read, is not JSON, or does not describe a valid scene. The message names
-            the file, the key and what was expected.
+        SceneError: the file cannot be read, is not JSON, or does not describe a valid scene; or ``scene`` is
+            neither a file nor a shipped name (the message lists the shipped names). The message names the file,
+            the key and what was expected.
     """
-    path = os.fspath(path)
-    try:
-        with open(path, encoding="utf-8") as f:
-            text = f.read()
-    except OSError as e:
-        raise SceneError(f"{path}: cannot read scene file ({e.strerror})") from None
+    path = os.fspath(scene)
+    if not os.path.isfile(path) and path in shipped_scenes():
+        from importlib.resources import files
+
+        text = files("warpcloth.scenes").joinpath(f"{path}.json").read_text(encoding="utf-8")
+    elif not os.path.exists(path):
+        raise SceneError(f"{path}: no such scene file, and not the name of a shipped scene ({_shipped_hint(path)})")
+    else:
+        try:
+            with open(path, encoding="utf-8") as f:
+                text = f.read()
+        except OSError as e:
+            raise SceneError(f"{path}: cannot read scene file ({e.strerror})") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
         raise SceneError(f"{path}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
     return parse_scene(data, source=path)
+
+
+def shipped_scenes() -> tuple[str, ...]:
+    """The names of the scenes shipped with warpcloth (``scenes/*.json``), which :func:`load_scene` accepts."""
+    from importlib.resources import files
+
+    entries = files("warpcloth.scenes").iterdir()
+    return tuple(sorted((e.name.removesuffix(".json") for e in entries if e.name.endswith(".json")), key=str.lower))
+
+
+def _shipped_hint(given: str) -> str:
+    """The shipped names, and for a bare name the one it most likely meant (``Sphere``, ``sphere.json``, ``shpere``)."""
+    names = shipped_scenes()
+    hint = f"shipped scenes: {', '.join(names)}"
+    if os.path.dirname(given):
+        return hint  # a path to a file that is not there: its name says nothing about the shipped ones
+    stem = given.removesuffix(".json")
+    close = [n for n in names if n.lower() == stem.lower()] or difflib.get_close_matches(stem, names, n=1)
+    return f"{hint}; did you mean {close[0]!r}?" if close else hint
 
 
 # What each key must hold: (kind, required). Kinds are checked by _field below.

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Sequence
 
 import numpy as np
 import warp as wp
 
+from .options import SolverOptions
 from .scene import Scene
 from .solver import Solver
-from .stability import DivergenceError, check_precision, grid_spacing, stable_timestep
+from .stability import DivergenceError, grid_spacing, stable_timestep
+from .stability import check_precision as _check_precision
 
 __all__ = ["Simulator"]
 
@@ -27,7 +30,12 @@ class Simulator:
             ``{"ks": [500, 5000, 50000]}``; keys among ``ks``, ``density``, ``damping`` (percent, as in the scene),
             ``sphere_friction``, ``plane_friction``; each a list of K values (a key left out keeps the scene's).
             Positions and rollouts then have a leading copy axis.
-        grid_passes: step in two fused passes (see :class:`~warpcloth.solver.Solver`); ``None``: on CUDA.
+        options: how the step is laid out and compiled (:class:`~warpcloth.SolverOptions`; the defaults suit each
+            device).
+        check_precision: refuse, with :class:`~warpcloth.PrecisionError`, a float32 run whose free-fall step is
+            below float32's resolution at the cloth's coordinates (default True). False runs it anyway, for studies
+            of that very error (the accuracy sweep).
+        grid_passes: deprecated, ``options=SolverOptions(grid_passes=...)``.
 
     Raises:
         PrecisionError: float32 cannot represent the scene's motion at its substep count.
@@ -40,38 +48,37 @@ class Simulator:
         precision: str = "float32",
         graph: bool | None = None,
         variants: dict[str, Sequence[float]] | None = None,
+        *,
+        options: SolverOptions | None = None,
+        check_precision: bool = True,
         grid_passes: bool | None = None,
     ):
         wp.init()
         self.scene = scene
         self.copies = _count_variants(variants)
-        self.solver = Solver(scene, device=device, precision=precision, copies=self.copies or 1,
-                             grid_passes=grid_passes)
-        check_precision(scene, precision, self.solver.grid.rest_positions)
+        if grid_passes is not None:
+            warnings.warn("Simulator(grid_passes=...) is deprecated: pass options=SolverOptions(grid_passes=...)",
+                          DeprecationWarning, stacklevel=2)
+            options = SolverOptions(**{**(options or SolverOptions()).__dict__, "grid_passes": grid_passes})
+        self.solver = Solver(scene, device=device, precision=precision, copies=self.copies or 1, options=options)
+        if check_precision:
+            _check_precision(scene, precision, self.solver.grid.rest_positions)
         self.device = self.solver.device
         self.material = self.solver.material(**_material_values(scene, variants or {}))
-        # A step that cannot write over its input (Solver.steps_in_place) alternates between two states, and needs
-        # no scratch. Other steps write back into the one state (the CPU's recorded launches then keep their
-        # arguments).
-        self._states = [self.solver.initial_state()]
-        if not self.solver.steps_in_place:
-            self._states.append(self.solver.new_state())
-        self._current = 0
-        self._scratch = self.solver.scratch() if self.solver.steps_in_place else []
+        # Every step writes back into the one state, so the launches (and a captured frame) keep their arguments.
+        self._state = self.solver.initial_state()
         self.frame = 0  # frames completed
         self.steps = 0  # substeps completed
         self._use_graph = True if graph is None else graph
-        self._graphs: dict[int, object] = {}  # a captured frame per state it starts from
+        self._graph = None  # one frame's substeps, captured on the first frame
 
     @property
     def state(self):
         """The current :class:`~warpcloth.solver.State` (positions and last displacements of all copies)."""
-        return self._states[self._current]
+        return self._state
 
     def _substep(self) -> None:
-        after = (self._current + 1) % len(self._states)
-        self.solver.step(self.material, self.state, self._states[after], self._scratch)
-        self._current = after
+        self.solver.step(self.material, self._state, self._state)
 
     @property
     def positions(self) -> np.ndarray:
@@ -91,18 +98,12 @@ class Simulator:
             for _ in range(n):
                 self._substep()
         else:
-            start = self._current
-            if start not in self._graphs:
-                # A frame's launches read and write fixed arrays: where steps alternate between two states and a
-                # frame has an odd number of them, it ends in the other state, and the next frame replays the one
-                # captured from there.
+            if self._graph is None:
                 with wp.ScopedCapture(device=self.device) as capture:
                     for _ in range(n):
                         self._substep()
-                self._graphs[start] = capture.graph
-                self._current = start
-            wp.capture_launch(self._graphs[start])
-            self._current = (start + n) % len(self._states)
+                self._graph = capture.graph
+            wp.capture_launch(self._graph)
         self.steps += n
         self.frame += 1
 

@@ -1,8 +1,13 @@
-"""The cloth solver: a scene's step assembled once as a list of named kernel launches.
+"""The cloth solver: a scene's step assembled once as a short list of named launches.
 
-A step is ``verlet`` (gravity + springs + Verlet), then, only where the scene has them, ``self_collision``,
-``plane`` and ``sphere``, and always ``provot`` last. Each stage reads the previous stage's ``(x, v)`` and writes
-new arrays; ``v`` is the displacement of this step (``x - x_last``), see kernels/integrate.py for why.
+A step is the physics stages ``verlet`` (gravity + springs + Verlet), then, only where the scene has them,
+``self_collision``, ``plane`` and ``sphere``, and always ``provot`` last (:attr:`Solver.stage_names`). How they are
+launched depends on the device (:attr:`Solver.passes`): on the CPU one kernel per stage, each spring evaluated once
+and scattered to both ends, the colliders resolved in the self-collision's pass where there is one; on CUDA two
+gather passes over the grid stencil (warpcloth/grid_passes.py), fused into one where no self-collision comes
+between; in the differentiable solver one gather launch per stage, so that the tape keeps every intermediate. Each
+pass reads the previous pass's ``(x, v)`` and writes new arrays; ``v`` is the displacement of this step
+(``x - x_last``), see kernels/integrate.py for why.
 
 Several copies of one cloth with different materials (``ks``, ``damping``, ``density``, friction) can run in the
 same launches: material arrays have one entry per copy and the state holds ``copies * N`` masses.
@@ -10,27 +15,30 @@ same launches: material arrays have one entry per copy and the state holds ``cop
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
+from .grid_passes import GridPasses
 from .kernels.accumulate import apply_mean_kernel
-from .kernels.collide import plane_kernel, sphere_kernel
+from .kernels.collide import colliders_struct, plane_kernel, sphere_kernel
 from .kernels.integrate import rest_lengths_type, spring_force_kernel, verlet_update_kernel
 from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot import provot_scatter_kernel
 from .kernels.stencil import vector_type
-
 from .model import ClothGrid, build_grid, surface_offset
+from .options import SolverOptions
 from .scene import Scene
-from .grid_passes import GridPasses
 from .self_collision import make_self_collision_stage
 
-__all__ = ["Material", "State", "Solver", "PRECISIONS"]
+__all__ = ["PRECISIONS", "DeviceModel", "Material", "Pass", "Solver", "State"]
 
 PRECISIONS = {"float32": wp.float32, "float64": wp.float64}
+
+Run = Callable[["Material", "State", "State", "State"], None]  # run(material, last, src, dst)
 
 
 @dataclass
@@ -64,6 +72,67 @@ class Material:
     plane_friction: wp.array
 
 
+@dataclass(frozen=True)
+class DeviceModel:
+    """The static part of a simulation on its device: what every stage reads.
+
+    Attributes:
+        scene: the scene (topology, colliders, settings).
+        grid: the cloth's grid model (NumPy, float64).
+        device: the Warp device.
+        dtype: ``wp.float32`` or ``wp.float64``; ``vec3`` its vector type.
+        copies: cloth copies stepped together.
+        rest_length: (6, N) dtype, scene units (see :class:`~warpcloth.model.ClothGrid`).
+        pinned: (N,) int32, 1 for a pinned mass.
+        has_pins: whether any mass is pinned (kernels read no pin flags otherwise).
+        gravity: vec3, scene units per s^2.
+        colliders: the collider geometry (kernels/collide.py ``colliders_struct``; zeros for a collider the scene
+            lacks).
+    """
+
+    scene: Scene
+    grid: ClothGrid
+    device: wp.context.Device
+    dtype: type
+    vec3: type
+    copies: int
+    rest_length: wp.array
+    pinned: wp.array
+    has_pins: bool
+    gravity: object
+    colliders: object
+
+    @property
+    def num_points(self) -> int:
+        return self.grid.num_points
+
+
+@dataclass(frozen=True)
+class Pass:
+    """One launch group of a step: the physics stages it does, in order, and ``run(material, last, src, dst)``."""
+
+    stages: tuple[str, ...]
+    run: Run
+
+
+def _device_model(scene: Scene, device, dtype, copies: int) -> DeviceModel:
+    grid = build_grid(scene)
+    vec3 = vector_type(dtype)
+    colliders = colliders_struct(dtype)()
+    zero = vec3(0.0, 0.0, 0.0)
+    colliders.plane_point, colliders.plane_normal, colliders.plane_offset = (
+        (vec3(*scene.plane.point), vec3(*scene.plane.normal), dtype(surface_offset(scene.simulation.dt)))
+        if scene.plane is not None else (zero, zero, dtype(0.0)))
+    colliders.sphere_origin, colliders.sphere_radius = (
+        (vec3(*scene.sphere.origin), dtype(scene.sphere.radius)) if scene.sphere is not None else (zero, dtype(0.0)))
+    with wp.ScopedDevice(device):
+        return DeviceModel(scene=scene, grid=grid, device=device, dtype=dtype, vec3=vec3, copies=copies,
+                           rest_length=wp.array(grid.rest_length, dtype=dtype),
+                           pinned=wp.array(grid.pinned.astype(np.int32), dtype=wp.int32),
+                           has_pins=bool(grid.pinned.any()), gravity=vec3(*scene.simulation.gravity),
+                           colliders=colliders)
+
+
 class Solver:
     """Builds the launches of one step for a scene and runs them on given states.
 
@@ -73,52 +142,60 @@ class Solver:
         device: Warp device name.
         precision: ``"float32"`` or ``"float64"``.
         copies: number of cloth copies simulated together.
-        differentiable: build stages whose launches the tape can differentiate (the self-collision neighbour
-            search then runs outside the differentiated path, over listed candidate pairs).
-        grid_passes: step in two fused gather passes (kernels/grid_step.py) instead of one kernel per stage.
-            ``None`` (the default): on CUDA when not differentiable, where it moves less than half the bytes.
+        differentiable: build stages whose launches the tape can differentiate, one launch per stage (the
+            self-collision neighbour search then runs outside the differentiated path, over listed candidate
+            pairs).
+        options: how the step is laid out and compiled (:class:`~warpcloth.options.SolverOptions`).
+        grid_passes: deprecated, ``options=SolverOptions(grid_passes=...)``.
     """
 
-    def __init__(
-        self,
-        scene: Scene,
-        device: str = "cpu",
-        precision: str = "float32",
-        copies: int = 1,
-        differentiable: bool = False,
-        grid_passes: bool | None = None,
-    ):
+    def __init__(self, scene: Scene, device: str = "cpu", precision: str = "float32", copies: int = 1,
+                 differentiable: bool = False, *, options: SolverOptions | None = None,
+                 grid_passes: bool | None = None):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         if copies < 1:
             raise ValueError(f"copies must be >= 1, got {copies}")
+        options = options or SolverOptions()
+        if grid_passes is not None:
+            warnings.warn("Solver(grid_passes=...) is deprecated: pass options=SolverOptions(grid_passes=...)",
+                          DeprecationWarning, stacklevel=2)
+            options = SolverOptions(**{**options.__dict__, "grid_passes": grid_passes})
         self.scene = scene
+        self.options = options
         self.device = wp.get_device(device)
         self.precision = precision
         self.dtype = PRECISIONS[precision]
         self.vec3 = vector_type(self.dtype)
         self.copies = copies
         self.differentiable = differentiable
-        self.grid_passes = (self.device.is_cuda and not differentiable) if grid_passes is None else grid_passes
-        if self.grid_passes and differentiable:
-            raise ValueError("grid_passes=True is a forward-only solver; the differentiable one runs stage by stage")
-        self.grid: ClothGrid = build_grid(scene)
+        gather = self.device.is_cuda if options.grid_passes is None else options.grid_passes
+        if gather and differentiable and options.grid_passes:
+            raise ValueError("SolverOptions(grid_passes=True) is a forward-only layout; the differentiable solver "
+                             "runs its gather kernels stage by stage")
+        self.model = _device_model(scene, self.device, self.dtype, copies)
+        self.grid: ClothGrid = self.model.grid
         self.num_points = self.grid.num_points
-        c = scene.cloth
-        s = scene.simulation
-        self.dt = s.dt
-        with wp.ScopedDevice(self.device):
-            self.rest_length = wp.array(self.grid.rest_length, dtype=self.dtype)
-            self.pinned = wp.array(self.grid.pinned.astype(np.int32), dtype=wp.int32)
-            self.gravity = self.vec3(*s.gravity)
-        self._stages = self._build_stages(c.enable_structural, c.enable_shearing, c.enable_bending)
+        self.dt = scene.simulation.dt
+        self.self_collision = None  # the self-collision stage object, where the scene has one
+        if differentiable:
+            self.passes = self._differentiable_passes()
+        elif gather:
+            self.passes = self._gather_passes()
+        else:
+            self.passes = self._scatter_passes()
+        self._scratch = self.new_intermediates()
 
     # --- set-up -----------------------------------------------------------------------------------------------
 
     @property
     def stage_names(self) -> list[str]:
-        """The launches of one step, in order (what this scene pays for)."""
-        return [name for name, _ in self._stages]
+        """The physics stages of one step, in order (what this scene pays for), whatever the layout."""
+        return [name for p in self.passes for name in p.stages]
+
+    @property
+    def pinned(self) -> wp.array:
+        return self.model.pinned
 
     def material(
         self,
@@ -164,137 +241,127 @@ class Solver:
             v=wp.empty(n, dtype=self.vec3, device=self.device, requires_grad=requires_grad),
         )
 
-    def collider_arguments(self) -> tuple[tuple, tuple]:
-        """``(plane_point, plane_normal, plane_offset)`` and ``(sphere_origin, sphere_radius)`` as the fused kernels
-        take them; zeros for a collider the scene does not have (the kernels then never read them)."""
-        s, vec3, dt = self.scene, self.vec3, self.dtype
-        zero = vec3(0.0, 0.0, 0.0)
-        plane = ((vec3(*s.plane.point), vec3(*s.plane.normal), dt(surface_offset(self.dt))) if s.plane is not None
-                 else (zero, zero, dt(0.0)))
-        sphere = (vec3(*s.sphere.origin), dt(s.sphere.radius)) if s.sphere is not None else (zero, dt(0.0))
-        return plane, sphere
+    def new_intermediates(self, requires_grad: bool = False) -> list[State]:
+        """States between the passes of one step (one fewer than the passes). The solver keeps its own; a taped
+        rollout passes fresh ones each substep (:meth:`step`'s ``intermediates``) so the tape keeps every one."""
+        return [self.new_state(requires_grad) for _ in range(len(self.passes) - 1)]
 
-    @property
-    def steps_in_place(self) -> bool:
-        """Whether :meth:`step` can write its result over its input without a copy: the last stage reads only the
-        scratch, or the step is the fused two passes (warpcloth/grid_passes.py), which keep what they share to
-        themselves. A one-launch step cannot (its threads read their neighbours' input); callers that alternate two
-        states avoid the copy."""
-        return len(self._stages) > 1 or self._one_stage_in_place
-
-    def scratch(self, requires_grad: bool = False) -> list[State]:
-        """Intermediate states between the stages of one step (one fewer than the stages; one for a one-launch
-        step that cannot step in place, to step through: see :meth:`step`)."""
-        count = len(self._stages) - 1 if self.steps_in_place else 1
-        return [self.new_state(requires_grad) for _ in range(count)]
-
-    def _build_stages(self, structural: bool, shearing: bool, bending: bool) -> list[tuple[str, Callable]]:
-        g, s, dt, n = self.grid, self.scene, self.dtype, self.num_points
+    def _scatter_passes(self) -> list[Pass]:
+        """The CPU forward step: each spring once, scattered with atomics (cheap and ordered on one CPU thread), and
+        recorded launches replayed (kernels/launch.py)."""
+        m, s, dt, dev = self.model, self.scene, self.dtype, self.device
+        g, n = self.grid, self.num_points
         dim = self.copies * n
-        dev = self.device
-        stages: list[tuple[str, Callable]] = []
-        # The CPU forward solver evaluates each spring once (atomics are cheap and ordered on one CPU thread) and
-        # replays recorded launches; CUDA and the tape get the gather kernels (kernels/grid_step.py) through plain
-        # launches.
-        scatter = dev.is_cpu and not self.differentiable and not self.grid_passes
-        launcher = CachedLaunch if scatter else PlainLaunch
+        batched = self.copies > 1
+        c = s.cloth
+        spring_forces = CachedLaunch(spring_force_kernel(dt, structural=c.enable_structural,
+                                                         shearing=c.enable_shearing, bending=c.enable_bending),
+                                     self.copies * g.nh, dev)
+        integrate = CachedLaunch(verlet_update_kernel(dt, batched=batched, has_pins=m.has_pins), dim, dev)
+        force = wp.empty(dim, dtype=self.vec3, device=dev)  # written whole by each launch
+        # The six rest lengths of each mass as one vector, as the row kernels read them.
+        rest_rows = wp.array(np.ascontiguousarray(g.rest_length.T), dtype=rest_lengths_type(dt), device=dev)
         dt_step = dt(self.dt)
 
-        batched = self.copies > 1
-        self._one_stage_in_place = False
-        # Two fused passes: the colliders join the Verlet pass unless the self-collision comes between them.
-        collide_in_verlet = self.grid_passes and not s.self_collision_active
-        if not scatter:
-            grid = GridPasses(self, structural, shearing, bending, collide_in_verlet)
-            if grid.one_pass:  # the whole step in one launch (kernels/grid_step.py)
-                return [(grid.step_name, grid.run_step)]
-            if grid.fused:  # both passes as one stage, v corrected in place
-                self._one_stage_in_place = True
-                return [(grid.step_name, grid.run_passes)]
-            stages.append((grid.verlet_name, grid.run_verlet))
-        else:
-            spring_forces = launcher(spring_force_kernel(dt, structural, shearing, bending), self.copies * g.nh, dev)
-            has_pins = bool(g.pinned.any())
-            integrate = launcher(verlet_update_kernel(dt, batched, has_pins), dim, dev)
-            force = wp.empty(dim, dtype=self.vec3, device=dev)  # written whole by each launch
-            # The six rest lengths of each mass as one vector, as the row kernels read them.
-            rest_rows = wp.array(np.ascontiguousarray(g.rest_length.T), dtype=rest_lengths_type(dt), device=dev)
+        def run_verlet(mat: Material, last: State, src: State, dst: State) -> None:
+            spring_forces(g.nw, g.nh, rest_rows, mat.ks, src.x, force)
+            integrate(n, m.pinned, mat.damping, mat.mass, m.gravity, dt_step, force, src.x, src.v, dst.x, dst.v)
 
-            def run_verlet(mat: Material, last: State, src: State, dst: State) -> None:
-                spring_forces(g.nw, g.nh, rest_rows, mat.ks, src.x, force)
-                integrate(n, self.pinned, mat.damping, mat.mass, self.gravity, dt_step, force, src.x, src.v,
-                          dst.x, dst.v)
-
-            stages.append(("verlet", run_verlet))
-
-        # The CPU forward solver resolves the colliders in the self-collision's pass, which comes just before them.
-        collide_in_self_collision = scatter and s.self_collision_active
+        passes = [Pass(("verlet",), run_verlet)]
+        colliders = [k for k in ("plane", "sphere") if getattr(s, k) is not None]
         if s.self_collision_active:
-            name = "+".join(["self_collision"] + [k for k in ("plane", "sphere")
-                                                  if collide_in_self_collision and getattr(s, k) is not None])
-            stages.append((name, make_self_collision_stage(self, differentiable=self.differentiable,
-                                                           collide=collide_in_self_collision)))
+            # The colliders come right after the self-collision in CS184's step: its pass resolves them too.
+            self.self_collision = make_self_collision_stage(m, self.options, collide=True)
+            passes.append(Pass(("self_collision", *colliders), self.self_collision))
+        else:
+            passes += self._collider_passes(CachedLaunch, batched)
 
-        # CS184 order: the plane before the sphere where a scene has both.
-        (point, normal, offset), (origin, radius) = self.collider_arguments()
-        if s.plane is not None and not (collide_in_verlet or collide_in_self_collision):
-            collide_plane = launcher(plane_kernel(dt, batched or not scatter), dim, dev)
+        corrections = CachedLaunch(provot_scatter_kernel(dt, has_pins=m.has_pins), self.copies * g.nh, dev)
+        apply_mean = CachedLaunch(apply_mean_kernel(dt), dim, dev)
+        acc = wp.empty(dim, dtype=wp.types.vector(4, dt), device=dev)  # written whole by each launch
+        one = dt(1.0)
+
+        def run_provot(mat: Material, last: State, src: State, dst: State) -> None:
+            corrections(g.nw, g.nh, rest_rows, m.pinned, src.x, acc)
+            apply_mean(one, acc, src.x, src.v, dst.x, dst.v)
+
+        passes.append(Pass(("provot",), run_provot))
+        return passes
+
+    def _collider_passes(self, launcher, batched: bool) -> list[Pass]:
+        """The plane, then the sphere (CS184's order), each its own launch, for the colliders the scene has."""
+        m, s, dev = self.model, self.scene, self.device
+        n, dim = self.num_points, self.copies * self.num_points
+        col = m.colliders
+        passes = []
+        if s.plane is not None:
+            collide_plane = launcher(plane_kernel(self.dtype, batched=batched), dim, dev)
 
             def run_plane(mat: Material, last: State, src: State, dst: State) -> None:
-                collide_plane(n, self.pinned, point, normal, offset, mat.plane_friction, last.x, src.x, src.v, dst.x, dst.v)
+                collide_plane(n, m.pinned, col.plane_point, col.plane_normal, col.plane_offset, mat.plane_friction,
+                              last.x, src.x, src.v, dst.x, dst.v)
 
-            stages.append(("plane", run_plane))
-
-        if s.sphere is not None and not (collide_in_verlet or collide_in_self_collision):
-            collide_sphere = launcher(sphere_kernel(dt, batched or not scatter), dim, dev)
+            passes.append(Pass(("plane",), run_plane))
+        if s.sphere is not None:
+            collide_sphere = launcher(sphere_kernel(self.dtype, batched=batched), dim, dev)
 
             def run_sphere(mat: Material, last: State, src: State, dst: State) -> None:
-                collide_sphere(n, self.pinned, origin, radius, mat.sphere_friction, last.x, src.x, src.v, dst.x,
-                               dst.v)
+                collide_sphere(n, m.pinned, col.sphere_origin, col.sphere_radius, mat.sphere_friction, last.x, src.x,
+                               src.v, dst.x, dst.v)
 
-            stages.append(("sphere", run_sphere))
+            passes.append(Pass(("sphere",), run_sphere))
+        return passes
 
-        if not scatter:
-            run_provot = grid.run_provot
-        else:
-            corrections = launcher(provot_scatter_kernel(dt, bool(g.pinned.any())), self.copies * g.nh, dev)
-            apply_mean = launcher(apply_mean_kernel(dt), dim, dev)
-            acc = wp.empty(dim, dtype=wp.types.vector(4, dt), device=dev)  # written whole by each launch
-            one = dt(1.0)
+    def _gather_passes(self) -> list[Pass]:
+        """The forward gather step (CUDA by default): the fused two passes, or with self-collision between them,
+        Verlet, self-collision and colliders, Provot."""
+        s, o = self.scene, self.options
+        colliders = tuple(k for k in ("plane", "sphere") if getattr(s, k) is not None)
+        cuda = self.device.is_cuda  # the CPU runs the row-major exact form: tiles and fast math are CUDA's
+        layout = dict(tile_rows=o.tile_rows if cuda else 0, fast_math=o.fast_math and cuda)
+        if not s.self_collision_active:
+            grid = GridPasses(self.model, collide=True, **layout)
+            return [Pass(("verlet", *colliders, "provot"), grid.run_fused)]
+        grid = GridPasses(self.model, collide=False, **layout)
+        self.self_collision = make_self_collision_stage(self.model, self.options, collide=False)
+        return [Pass(("verlet",), grid.run_verlet), Pass(("self_collision",), self.self_collision),
+                *self._collider_passes(PlainLaunch, True), Pass(("provot",), grid.run_provot)]
 
-            def run_provot(mat: Material, last: State, src: State, dst: State) -> None:
-                corrections(g.nw, g.nh, rest_rows, self.pinned, src.x, acc)
-                apply_mean(one, acc, src.x, src.v, dst.x, dst.v)
-
-        stages.append(("provot", run_provot))
-        return stages
+    def _differentiable_passes(self) -> list[Pass]:
+        """One plain launch per stage, each writing new arrays (the tape records only plain launches)."""
+        grid = GridPasses(self.model, collide=False)
+        passes = [Pass(("verlet",), grid.run_verlet)]
+        if self.scene.self_collision_active:
+            self.self_collision = make_self_collision_stage(self.model, self.options, differentiable=True)
+            passes.append(Pass(("self_collision",), self.self_collision))
+        return [*passes, *self._collider_passes(PlainLaunch, True), Pass(("provot",), grid.run_provot)]
 
     # --- stepping ---------------------------------------------------------------------------------------------
 
-    def step(self, material: Material, state_in: State, state_out: State, scratch: list[State]) -> None:
-        """One substep from ``state_in`` to ``state_out`` through the ``scratch`` intermediates.
+    def step(self, material: Material, state_in: State, state_out: State,
+             intermediates: list[State] | None = None) -> None:
+        """One substep from ``state_in`` to ``state_out``, which may be the same state (every layout can write over
+        its input: a step of several passes goes through intermediates, and the fused gather passes keep what they
+        share to themselves).
 
-        ``state_out`` may be ``state_in`` (without :attr:`steps_in_place`, the step writes the scratch and copies
-        it back); a differentiable rollout passes fresh ``state_out`` and ``scratch`` arrays each step so the tape
-        keeps every intermediate.
+        ``intermediates``: the states between the passes (:meth:`new_intermediates`); by default the solver's own.
+        A differentiable rollout passes fresh ones each substep, and a fresh ``state_out``, so that the tape keeps
+        every intermediate.
         """
-        if not self.steps_in_place:
-            run = self._stages[0][1]
-            if state_out is not state_in:
-                run(material, state_in, state_in, state_out)
-                return
-            run(material, state_in, state_in, scratch[0])
-            wp.copy(state_out.x, scratch[0].x)
-            wp.copy(state_out.v, scratch[0].v)
-            return
-        chain = [state_in, *scratch[:len(self._stages) - 1], state_out]
-        for k, (_, run) in enumerate(self._stages):
-            run(material, state_in, chain[k], chain[k + 1])
+        chain = [state_in, *(self._scratch if intermediates is None else intermediates), state_out]
+        for k, p in enumerate(self.passes):
+            p.run(material, state_in, chain[k], chain[k + 1])
+
+    def run_pass(self, index: int, material: Material, last: State, src: State, dst: State) -> None:
+        """Launches pass ``index`` of :attr:`passes` alone (for tests and the per-pass benchmarks)."""
+        self.passes[index].run(material, last, src, dst)
 
     def run_stage(self, name: str, material: Material, last: State, src: State, dst: State) -> None:
-        """Launches one named stage alone (for tests and the per-stage benchmark)."""
-        for stage_name, run in self._stages:
-            if stage_name == name:
-                run(material, last, src, dst)
+        """Launches the pass that is the stage ``name`` alone (for tests; a stage fused with others in this layout
+        cannot run alone)."""
+        for p in self.passes:
+            if p.stages == (name,):
+                p.run(material, last, src, dst)
                 return
-        raise KeyError(f"this scene's step has no stage {name!r}; it has {self.stage_names}")
+        raise KeyError(f"this solver has no pass that is the stage {name!r} alone; its passes are "
+                       f"{[p.stages for p in self.passes]}")

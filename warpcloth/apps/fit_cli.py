@@ -28,7 +28,9 @@ def add_fit_command(subparsers) -> None:
 
 def add_fit_arguments(parser) -> None:
     """Adds the arguments of ``warpcloth fit`` to ``parser`` and makes :func:`run_fit` its command."""
-    parser.add_argument("scene", help="scene JSON file (CS184 format): the starting point of the fit")
+    from .cli import scene_help
+
+    parser.add_argument("scene", help=scene_help("the starting point of the fit"))
     parser.add_argument("--target", required=True,
                         help="target motion: a USD stage (.usda/.usd/.usdc) with one point-based mesh of the scene's "
                              "point count, or a .npy array (F+1, N, 3)")
@@ -57,11 +59,11 @@ def run_fit(args) -> int:
     """Runs ``warpcloth fit``; returns the exit code (0 done, 2 bad input, 3 diverged)."""
     import numpy as np
 
-    from .cli import EXIT_BAD_INPUT, EXIT_OK
-    from ..scene import load_scene
     from ..diff.fit import fit
     from ..diff.loss import load_target
     from ..diff.params import resolve_parameters
+    from ..scene import load_scene
+    from .cli import EXIT_BAD_INPUT, EXIT_OK
 
     def bad(message: str) -> int:
         print(f"warpcloth: error: {message}", file=sys.stderr)
@@ -105,7 +107,9 @@ def run_fit(args) -> int:
     except ValueError as e:
         return bad(str(e))
 
-    report = {"scene": os.path.abspath(args.scene), "target": os.path.abspath(args.target),
+    # A shipped scene (given by name, see load_scene) is recorded by its name.
+    scene_path = os.path.abspath(args.scene) if os.path.isfile(args.scene) else scene.source
+    report = {"scene": scene_path, "target": os.path.abspath(args.target),
               "device": args.device, "precision": args.precision, **result.to_dict()}
     print(f"{result.stop_reason} after {result.evaluations} rollouts in {result.wall_time:.1f} s; "
           f"loss {result.loss:.4e} over {result.frames} frames")

@@ -28,7 +28,6 @@ from ..scene import Scene
 from ..solver import Solver, State
 from ..stability import DivergenceError, check_precision
 from .loss import Target
-from .self_collision_pairs import pair_stage_of
 
 __all__ = ["MATERIAL_FIELDS", "Evaluation", "Rollout"]
 
@@ -107,7 +106,7 @@ class Rollout:
         self.copies = copies
         self.checkpoint = checkpoint
         self.memory_budget = memory_budget
-        self.pairs = pair_stage_of(self.solver)
+        self.pairs = self.solver.self_collision  # the PairStage, where the scene has self-collision
         self.material = self.solver.material(requires_grad=True)
         self._initial = self.solver.initial_state()
         self._loss_kernel = squared_distance_kernel(self.solver.dtype)
@@ -120,7 +119,6 @@ class Rollout:
         self._checkpoints: list[State] = []
         self._adjoint = self.solver.new_state()  # adjoint of a segment's start, sent to the segment before it
         self._state = self.solver.new_state()  # the forward pass steps this one in place
-        self._state_scratch = self.solver.scratch()
         self._target_cache: tuple[Target | None, dict[int, wp.array]] = (None, {})
 
     # --- memory -----------------------------------------------------------------------------------------------
@@ -129,7 +127,7 @@ class Rollout:
         """Device bytes one taped substep holds: every stage's output (x, v and their gradients) and pair lists."""
         dim = self.copies * self.solver.num_points
         state = 2 * dim * 3 * np.dtype(np.float32 if self.solver.precision == "float32" else np.float64).itemsize
-        total = len(self.solver.stage_names) * 2 * state
+        total = len(self.solver.passes) * 2 * state
         if self.pairs is not None:
             total += dim * (self.pairs.max_pairs + 1) * 4
         return total
@@ -199,7 +197,7 @@ class Rollout:
         out[0] = self._state.x.numpy()
         for f in range(1, frames + 1):
             for _ in range(steps):
-                self.solver.step(self.material, self._state, self._state, self._state_scratch)
+                self.solver.step(self.material, self._state, self._state)
             out[f] = self._state.x.numpy()
         return out
 
@@ -231,7 +229,7 @@ class Rollout:
                 self._copy(self._checkpoints[k], state)
                 if k + 1 < len(starts):
                     for _ in range(seg):
-                        solver.step(self.material, state, state, self._state_scratch)
+                        solver.step(self.material, state, state)
             self._check(state, starts[-1])
             out.forward_s = time.perf_counter() - t
 
@@ -284,7 +282,7 @@ class Rollout:
         self._copy(state, self._initial)
         self._segment_loss.zero_()
         for step in range(1, out.steps + 1):
-            self.solver.step(self.material, state, state, self._state_scratch)
+            self.solver.step(self.material, state, state)
             frame_target = loss_at.get(step)
             if frame_target is not None:
                 wp.launch(self._loss_kernel, len(state.x), device=self.device,
@@ -301,7 +299,7 @@ class Rollout:
         while len(self._chain) < length + 1:
             self._chain.append(self.solver.new_state(requires_grad=True))
         while len(self._scratch) < length:
-            self._scratch.append(self.solver.scratch(requires_grad=True))
+            self._scratch.append(self.solver.new_intermediates(requires_grad=True))
 
     def _target_array(self, target: Target, frame: int) -> wp.array:
         cached, arrays = self._target_cache

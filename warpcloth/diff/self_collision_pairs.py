@@ -1,6 +1,7 @@
 """The self-collision stage of a differentiable solver: candidate pairs off the tape, pushes on it.
 
-``Solver(..., differentiable=True)`` builds its self-collision stage with :func:`make_pair_stage`. Each call lists
+``Solver(..., differentiable=True)`` builds its self-collision stage as a :class:`PairStage` (its
+``self_collision`` attribute). Each call lists
 the pairs of its input (hash grid + kernels/diff_self_collision.py, launched with ``record_tape=False``) and then
 launches the pair push on the tape. The backward pass of a step must see that step's pairs, so every output state
 gets its own pair list, kept as long as the output array lives: a rollout that reuses its arrays (a forward run in
@@ -17,12 +18,9 @@ import warp as wp
 from ..kernels.diff_self_collision import candidate_pairs_kernel, pair_push_kernel
 from ..kernels.self_collision import to_float32_kernel
 
-__all__ = ["PairStage", "make_pair_stage", "pair_stage_of"]
+__all__ = ["PairStage"]
 
 DEFAULT_MAX_PAIRS = 8  # neighbours listed per mass; a cloth in contact with itself rarely has more
-
-_stages: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # Solver -> its PairStage
-
 
 @dataclass
 class _Pairs:
@@ -38,11 +36,11 @@ class PairStage:
             extra ones; :attr:`most_found` tells, and :meth:`grow` rebuilds with room for them.
     """
 
-    def __init__(self, solver, max_pairs: int = DEFAULT_MAX_PAIRS):
-        self._solver = solver
-        scene, self._dtype, self._device = solver.scene, solver.dtype, solver.device
-        self._n = solver.num_points
-        self._dim = solver.copies * self._n
+    def __init__(self, model, max_pairs: int = DEFAULT_MAX_PAIRS):
+        self._model = model
+        scene, self._dtype, self._device = model.scene, model.dtype, model.device
+        self._n = model.num_points
+        self._dim = model.copies * self._n
         self._thickness = self._dtype(scene.cloth.thickness)
         self._inv_substeps = self._dtype(1.0 / scene.simulation.simulation_steps)
         reach = 2.0 * scene.cloth.thickness
@@ -97,7 +95,7 @@ class PairStage:
         return lists
 
     def __call__(self, material, last, src, dst) -> None:
-        s, dev = self._solver, self._device
+        dev = self._device
         lists = self._lists_for(dst)
         points = src.x
         # The neighbour search is not differentiated: none of these launches goes on the tape.
@@ -106,20 +104,8 @@ class PairStage:
             points = self._points32
         self._grid.build(points, self._cell)
         wp.launch(self._list_pairs, self._dim, device=dev, record_tape=False,
-                  inputs=[self._n, self._grid.id, s.pinned, self._reach, points, src.x],
+                  inputs=[self._n, self._grid.id, self._model.pinned, self._reach, points, src.x],
                   outputs=[lists.pairs, lists.found, self._most_found])
         wp.launch(self._push, self._dim, device=dev,
                   inputs=[self._thickness, self._inv_substeps, lists.pairs, lists.found, src.x, src.v],
                   outputs=[dst.x, dst.v])
-
-
-def make_pair_stage(solver) -> PairStage:
-    """The differentiable self-collision stage of ``solver`` (called by warpcloth/self_collision.py)."""
-    stage = PairStage(solver)
-    _stages[solver] = stage
-    return stage
-
-
-def pair_stage_of(solver) -> PairStage | None:
-    """The pair stage a differentiable solver was built with, or ``None`` (no self-collision, or not differentiable)."""
-    return _stages.get(solver)

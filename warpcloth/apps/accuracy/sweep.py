@@ -103,19 +103,13 @@ def run_samples(
     ``force`` skips the float32 precision check, to measure what a refused setting would have produced; never for
     results a user relies on.
     """
-    from unittest import mock
-
-    from ... import simulator
+    from ...simulator import Simulator
 
     wanted = sorted(set(int(f) for f in frames))
     scene = scene.with_simulation(simulation_steps=int(substeps))
     run = Run(substeps=int(substeps), precision=precision, forced=force)
     try:
-        if force:
-            with mock.patch.object(simulator, "check_precision", lambda *args: None):
-                sim = simulator.Simulator(scene, device=device, precision=precision, graph=graph)
-        else:
-            sim = simulator.Simulator(scene, device=device, precision=precision, graph=graph)
+        sim = Simulator(scene, device=device, precision=precision, graph=graph, check_precision=not force)
     except PrecisionError as e:
         run.status, run.message = "refused", str(e)
         return run
@@ -322,6 +316,7 @@ def choose_substeps(
     horizon: float = 0.5,
     max_substeps: int = 4096,
     device: str = "cpu",
+    progress: Callable[[str], None] | None = None,
 ) -> int:
     """The smallest substep count per frame that is stable and keeps the position error under ``tolerance``.
 
@@ -360,6 +355,8 @@ def choose_substeps(
         horizon: pilot simulated time (s); at least one frame is run.
         max_substeps: give up above this count.
         device: Warp device of the pilot runs.
+        progress: called with one line of text as the search goes: where it starts, the estimated error of each
+            level once its pilot pair has run, the float32 check; the command line prints them.
 
     Returns:
         Substeps per frame.
@@ -383,10 +380,16 @@ def choose_substeps(
             return math.inf
         return max(_rms(a.samples[f], b.samples[f]) for f in frames)
 
+    def say(line: str) -> None:
+        if progress is not None:
+            progress(line)
+
     runs: dict[int, Run] = {}
     diffs: dict[int, float] = {}
     order = 1.0
     s = stable_substeps(scene)
+    say(f"pilot runs of the first {len(frames) / scene.simulation.frames_per_sec:.3g} s in float64, from {s} "
+        f"substeps per frame ({STABILITY_SAFETY:.0%} of the stability limit)")
     runs[s] = pilot(s)
     while True:
         if precision == "float32" and _float32_refuses(scene, s):
@@ -404,7 +407,10 @@ def choose_substeps(
         prev = s // 2
         if prev in diffs and math.isfinite(diffs[prev]) and 0.0 < diffs[s] < diffs[prev]:
             order = min(2.0, max(0.5, math.log2(diffs[prev] / diffs[s])))
-        if _estimate(diffs[s], order) <= tolerance:
+        passed = _estimate(diffs[s], order) <= tolerance
+        say(f"{s} against {2 * s} substeps: error at {s} about {_estimate(diffs[s], order):.1e} "
+            f"{'<=' if passed else '>'} {tolerance:g}")
+        if passed:
             break
         earlier = s // 4
         if earlier in diffs and math.isfinite(diffs[earlier]) and diffs[s] > diffs[earlier] / 1.4:
@@ -430,6 +436,7 @@ def choose_substeps(
         # The smallest S' in (prev, s] that the power law puts under the tolerance.
         e_prev = _estimate(diffs[prev], order)
         chosen = min(s, max(prev + 1, math.ceil(prev * (e_prev / tolerance) ** (1.0 / order))))
+        say(f"the power law of order {order:.2g} between {prev} and {s} puts {chosen} under {tolerance:g}")
 
     if precision == "float32":
         # Rounding grows with the number of steps and truncation falls: find the count where their sum fits.
@@ -441,7 +448,10 @@ def choose_substeps(
                     f"float64")
             f64 = runs[chosen] if chosen in runs else pilot(chosen)
             rounding = distance(pilot(chosen, "float32"), f64)
-            if truncation(chosen) + rounding <= tolerance:
+            passed = truncation(chosen) + rounding <= tolerance
+            say(f"float32 at {chosen} substeps: truncation {truncation(chosen):.1e} + rounding {rounding:.1e} "
+                f"{'<=' if passed else '>'} {tolerance:g}")
+            if passed:
                 break
             if rounding >= 0.5 * tolerance:
                 raise ValueError(

@@ -9,7 +9,7 @@ import numpy as np
 
 from ...scene import Scene
 
-__all__ = ["Camera", "default_camera", "framing_camera", "parse_camera"]
+__all__ = ["Camera", "default_camera", "fit_camera", "framing_camera", "parse_camera"]
 
 FOV_Y_DEGREES = 35.0  # CS184's vertical field of view
 
@@ -120,6 +120,52 @@ def framing_camera(scene: Scene, positions: np.ndarray, elevation_deg: float = 2
     up = np.radians(elevation_deg)
     eye = centre + distance * np.array([0.0, np.sin(up), np.cos(up)])
     return Camera(eye=tuple(float(v) for v in eye), target=tuple(float(v) for v in centre))
+
+
+def fit_camera(
+    points: np.ndarray,
+    spheres: tuple[tuple[tuple[float, float, float], float], ...] = (),
+    aspect: float = 4.0 / 3.0,
+    elevation_deg: float = 20.0,
+    margin: float = 1.08,
+) -> Camera:
+    """The nearest view from CS184's side (+z), raised by ``elevation_deg``, with all points and spheres in the frame.
+
+    Unlike :func:`framing_camera`, which fits a bounding sphere to any landscape image, this knows the image's
+    aspect and fits what is there exactly: it aims at the centre of their bounding box and backs off along the view
+    direction until every point, and every sphere whole, lies inside the view frustum narrowed by ``margin``. So
+    panels that must compare in scale share one camera fitted to all of them.
+
+    Args:
+        points: (..., 3) positions, scene units.
+        spheres: ``(origin, radius)`` of each sphere, scene units.
+        aspect: width / height of the image.
+        elevation_deg: angle of the view above the horizontal, degrees.
+        margin: how many times the fitted extent the frame spans (1 touches the border).
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    origins = np.asarray([origin for origin, _ in spheres], dtype=np.float64).reshape(-1, 3)
+    centres = np.concatenate([points, origins])
+    radii = np.concatenate([np.zeros(len(points)), [float(r) for _, r in spheres]])
+    if len(centres) == 0:
+        raise ValueError("fit_camera needs at least one point or sphere")
+    target = 0.5 * ((centres - radii[:, None]).min(axis=0) + (centres + radii[:, None]).max(axis=0))
+    up = np.radians(elevation_deg)
+    back = np.array([0.0, np.sin(up), np.cos(up)])  # from the target towards the eye
+    # The camera's own axes, as Camera.view_matrix builds them for this view.
+    right, camera_up = np.array([1.0, 0.0, 0.0]), np.array([0.0, np.cos(up), -np.sin(up)])
+    q = centres - target
+    x, y, z = np.abs(q @ right), np.abs(q @ camera_up), q @ back
+    ty = np.tan(np.radians(FOV_Y_DEGREES) / 2.0) / margin
+    tx = ty * aspect
+    # A sphere is inside the frustum when its centre lies at least its radius inside each side plane through the
+    # eye; a point is a sphere of radius 0. Each bounds the distance from the target to the eye from below.
+    across = (x + radii * np.sqrt(1.0 + tx * tx)) / tx + z
+    upwards = (y + radii * np.sqrt(1.0 + ty * ty)) / ty + z
+    in_front = z + radii + 2.0 * Camera.near
+    distance = float(np.max([across, upwards, in_front]))
+    eye = target + distance * back
+    return Camera(eye=tuple(float(v) for v in eye), target=tuple(float(v) for v in target))
 
 
 def parse_camera(text: str, base: Camera) -> Camera:

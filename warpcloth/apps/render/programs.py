@@ -17,7 +17,6 @@ HEIGHT_MAP_UNIT = 1
 ENVIRONMENT_UNIT = 2
 
 MESH_FORMAT = ("3f 3f 2f 3f 3f", "in_position", "in_normal", "in_uv", "in_tangent", "in_bitangent")
-LINE_FORMAT = ("3f 3f", "in_position", "in_color")
 
 
 @dataclass(frozen=True)
@@ -26,6 +25,7 @@ class FrameUniforms:
 
     Attributes:
         view_projection: (4, 4) world-to-clip matrix.
+        viewport: (width, height) of the framebuffer, pixels.
         cam_pos: eye position, scene units.
         light_position: point light position, scene units.
         light_intensity: RGB intensity; irradiance is intensity / r^2.
@@ -39,6 +39,7 @@ class FrameUniforms:
     """
 
     view_projection: np.ndarray
+    viewport: tuple[int, int]
     cam_pos: tuple
     light_position: tuple
     light_intensity: tuple
@@ -175,27 +176,53 @@ class NormalProgram(Material):
 
 
 class WireframeProgram:
-    """Line segments with a colour per vertex: the springs, coloured by type."""
+    """Springs as screen-space quads of a given width in pixels, one colour per draw (a spring type)."""
 
     name = "wireframe"
+
+    # The quad's corners as a triangle strip: (fraction along the spring, side across it).
+    CORNERS = np.array([[0.0, -1.0], [0.0, 1.0], [1.0, -1.0], [1.0, 1.0]], dtype=np.float32)
 
     def __init__(self, ctx: Any):
         self.ctx = ctx
         self.program = ctx.program(
             vertex_shader=shader_source("wireframe.vert"), fragment_shader=shader_source("wireframe.frag")
         )
+        self.corners = ctx.buffer(self.CORNERS.tobytes())
 
-    def draw_lines(self, frame: FrameUniforms, segments: np.ndarray) -> None:
-        """Draws ``segments``: (2 M, 6) float32 rows ``position, color``, two rows per spring."""
+    def draw_springs(
+        self,
+        frame: FrameUniforms,
+        ends: np.ndarray,
+        color: tuple,
+        width: float,
+        depth_offset: float = 0.0,
+    ) -> None:
+        """Draws springs of one type.
+
+        Args:
+            frame: the frame's uniforms (only the view-projection matrix and the viewport are read).
+            ends: (M, 2, 3) end points, scene units.
+            color: RGB in [0, 1].
+            width: width of every spring on screen, pixels.
+            depth_offset: added to the normalised device depth (-1 to 1); negative wins over equal depths.
+        """
         import moderngl
 
+        if len(ends) == 0:
+            return
         _set(self.program, "u_view_projection", frame.view_projection)
-        vbo = self.ctx.buffer(np.ascontiguousarray(segments, dtype=np.float32).tobytes())
-        fmt, *names = LINE_FORMAT
-        vao = self.ctx.vertex_array(self.program, [(vbo, fmt, *names)])
-        vao.render(moderngl.LINES)
+        _set(self.program, "u_viewport", tuple(float(v) for v in frame.viewport))
+        _set(self.program, "u_width", float(width))
+        _set(self.program, "u_depth_offset", float(depth_offset))
+        _set(self.program, "u_color", tuple(color))
+        springs = self.ctx.buffer(np.ascontiguousarray(ends, dtype=np.float32).tobytes())
+        vao = self.ctx.vertex_array(
+            self.program, [(self.corners, "2f", "in_corner"), (springs, "3f 3f/i", "in_start", "in_end")]
+        )
+        vao.render(moderngl.TRIANGLE_STRIP, instances=len(ends))
         vao.release()
-        vbo.release()
+        springs.release()
 
 
 MATERIALS: dict[str, type[Material]] = {

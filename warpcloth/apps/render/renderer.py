@@ -16,11 +16,18 @@ from .camera import Camera, framing_camera
 from .meshes import SPHERE_DRAW_SCALE, Mesh, cloth_mesh, plane_quad, spring_pairs, uv_sphere
 from .programs import MATERIALS, FrameUniforms, Material, WireframeProgram
 
-__all__ = ["SHADERS", "SPRING_COLORS", "TERMS", "RenderOptions", "render_frame", "save_png"]
+__all__ = ["SHADERS", "SPRING_COLORS", "SPRING_STYLES", "TERMS", "RenderOptions", "render_frame", "save_png"]
 
 SHADERS = (*MATERIALS, "wireframe")
 TERMS = ("ambient", "diffuse", "specular")
 SPRING_COLORS = {"structural": (0.95, 0.95, 0.95), "shearing": (1.0, 0.55, 0.15), "bending": (0.3, 0.65, 1.0)}
+# Each bending spring lies exactly on two collinear structural ones, so at one width and depth the two would z-fight.
+# The bending springs are drawn as a band three pixels wide and the others one pixel wide slightly in front of it: a
+# grid line shows a structural core with a bending border on either side, the same on any driver. Each type is
+# (width in pixels, offset of the normalised device depth). The offset, 2^-18, is 32 steps of a 24-bit depth buffer:
+# far above the rounding that tells two collinear springs apart, and under a millimetre at two units from the eye,
+# so a spring still hides behind the sphere or the plane.
+SPRING_STYLES = {"bending": (3.0, 0.0), "shearing": (1.0, -(2.0**-18)), "structural": (1.0, -(2.0**-18))}
 
 
 @dataclass(frozen=True)
@@ -107,6 +114,7 @@ def render_frame(
     try:
         frame = FrameUniforms(
             view_projection=camera.view_projection(width / height),
+            viewport=(width, height),
             cam_pos=camera.eye,
             light_position=opts.light_position,
             light_intensity=opts.light_intensity,
@@ -160,7 +168,9 @@ def _draw(
     surface = gpu.material("phong" if shader == "wireframe" else shader)
     surface.use(frame)
     if opts.draw_cloth and shader == "wireframe":
-        gpu.wireframe().draw_lines(frame, _spring_segments(scene, cloth.positions, opts.springs))
+        for kind, ends in _spring_ends(scene, cloth.positions, opts.springs).items():
+            width, depth_offset = SPRING_STYLES[kind]
+            gpu.wireframe().draw_springs(frame, ends, SPRING_COLORS[kind], width, depth_offset)
     elif opts.draw_cloth:
         _draw_mesh(surface, cloth, opts.cloth_color, owned)
     if not opts.colliders:
@@ -186,7 +196,8 @@ def _draw_mesh(material: Material, mesh: Mesh, color: tuple, owned: list, curved
     material.draw(vao, color, curved)
 
 
-def _spring_segments(scene: Scene, positions: np.ndarray, springs: Iterable[str] | None) -> np.ndarray:
+def _spring_ends(scene: Scene, positions: np.ndarray, springs: Iterable[str] | None) -> dict[str, np.ndarray]:
+    """(M, 2, 3) end points of each spring type drawn, in the order of :data:`SPRING_STYLES`."""
     c = scene.cloth
     if springs is None:
         enabled = {"structural": c.enable_structural, "shearing": c.enable_shearing, "bending": c.enable_bending}
@@ -196,13 +207,7 @@ def _spring_segments(scene: Scene, positions: np.ndarray, springs: Iterable[str]
     if unknown:
         raise ValueError(f"unknown spring types {sorted(unknown)} (expected: {', '.join(SPRING_COLORS)})")
     pairs = spring_pairs(c.num_width_points, c.num_height_points)
-    # Bending first and structural last, so the grid's own lines are drawn on top.
-    rows = [np.zeros((0, 6), dtype=np.float32)]
-    for kind in ("bending", "shearing", "structural"):
-        if kind in springs:
-            ends = positions[pairs[kind].ravel()]
-            rows.append(np.hstack([ends, np.tile(SPRING_COLORS[kind], (len(ends), 1))]))
-    return np.concatenate(rows).astype(np.float32)
+    return {kind: positions[pairs[kind]] for kind in SPRING_STYLES if kind in springs}
 
 
 def _terms_mask(terms: str | Iterable[str]) -> tuple[float, float, float]:
