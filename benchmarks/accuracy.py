@@ -2,8 +2,8 @@
 
 Run: ``python benchmarks/accuracy.py [--scenes pinned2 ...] [--substeps 5,10,...] [--jobs 2] [--out docs]``; the
 options are those of ``warpcloth bench accuracy`` (see ``--help``), which runs the same code
-(:mod:`warpcloth.apps.accuracy.sweep` and :mod:`warpcloth.apps.accuracy.report`). The default sweep takes about 20 minutes on
-one CPU core: the float64 reference at 960 substeps per frame dominates.
+(:mod:`warpcloth.apps.accuracy.sweep` and :mod:`warpcloth.apps.accuracy.report`). The default sweep is long on one
+CPU core (docs/benchmarks.md gives its time): the float64 reference at 960 substeps per frame dominates it.
 """
 
 from __future__ import annotations

@@ -9,10 +9,11 @@ loading the kernels, capturing the graph), then the frames that are.
 Times are CPU time of the simulating thread (``time.thread_time``; Warp's CPU kernels run in the calling thread),
 so that other processes on a shared machine do not count; every frame is timed on its own and the median
 reported. Next to them, the tests' NumPy oracle (tests/oracle.py: float64, brute-force self-collision) is timed
-over a few steps (process CPU time, so that its BLAS threads count). Two baselines are timed the same way in the same run: a single-threaded C++ CS184 solution compiled here
-(benchmarks/cs184_cpp: the homework's data structures and algorithm, ``g++ -O2``; NaN without a compiler), and
-:class:`warpcloth.cs184.CS184Reference`, CS184's sequential in-place step as one single-threaded Warp kernel. The
-issue's quoted C++ figures (0.51-0.66 ms per step at 50 x 50 on this kind of machine) are printed beside them.
+over a few steps (process CPU time, so that its BLAS threads count). Two baselines are timed the same way in the
+same run: a single-threaded C++ CS184 solution compiled here (benchmarks/cs184_cpp: the homework's data structures
+and algorithm, ``g++ -O2``; NaN without a compiler), and :class:`warpcloth.cs184.CS184Reference`, CS184's
+sequential in-place step as one single-threaded Warp kernel. The figures quoted for a single-threaded C++ CS184
+solution (``CPP_MS_PER_STEP``, docs/benchmarks.md) are printed beside them.
 
 The per-stage table times each stage while stepping without a graph (CPU launches run synchronously), so it
 includes each stage's share of the Python launch overhead that graph replay removes. The
@@ -40,7 +41,7 @@ from .common import cpu_name, grid_scene, shipped_scene
 from .cs184_cpp import time_baseline
 
 SCENES = ("pinned2", "pinned4", "plane", "selfCollision", "sphere")
-CPP_MS_PER_STEP = (0.51, 0.66)  # the issue's single-threaded C++ CS184 solution on the five 50 x 50 scenes
+CPP_MS_PER_STEP = (0.51, 0.66)  # quoted for a single-threaded C++ CS184 solution on the five 50 x 50 scenes
 TARGET_SPEEDUP = 3.0
 
 
@@ -116,7 +117,7 @@ def main() -> None:
     wp.init()
     print(f"machine: {cpu_name()}, {os.cpu_count()} logical CPUs (Warp CPU kernels run on one thread)")
     print(f"warp {wp.__version__}, numpy {np.__version__}, python {platform.python_version()}, {args.precision}")
-    print(f"issue's C++ CS184: {CPP_MS_PER_STEP[0]}-{CPP_MS_PER_STEP[1]} ms/step at 50x50; "
+    print(f"quoted single-threaded C++ CS184: {CPP_MS_PER_STEP[0]}-{CPP_MS_PER_STEP[1]} ms/step at 50x50; "
           f"{TARGET_SPEEDUP:g}x faster = {CPP_MS_PER_STEP[0] / TARGET_SPEEDUP:.3f}-"
           f"{CPP_MS_PER_STEP[1] / TARGET_SPEEDUP:.3f} ms/step")
     print("ms/step: median over frames of a frame's thread CPU time / substeps; CS184 ref: the single-threaded "
@@ -153,7 +154,7 @@ def main() -> None:
     print()
     print("NumPy: the tests' NumPy oracle (tests/oracle.py), process CPU time; x NumPy: NumPy / the faster of ours.")
     print("x C++: the C++ CS184 baseline timed in this run (benchmarks/cs184_cpp) / the faster of ours; x ref: CS184 "
-          "ref / the faster of ours; x 0.51: the issue's fastest quoted C++ figure / the faster of ours.")
+          "ref / the faster of ours; x 0.51: the fastest quoted single-threaded C++ figure / the faster of ours.")
 
 
 if __name__ == "__main__":

@@ -30,8 +30,8 @@ def main(argv=None) -> int:
     fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.6))
     series = {}
     for row in speed["grids"]:
-        kind = (("with self-collision, kept list" if row.get("keep_list") else "with self-collision")
-                if row["self_collision"] else "two passes" if row["grid_passes"] else "one kernel per stage")
+        kind = ("with self-collision" if row["self_collision"]
+                else "two passes" if row["grid_passes"] else "one kernel per stage")
         series.setdefault((row["cloth"], kind), []).append((row["grid"] ** 2, row["ms_per_step"], row["floor_ms"]))
     for (cloth, kind), points in sorted(series.items()):
         points.sort()

@@ -4,7 +4,7 @@ The CPU forward solver's Provot kernel adds each correction and a count of 1 to 
 w: count). This kernel turns those sums into the order-independent mean (see kernels/provot.py). Masses that must
 not move (pinned ones) are never given a correction, so they keep ``count = 0``. The self-collision over its
 neighbour list takes the same means inside its own pass (kernels/self_collision.py); Provot's in a pass of their
-own, which measured faster than inside the scatter kernel (34 against 36 us per step at 50 x 50).
+own, which is cheaper than taking them inside the scatter kernel (docs/benchmarks.md).
 """
 
 import functools

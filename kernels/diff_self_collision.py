@@ -1,16 +1,16 @@
 """Self-collision in two passes for the differentiable path: candidate pairs, then pushes over the listed pairs.
 
 ``candidate_pairs_kernel`` queries the hash grid and lists, per mass, the other masses of its copy within a radius
-(``2 * thickness`` here; the reach and a skin for the CUDA list kept over steps, warpcloth/parallel_list.py), in the
-grid's query order, coincident masses included (they push each other once they part). It runs outside the tape:
-the neighbour search is not differentiated. ``pair_push_kernel`` then applies the pushes of kernels/self_collision.py over the listed pairs;
-the tape differentiates it, with the pair set held fixed. Summed in the same order as the one-pass kernel, the
-pushes are bitwise the same.
+(the reach, ``2 * thickness``, where warpcloth/diff/self_collision_pairs.py launches it), in the grid's query
+order, coincident masses included (they push each other once they part). It runs outside the tape: the neighbour
+search is not differentiated. ``pair_push_kernel`` then applies the pushes of kernels/self_collision.py over the
+listed pairs; the tape differentiates it, with the pair set held fixed. Over a hash grid of the same size the pairs
+come in ``self_collision_kernel``'s query order, so the pushes are bitwise the same as its.
 
 Each list holds at most ``max_pairs`` entries; ``found`` keeps the full count, so a caller sees an overflow and can
 rebuild with longer lists. The push loop has the static bound ``max_pairs`` (unrolled): its accumulators then need
-no loop-carried adjoint
-(the module's ``max_unroll`` is raised to ``max_pairs`` so that long lists are unrolled too).
+no loop-carried adjoint (the module's ``max_unroll`` is raised to ``max_pairs`` so that long lists are unrolled
+too).
 """
 
 
@@ -46,7 +46,7 @@ def candidate_pairs_kernel(dtype, max_pairs: int):
         p = x_in[tid]
         count = int(0)
         if pinned[tid - copy * n] == 0:  # pushes never move a pinned mass
-            # Same query as the one-pass kernel, so the pairs come in the same order.
+            # Same query as self_collision_kernel's, so the pairs come in the same order.
             query = wp.hash_grid_query(grid, x_query[tid], float(radius) * float(1.001) + float(1.0e-7))
             j = int(0)
             while wp.hash_grid_query_next(query, j):

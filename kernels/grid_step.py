@@ -108,9 +108,9 @@ def mass_of_thread_func(tile_rows: int, *, batched: bool):
 
 def is_differentiated(tile_rows: int, fast_math: bool) -> bool:
     """Whether a pass in this layout is ever differentiated: only the row-major exact form is (the differentiable
-    solver's), so the others compile no adjoint (half the compile time) and split their stencil into the interior
-    and the edges (``split`` in kernels/grid_mass.py; an adjoint of both forms would double the tape's code for no
-    gain)."""
+    solver's), so the others compile no adjoint (which shortens their compile: docs/gpu.md) and split their stencil
+    into the interior and the edges (``split`` in kernels/grid_mass.py; an adjoint of both forms would double the
+    tape's code for no gain)."""
     return tile_rows == 0 and not fast_math
 
 

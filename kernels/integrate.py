@@ -4,8 +4,7 @@ The CPU forward solver evaluates each spring once: ``spring_force_kernel`` adds 
 atomics (on the CPU the threads of a launch run one after the other, so the sums are deterministic there too), then
 ``verlet_update_kernel`` integrates. CUDA and the differentiable solver gather instead (kernels/grid_step.py): each
 mass evaluates the (up to twelve) springs it touches, so every spring is evaluated twice, without atomics. Once per
-spring halves the square roots and divisions (measured 70 us against 120 us per step at 50 x 50 on one CPU core;
-52 us now, see ``spring_force_kernel``).
+spring halves the square roots and divisions, which limit the spring pass on one CPU core (docs/benchmarks.md).
 
 The state carries the per-step displacement ``v = x - x_last`` instead of ``x_last``. CS184 writes
 ``x_new = x + (1 - d) * (x - x_last) + a * dt^2``; in float32 with positions near 1 both the difference
@@ -62,9 +61,9 @@ def hooke_func(dtype, branch_free: bool = False, reciprocal_root: bool = False):
 
     ``reciprocal_root``: the same force as d * (k - k * rest / |d|), from one reciprocal square root of |d|^2
     (clamped below at ``COINCIDENT_SQUARED_LENGTH``, so that coincident ends give d * finite = 0) where the exact
-    form takes a square root, a reciprocal and a select: 12 instructions a spring in the fast-math CUDA kernels
-    (SASS, sm_90) against 16, and one special-function op against two. Different rounding (a few ulp), no branch,
-    forward kernels only."""
+    form takes a square root, a reciprocal and a select: fewer instructions and special-function operations a
+    spring in the fast-math CUDA kernels (docs/gpu.md). Different rounding (a few ulp), no branch, forward kernels
+    only."""
     vec3 = vector_type(dtype)
     if reciprocal_root and dtype != wp.float32:
         raise ValueError(f"the reciprocal-root spring force is float32 only, got {dtype}")
@@ -112,9 +111,8 @@ def spring_force_kernel(dtype, structural: bool, shearing: bool, bending: bool):
     masses need again: the positions of (x - 1, y), (x - 2, y), (x - 1, y - 1) and (x, y - 1), each loaded once, and
     the forces on (x - 1, y) and (x - 2, y) so far. A mass's springs from its own row are all in once the thread is
     two masses past it; the rows after it, whose threads come later (the CPU runs a launch's threads one after the
-    other), only add to it. So it is stored then, not added, and ``force_out`` needs no clearing. 43 us against 54 us
-    per step for one load of each neighbour and one clearing pass (50 x 50, one CPU core). Integrating in the same
-    pass (two rows behind) was no faster, nor was taking the six square roots and divisions of a mass as vectors.
+    other), only add to it. So it is stored then, not added, and ``force_out`` needs no clearing: both the loads
+    carried along and the clearing pass saved make the pass cheaper (docs/benchmarks.md, with what else was tried).
     """
     vec3 = vector_type(dtype)
     on = tuple(d in enabled_directions(structural, shearing, bending) for d in range(6))
@@ -204,8 +202,8 @@ def spring_force_kernel(dtype, structural: bool, shearing: bool, bending: bool):
 def verlet_update_kernel(dtype, batched: bool, has_pins: bool = True):
     """Kernel of one Verlet step from accumulated spring forces (see :func:`spring_force_kernel`) plus gravity.
 
-    ``batched``: several copies, whose material is looked up per mass (a division a mass, 30% of this kernel);
-    ``has_pins``: without pins no pin flag is read.
+    ``batched``: several copies, whose material is looked up per mass (a division a mass, a large share of this
+    kernel: docs/benchmarks.md); ``has_pins``: without pins no pin flag is read.
     """
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)

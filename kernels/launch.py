@@ -1,10 +1,10 @@
 """Cheap repeated launches for the forward solver: one recorded ``wp.Launch`` per call site, replayed.
 
-``wp.launch`` packs and checks every argument on each call, about 10 us on the CPU, as long as a small kernel takes
-to run. A stage is called with the same arrays step after step (the simulator's state and scratch), so
-:class:`CachedLaunch` records the launch once (``record_cmd=True``) and replays it (about 2 us) until an argument
-changes. Replays are recorded by graph capture like plain launches. Not for the differentiable solver: the tape
-records only plain ``wp.launch`` calls.
+``wp.launch`` packs and checks every argument on each call, which on the CPU takes about as long as a small kernel
+takes to run (docs/benchmarks.md). A stage is called with the same arrays step after step (the simulator's state and
+scratch), so :class:`CachedLaunch` records the launch once (``record_cmd=True``) and replays it, at a fraction of
+that cost, until an argument changes. Replays are recorded by graph capture like plain launches. Not for the
+differentiable solver: the tape records only plain ``wp.launch`` calls.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ class CachedLaunch:
         self._launch = None
 
     def __call__(self, *args) -> None:
-        if args != self._args:  # a tuple comparison: identity first, in C (0.1 us against 1 us for a Python loop)
+        if args != self._args:  # a tuple comparison: identity first, in C, far cheaper than a Python loop
             self._launch = wp.launch(self.kernel, self.dim, inputs=list(args), device=self.device, record_cmd=True)
             self._args = args
         self._launch.launch()

@@ -14,8 +14,8 @@ The build sorts the masses into cells (a counting sort, in one launch) a little 
 half as wide along x, so that a pair within ``radius`` lies in cells at most one apart in y and z and two in x. Cells
 are dense along x (clamped to ``gx`` cells from the lowest mass, which keeps neighbours within two cells of each other)
 and hashed over (y, z) into ``cell_rows`` rows per copy, so the five cells x - 2 .. x + 2 of a row are one contiguous
-range of the sorted masses (half-width cells, and so ranges 2.5 rather than 3 radii long, take 17% of the candidates
-away on the crumpled selfCollision cloth; the ranges stay five). The sort also copies the positions into that order, so
+range of the sorted masses (half-width cells, and so ranges 2.5 rather than 3 radii long, take candidates away on
+the crumpled selfCollision cloth; the ranges stay five). The sort also copies the positions into that order, so
 that the candidate loop reads them one after the other, and the list kernel runs over the masses in that order, so that
 consecutive threads look at the same cells. Each mass looks only at the half of its neighbourhood that comes after its
 own cell (5 ranges, see ``half_shell_range``), so that each pair is found once; a last pass lays the pairs out as one
@@ -23,20 +23,11 @@ flat range per grid row (``flatten_list_kernel``). The hash gives the 3 x 3 rows
 farther apart may share one, which only adds candidates that the distance test drops (a mass that passes it lies in one
 of the 3 x 3 rows, so it is found in its own row's range and only there).
 
-Measured on the crumpled selfCollision cloth at 50 x 50 (one CPU core; 24 candidates and 4 pairs within the radius
-per mass with cells as wide as the radius, 20 candidates now, of which 3.7 within the radius, 2 of them stencil
-pairs): the list kernel took 350 us per build when each thread took a mass in index order and loaded each
-candidate's index, then its position, and 290 us with the sorted order. Builds on positions recorded from that
-scene, alternating with the previous form in one process (thread CPU time, medians): 451 us for the previous build
-(separate count, scan and fill launches, ``range()`` loops, ranges looked up between the candidate loops), 350 us
-now, of which the sort 60 to 95 us, the list about 270 (the five range lookups about 75, the candidate loops about
-100, listing the pairs found about 100) and the flat layout about 20. Tried and dropped: cutting each range to the cells
-within the exact reach of the mass (4.6 rows instead of 5 and 25% fewer candidates) made the list slower, the
-square root and rounding on each range's critical path costing more than the candidates saved; cells half as wide
-in y and z (5 x 5 rows, 13 ranges instead of 5) would trade 30% of the candidates (about 30 us) for 8 more range
-lookups (about 15 us each), and the hashed rows would need 4 times the buckets (and the scan) to keep the masses of
-other rows out of the ranges (18 to 23 candidates per mass with today's 128 rows); one thread for the whole list was
-no faster. The flat cloth (the scene's start) builds in 170 us measured the same way (214 us before).
+The list kernel takes most of a build: its range lookups, its candidate loops and the listing of the pairs found.
+Cutting each range to the cells within the exact reach of a mass puts a square root and a rounding on each range's
+critical path, which costs more than the candidates it saves; cells half as wide in y and z would need more range
+lookups, and more hashed rows to keep other rows' masses out of the ranges, than their fewer candidates save.
+docs/benchmarks.md gives a build's parts and the forms that were tried and dropped.
 
 The sort keeps the lower bound its cells are counted from, so that the self-collision can find a position's cell
 in the build (``cell_func``): the masses the staleness check exempts from the list's bound look up their pairs there.
@@ -142,7 +133,7 @@ def sort_cells_kernel(dtype):
     keeps its displacement per step v, h at most ``lead`` and small enough that no two masses move farther than
     ``spread_limit`` apart on the way (h * 2 max |v - c_v| <= spread_limit, c_v: the centre of the box of the v).
     The pairs listed are then those near each other halfway through the list's life rather than at its start,
-    which a cloth whose parts move apart or together steadily keeps longer (selfCollision: 198 builds -> 139). With
+    which a cloth whose parts move apart or together steadily keeps longer (docs/benchmarks.md: fewer builds). With
     ``spread_limit`` below the skin, the list still holds every pair within reach now (``|x_built_i - x_built_j|
     <= |x_i - x_j| + h |v_i - v_j|``). ``centre_out[0]``, ``[1]``: the box centres of the displacements from the
     build that the staleness check would have seen now and a step before, were the cloth moving at c_v (see
@@ -153,8 +144,8 @@ def sort_cells_kernel(dtype):
     :func:`build_list_kernel`. ``count`` (one entry per bucket) must be zero on entry
     and is left so: the scan clears it as it goes. Within a bucket the masses keep their index order;
     ``cell_start_out[b]`` is the first sorted mass of bucket b (its last entry: the number of masses). One thread
-    and while loops: a ``range()`` loop over an array took several times as long here (a 16k-entry scan: 39 us
-    against 6, and 14 us for ``wp.utils.array_scan``), and each launch or array operation avoided saves about 3 us.
+    and while loops: a ``range()`` loop over an array takes several times as long here, ``wp.utils.array_scan``
+    too, and each launch or array operation avoided saves its fixed cost on the CPU (docs/benchmarks.md).
     """
     vec3 = vector_type(dtype)
     cell_of = cell_func(dtype)
@@ -306,7 +297,8 @@ def build_list_kernel(dtype, capacity: int, found_capacity: int = FOUND_CAPACITY
         c = cell[i]
         r2 = radius * radius
         # Without branches in the candidate loop: in a crumpled cloth a candidate is within the radius too often
-        # and too irregularly for a branch to be predicted (measured 1.4x faster there, the same on a flat cloth).
+        # and too irregularly for a branch to be predicted (faster there, and no slower on a flat cloth:
+        # docs/benchmarks.md).
         # Each candidate is written to the next free slot, which only the ones within the radius take (once the
         # slots are full, candidates go to a spare slot and the count tells that they overflowed). All five ranges
         # are looked up before the first loop, so that their loads overlap rather than each waiting for the

@@ -9,8 +9,8 @@ tests measure how far it stays. All springs are constrained, enabled or not, as 
 Two forms, as for the spring forces (see kernels/integrate.py): ``grid_provot_kernel`` (kernels/grid_step.py)
 gathers per mass (CUDA and the differentiable solver); the CPU forward solver visits each spring once with
 ``provot_scatter_kernel``, adds its corrections and counts to both ends, and applies the means with
-kernels/accumulate.py (47 us against 100 us per step at 50 x 50 on one CPU core when it was first written; 32 us
-now).
+kernels/accumulate.py: on one CPU core that costs less than the gather, which evaluates every spring twice
+(docs/benchmarks.md).
 """
 
 
@@ -46,8 +46,8 @@ def provot_scatter_kernel(dtype, has_pins: bool = True):
     :func:`~kernels.integrate.spring_force_kernel`, a thread carries along its row the positions the next masses
     read again, and reads each mass's six rest lengths as one vector. Nothing has been added to a mass when the
     thread reaches it (its springs are anchored at it or at later masses, and the CPU runs a launch's threads one
-    after the other), so its own corrections are stored, not added, and ``acc_out`` needs no clearing (28 us
-    against 36 us per step at 50 x 50 on one CPU core). ``has_pins``: without pins no pin flag is read.
+    after the other), so its own corrections are stored, not added, and ``acc_out`` needs no clearing, which saves
+    a clearing pass (docs/benchmarks.md). ``has_pins``: without pins no pin flag is read.
     """
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)

@@ -157,9 +157,8 @@ def near_func(dtype):
     """``near(p, q, reach)``: whether q may be within reach of p (1.01: a margin for the rounding of |p - q|).
 
     The pair passes test this first, before a pair's push and fast flags: most of the pairs they look at are out of
-    reach (on the crumpled selfCollision cloth 1 in 8 listed pairs and 1 in 60 grid neighbours are in), and a
-    branch on it alone, with the pair's other loads behind it, took 15% off the listed pass (42 -> 35 us a step at
-    50 x 50), which the same test inside ``push`` did not.
+    reach, and a branch on it alone, with the pair's other loads behind it, makes the listed pass cheaper, which the
+    same test inside ``push`` does not (docs/benchmarks.md).
     """
     vec3 = vector_type(dtype)
 
@@ -207,13 +206,12 @@ def listed_self_collision_kernel(dtype, capacity: int, *, plane: bool = False, s
     before (the CPU runs a launch's threads one after the other). So the next row's thread moves the row, in its
     loop over the grid neighbours (the copy's last row moves itself at the end), and clears its entries of ``acc``
     for the next call: one launch instead of zeroing, scattering and applying the means in three, and no loop of
-    its own for the means (1-3 us a step at 50 x 50). The row's pairs are one flat range rather than a list per
-    mass, which spares a loop exit per mass (measured 38 us against 45 us per step on the crumpled selfCollision
-    cloth at 50 x 50, one CPU core).
+    its own for the means. The row's pairs are one flat range rather than a list per mass, which spares a loop exit
+    per mass (docs/benchmarks.md gives what each of these saves).
 
     ``plane``, ``sphere``: the colliders that follow the self-collision in CS184's step are resolved in the same
-    pass, as each row is moved (``x_last``: the positions before the step); their own launch and pass over the
-    masses cost 10-15 us per step at 50 x 50. ``has_pins``: without pins no pin flag is read.
+    pass, as each row is moved (``x_last``: the positions before the step), which spares their own launch and pass
+    over the masses. ``has_pins``: without pins no pin flag is read.
     """
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)
@@ -349,12 +347,9 @@ def stale_list_kernel(dtype, fast_capacity: int):
     c is the box's centre extrapolated from the last two checks (the box of this check is only known at its end;
     a build sets them as for a cloth moving at its displacements' centre, see ``sort_cells_kernel``), which keeps a
     cloth that falls or slides as a whole from spoiling the second bound. Otherwise the list is stale and F empty
-    (the list is rebuilt). On the selfCollision scene (2700 steps after its first frame, float32) the list is
-    rebuilt 325 times with F always empty (the two largest r_i alone; twice the largest |d_i| did 372), 253, 238,
-    216 and 197 times with room for 16, 32, 64 and 128 masses in F (on sphere 202, 170, 162, 151, 140; on pinned2,
-    whose cloth swings about its pins as a whole, 180 to 171), and 139 with 128 and builds that look ahead
-    (kernels/neighbour_list.py; sphere 94, pinned2 111). This loop costs about 0.3 us more than with the two
-    largest r_i alone (4.4 us at 50 x 50, taking two masses a round).
+    (the list is rebuilt). Room in F spares rebuilds (builds that look ahead, kernels/neighbour_list.py, spare
+    more), and the check costs little more than the bound of the two largest r_i alone (docs/benchmarks.md gives
+    the rebuild counts and the check's cost).
 
     ``fast``: F's masses (``fast_count`` of them), kept from the last check, whose flags ``is_fast`` (1 in F)
     are cleared first; ``centre[2]``: this check's c.
@@ -402,8 +397,8 @@ def stale_list_kernel(dtype, fast_capacity: int):
         least_at = int(0)
         count = int(0)
         # Two masses a round, each into its own box and largest r^2 (merged after the loop): each minimum and maximum
-        # waits for the one before it, and two chains of them overlap (6.8 -> 4.4 us at 50 x 50). F keeps the
-        # masses' index order.
+        # waits for the one before it, and two chains of them overlap (docs/benchmarks.md). F keeps the masses'
+        # index order.
         lo2 = lo
         hi2 = hi
         slow2 = dtype(0.0)
@@ -472,9 +467,8 @@ def fast_pairs_kernel(dtype, *, has_pins: bool = True):
     |(p_i - c) - x_built_j| <= |p_i - p_j| + |d_j - c| < reach + skin, within the build's radius, so x_built_j lies
     in the 3 x 3 rows around the cell of (p_i - c) and within two (half-width) cells of it along x
     (kernels/neighbour_list.py; clamping x to the grid keeps that). The stencil pairs (x + 1, y), (x, y + 1) are
-    left to the row kernel, as for the other masses. About 0.15 us per mass in F on the crumpled selfCollision cloth
-    (13 us for 94, the pairs of F among themselves included; 19 us before the distance test came first in each
-    pair), 0.2 us with F empty.
+    left to the row kernel, as for the other masses. Each pair tests its distance first, as in the listed pass
+    (:func:`near_func`); the kernel's cost per mass in F is in docs/benchmarks.md.
     """
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)

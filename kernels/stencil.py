@@ -73,7 +73,7 @@ def box_funcs(dtype):
     """``(lower, upper)``: the componentwise minimum and maximum of two vectors, for growing a bounding box.
 
     By comparison, from +-inf: a NaN coordinate is skipped, as with ``wp.min`` and ``wp.max``, which also sort out
-    NaNs and cost twice as much in the CPU's box loops.
+    NaNs and cost more in the CPU's box loops (docs/benchmarks.md).
     """
     vec3 = vector_type(dtype)
 

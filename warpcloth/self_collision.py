@@ -88,7 +88,7 @@ class HashGridStage:
     """``run(material, last, src, dst)``: self-collision through a ``wp.HashGrid`` built every step (CUDA).
 
     The grid wraps around every ``cells`` cells, so it must span the cloth: with too few, distant parts of a large
-    cloth share cells (at 1024 x 1024, 48 cells gave about 120 times the candidates). Its cells along each axis:
+    cloth share cells, and every query reads their masses too (docs/gpu.md). Its cells along each axis:
     :func:`hash_grid_cells`, or ``cells_cap`` in place of the rule's cap.
     """
 
@@ -198,7 +198,7 @@ class NeighbourList:
         self.builds += 1
         lead = self.lead if v is not None else self.dtype(0.0)
         # Three launches: the sort also keeps x_built and the check's centres and clears neighbour_count (each
-        # launch or array operation saved is about 3 us).
+        # launch or array operation saved is a fixed cost on the CPU: docs/benchmarks.md).
         self._sort(self.n, self.gx, self.cell_rows, self.inv_width, lead, self.spread_limit, x,
                    self._no_motion if v is None else v, self.count, self.bucket, self.x_built, self.lo, self.centre,
                    self.cell, self.cell_start, self.cell_sorted, self.x_sorted, self.neighbour_count)

@@ -25,7 +25,8 @@ class Simulator:
         device: ``"cpu"`` or a CUDA device such as ``"cuda:0"``.
         precision: ``"float32"`` (default) or ``"float64"``.
         graph: replay each frame's substeps as a captured graph (``wp.ScopedCapture``), which removes the
-            per-launch overhead (20-45 us per step on the CPU at 50 x 50). ``None`` (the default) captures.
+            per-launch overhead (on the CPU a large share of a small step: docs/benchmarks.md). ``None`` (the
+            default) captures.
         variants: simulate K copies of the cloth with different materials in the same launches, e.g.
             ``{"ks": [500, 5000, 50000]}``; keys among ``ks``, ``density``, ``damping`` (percent, as in the scene),
             ``sphere_friction``, ``plane_friction``; each a list of K values (a key left out keeps the scene's).

@@ -45,10 +45,10 @@ def stable_timestep(scene: Scene) -> float:
     one mass (offset r, unit direction n, scale s = 1, or 0.2 for bending). Adding springs only stiffens a
     system, so a finite or pinned grid is never stiffer than the infinite one. For CS184's square grid with all
     springs, ``c = 8`` (the wave of period two cells along one axis: structural 4 ks, shearing 4 ks, bending 0).
-    Measured on pinned2 for ks 1e2 to 1e6 (benchmarks/stability.py, docs/stability.md), runs stay stable up to 1.00
-    to 1.11 times this limit and blow up just beyond; the earlier Gershgorin bound over one mass's springs was 1.48x
-    too small. Tension in a stretched cloth adds a little stiffness that the limit at rest leaves out, so callers
-    keep a margin (``warpcloth.apps.accuracy.sweep.choose_substeps`` uses 90%). Returns ``inf`` for a cloth with no spring or
+    On pinned2, for ks 1e2 to 1e6, runs stay stable up to just beyond this limit and blow up past it, while a
+    Gershgorin bound over one mass's springs is well below it (benchmarks/stability.py, docs/stability.md). Tension
+    in a stretched cloth adds a little stiffness that the limit at rest leaves out, so callers keep a margin
+    (``warpcloth.apps.accuracy.sweep.choose_substeps`` uses 90%). Returns ``inf`` for a cloth with no spring or
     ks = 0.
     """
     c = scene.cloth

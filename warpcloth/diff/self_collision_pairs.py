@@ -45,7 +45,8 @@ class PairStage:
         self._inv_substeps = self._dtype(1.0 / scene.simulation.simulation_steps)
         reach = 2.0 * scene.cloth.thickness
         self._reach = self._dtype(reach)
-        # Cells twice the reach wide, as the one-pass stage: same grid, same query order, same sums.
+        # Cells twice the reach wide, as in the forward CUDA stage (warpcloth/self_collision.py): the same query, and
+        # over a grid of the same size the same order and the same sums.
         self._grid = wp.HashGrid(48, 48, 48, device=self._device)
         self._grid.reserve(self._dim)
         self._cell = 2.0 * reach
