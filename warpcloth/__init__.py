@@ -8,8 +8,8 @@ mount_top_level_packages()
 
 from . import _quiet  # noqa: F401  importing it quiets Warp unless WARPCLOTH_WARP_LOG=1 (see _quiet.py)
 from .diff import FitResult, fit, loss_and_grad
-from .scene import Cloth, Plane, Scene, SceneError, SimulationSettings, Sphere, load_scene, parse_scene
 from .options import SolverOptions
+from .scene import Cloth, Plane, Scene, SceneError, SimulationSettings, Sphere, load_scene, parse_scene
 from .simulator import Simulator
 from .stability import DivergenceError, PrecisionError, scene_warnings, stable_timestep
 

@@ -1,7 +1,9 @@
 """The ``warpcloth`` command line: simulate, render, study, fit and bench.
 
-Exit codes: 0 success; 2 bad input (scene file, arguments, settings float32 cannot represent); 3 the simulation
-diverged. Errors are one message on stderr, never a traceback, and no output file is left half-written.
+Exit codes: 0 success; 2 bad input (scene file, arguments, a device that is not there, settings float32 cannot
+represent); 3 the simulation diverged. Errors are one message on stderr, never a traceback, and no output file is
+left half-written. Results go to stdout; notes (kernel compilation, --substeps auto, warnings) to stderr. Warp's own
+log is off unless ``WARPCLOTH_WARP_LOG=1`` (see :mod:`warpcloth._quiet`).
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ import os
 import re
 import sys
 import time
+
+from .._quiet import WARP_LOG_ENV
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
@@ -264,7 +268,9 @@ def _optional_commands(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="warpcloth", description="A differentiable CS184 cloth simulator on NVIDIA Warp.")
+    parser = _Parser(prog="warpcloth", description="A differentiable CS184 cloth simulator on NVIDIA Warp.",
+                     epilog="Warp's own log (its banner, a line per kernel module, the CUDA-driver warning) is off; "
+                            f"set {WARP_LOG_ENV}=1 to see it.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     _add_simulate(sub)
