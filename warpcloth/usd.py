@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 
 import numpy as np
 
+from .atomic import atomic_output
 from .geometry import plane_square, vertex_normals
 from .model import grid_triangles, grid_uvs
 from .scene import Scene, SceneError, parse_scene
@@ -51,9 +51,7 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
     if not np.isfinite(traj).all():
         raise ValueError("trajectory holds non-finite positions; refusing to write them")
 
-    fd, tmp = tempfile.mkstemp(suffix=ext, prefix=".tmp-", dir=os.path.dirname(os.path.abspath(path)))
-    os.close(fd)
-    try:
+    with atomic_output(path) as tmp:
         layer_format = "usda" if ext == ".usda" else "usdc"
         stage = Usd.Stage.CreateInMemory()
         UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
@@ -105,14 +103,6 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
             data[f"warpcloth:{key}"] = value if isinstance(value, (str, int, float, bool)) else json.dumps(value)
         stage.GetRootLayer().customLayerData = data
         stage.GetRootLayer().Export(tmp, args={"format": layer_format})
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; give it the permissions of a normal file
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 @dataclass(frozen=True)

@@ -148,10 +148,13 @@ def save_png(path: str | os.PathLike, image: np.ndarray) -> None:
     """Writes an (H, W, 3) uint8 image as PNG, creating the folder if needed."""
     from PIL import Image
 
+    from ...atomic import atomic_output
+
     folder = os.path.dirname(os.fspath(path))
     if folder:
         os.makedirs(folder, exist_ok=True)
-    Image.fromarray(np.asarray(image, dtype=np.uint8)).save(path)
+    with atomic_output(path) as tmp:
+        Image.fromarray(np.asarray(image, dtype=np.uint8)).save(tmp, format="PNG")
 
 
 def _draw(
