@@ -40,6 +40,29 @@ def sphere_contact_func(dtype):
 
 
 @functools.cache
+def sphere_hold_func(dtype):
+    """``hold(p, origin, radius) -> p``: a position inside the sphere moved radially onto its surface, else ``p``.
+
+    What keeps the sphere's inside empty at the end of a step: Provot runs after the sphere's contact (CS184's
+    order), and at a fast impact the masses stopped on the sphere are pulled back into it by their falling
+    neighbours faster than one Provot pass per substep limits the stretch (CS184's own step lets them through).
+    Applied to Provot's result, it changes nothing where Provot leaves the sphere empty, so slow contacts are
+    CS184's; no friction is taken here, as the contact of this step already took it.
+    """
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def hold(p: vec3, origin: vec3, radius: dtype):
+        offset = p - origin
+        dist = wp.length(offset)
+        if dist < radius and dist > dtype(0.0):
+            return origin + offset * (radius / dist)
+        return p
+
+    return hold
+
+
+@functools.cache
 def plane_contact_func(dtype):
     """``contact(p, v, last, point, normal, offset, keep) -> (x, v)``: CS184's plane response of one free mass.
 

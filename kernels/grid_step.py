@@ -167,8 +167,9 @@ def grid_verlet_kernel(dtype, directions: tuple[int, ...], *, uniform_rest: bool
 
 @functools.cache
 def grid_provot_kernel(dtype, *, uniform_rest: bool, has_pins: bool, batched: bool = True, tile_rows: int = 0,
-                       fast_math: bool = False, v_in_place: bool = False):
-    """Kernel: Provot's constraint on every spring (enabled or not), each free mass moved by the mean correction.
+                       fast_math: bool = False, v_in_place: bool = False, sphere: bool = False):
+    """Kernel: Provot's constraint on every spring (enabled or not), each free mass moved by the mean correction,
+    then, with ``sphere``, onto the sphere if it is inside.
 
     Arguments as for :func:`grid_verlet_kernel`; ``v_in_place``: launched with ``v_out`` the same array as
     ``v_in``, which it updates only where a mass is corrected (never on a tape, which keeps each state).
@@ -177,7 +178,7 @@ def grid_provot_kernel(dtype, *, uniform_rest: bool, has_pins: bool, batched: bo
     mass_of = mass_of_thread_func(tile_rows, batched=batched)
     adjoint = is_differentiated(tile_rows, fast_math) and not v_in_place
     provot_mass = provot_mass_func(dtype, uniform_rest=uniform_rest, has_pins=has_pins, split=not adjoint,
-                                   v_in_place=v_in_place)
+                                   v_in_place=v_in_place, sphere=sphere)
 
     @wp.kernel(module="unique", module_options={"fast_math": fast_math, "enable_backward": adjoint})
     def grid_provot(
@@ -186,6 +187,7 @@ def grid_provot_kernel(dtype, *, uniform_rest: bool, has_pins: bool, batched: bo
         rest_length: wp.array2d(dtype=dtype),
         rest_uniform: vec6(dtype),
         pinned: wp.array(dtype=wp.int32),
+        colliders: colliders_struct(dtype),
         # State in:
         x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
@@ -198,6 +200,6 @@ def grid_provot_kernel(dtype, *, uniform_rest: bool, has_pins: bool, batched: bo
             if px >= grid.nw or py >= grid.nh:
                 return
         provot_mass(x_in, copy * grid.nw * grid.nh + py * grid.nw + px, px, py, grid.nw, grid.nh, rest_length,
-                    rest_uniform, pinned, v_in, x_out, v_out)
+                    rest_uniform, pinned, colliders, v_in, x_out, v_out)
 
     return grid_provot

@@ -7,7 +7,7 @@ import functools
 
 import warp as wp
 
-from .collide import colliders_struct
+from .collide import colliders_struct, sphere_hold_func
 from .grid_mass import advance_func, position_func, provot_mean_func, state_access_funcs, vec6
 from .stencil import pinned_func, vector_type
 
@@ -46,28 +46,34 @@ def verlet_mass_func(dtype, directions: tuple[int, ...], *, uniform_rest: bool, 
 
 
 @functools.cache
-def provot_mass_func(dtype, *, uniform_rest: bool, has_pins: bool, split: bool, v_in_place: bool = False):
-    """``provot_mass(xs, m, px, py, nw, nh, rest_length, rest_uniform, pinned, v_in, x_out, v_out)``: the Provot
-    pass at mass (px, py), state index ``m`` (``split`` as in :func:`verlet_mass_func`): x and v corrected by the
-    mean correction of its over-stretched springs (none for a pinned mass).
+def provot_mass_func(dtype, *, uniform_rest: bool, has_pins: bool, split: bool, v_in_place: bool = False,
+                     sphere: bool = False):
+    """``provot_mass(xs, m, px, py, nw, nh, rest_length, rest_uniform, pinned, colliders, v_in, x_out, v_out)``: the
+    Provot pass at mass (px, py), state index ``m`` (``split`` as in :func:`verlet_mass_func`): x and v corrected by
+    the mean correction of its over-stretched springs (none for a pinned mass); ``sphere``: then moved onto the
+    sphere if the correction left it inside (kernels/collide.py ``sphere_hold_func``).
 
     ``v_in_place``: ``v_out`` is ``v_in``, and only a corrected mass's v is read and written (a mass's v is its
     own: no neighbour reads it); most masses need no correction, so the pass mostly moves x alone."""
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
     provot_mean = provot_mean_func(dtype, uniform_rest=uniform_rest, has_pins=has_pins, split=split, direct=split)
+    hold = sphere_hold_func(dtype)
     position = position_func(dtype, direct=split)
     read, write = state_access_funcs(dtype, direct=split)
 
     @wp.func
     def provot_mass(xs: wp.array(dtype=vec3), m: int, px: int, py: int, nw: int, nh: int,
                     rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32),
-                    v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
+                    colliders: colliders_struct(dtype), v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3),
+                    v_out: wp.array(dtype=vec3)):
         i = py * nw + px
         x = position(xs, m)
         delta = vec3(dtype(0.0))
         if is_pinned(pinned, i) == 0:
             delta = provot_mean(xs, m, x, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+            if wp.static(sphere):
+                delta = hold(x + delta, colliders.sphere_origin, colliders.sphere_radius) - x
         write(x_out, m, x + delta)
         if wp.static(v_in_place):
             if delta[0] != dtype(0.0) or delta[1] != dtype(0.0) or delta[2] != dtype(0.0):

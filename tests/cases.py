@@ -192,8 +192,9 @@ def oracle_stage(scene: Scene, stage: str, last: np.ndarray, x: np.ndarray, v: n
         return oracle.collide_plane(scene, x, last)
     if stage == "sphere":
         return oracle.collide_sphere(scene, x, last)
-    if stage == "provot":
-        return oracle.provot(scene, x, springs)
+    if stage == "provot":  # where the scene has a sphere, Provot's pass also keeps its inside empty
+        x = oracle.provot(scene, x, springs)
+        return oracle.hold_outside_sphere(scene, x) if scene.sphere is not None else x
     raise KeyError(stage)
 
 
@@ -212,6 +213,9 @@ def f32_reliable(scene: Scene, stage: str, last: np.ndarray, x: np.ndarray) -> n
         length = np.linalg.norm(x[b] - x[a], axis=1)
         bad = np.abs(length - oracle.PROVOT_MAX_STRETCH * rest) < band
         near[a[bad]] = near[b[bad]] = True
+        if scene.sphere is not None:  # the sphere's hold after the corrections
+            after = oracle.provot(scene, x, springs_of(scene))
+            near |= np.abs(np.linalg.norm(after - np.asarray(scene.sphere.origin), axis=1) - scene.sphere.radius) < band
     elif stage == "self_collision":
         reach = 2.0 * scene.cloth.thickness
         lo, hi = (reach - band) ** 2, (reach + band) ** 2

@@ -189,6 +189,19 @@ def provot(scene, x, springs) -> np.ndarray:
     return out
 
 
+def hold_outside_sphere(scene, x) -> np.ndarray:
+    """Free masses inside the sphere moved radially onto it (no friction): what keeps Provot, which runs after the
+    contact, from pulling masses into the sphere."""
+    s = scene.sphere
+    o = np.asarray(s.origin, dtype=np.float64)
+    d = x - o
+    dist = np.linalg.norm(d, axis=1)
+    hit = ~_pinned_mask(scene) & (dist < s.radius) & (dist > 0)
+    out = x.copy()
+    out[hit] = (o + s.radius * _unit(d, dist))[hit]
+    return out
+
+
 def step(scene, x, x_last, springs):
     """One substep; returns (new positions, new last positions = the pre-step positions)."""
     x_new = verlet(scene, x, x_last, spring_forces(scene, x, springs))
@@ -198,6 +211,8 @@ def step(scene, x, x_last, springs):
     if scene.sphere is not None:
         x_new = collide_sphere(scene, x_new, x)
     x_new = provot(scene, x_new, springs)
+    if scene.sphere is not None:
+        x_new = hold_outside_sphere(scene, x_new)
     return x_new, x
 
 

@@ -9,7 +9,6 @@ that the stability limits are CS184's while a step costs a tenth; the 200 x 200 
 scene refined, for a few frames.
 """
 
-import re
 from pathlib import Path
 
 import numpy as np
@@ -197,8 +196,7 @@ def test_fast_drop_onto_the_plane_does_not_tunnel(precision, device):
 def test_fast_drop_onto_the_sphere_drapes_without_passing_through():
     # Stable: no damping, 10 g, the sphere 20 units below: impact at 64 units/s, 0.024 units per substep (1/8 of
     # the radius). No mass crosses the sphere's interior (down through its centre's height while within 0.9 r of
-    # its vertical axis), and the cloth rests on it: every mass outside the sphere to within 1% of r. (Warned all
-    # the same: 0.35 spacings per substep is beyond the 0.3 that scene_warnings promises to hold.)
+    # its vertical axis), and the cloth rests on it: every mass outside the sphere to within 1% of r.
     sc = edit(small("sphere", damping=0.0), sphere={"origin": [0.5, -20.0, 0.5]},
               simulation={"gravity": [0.0, -98.0, 0.0]})
     crossed = _masses_crossing_sphere(sc, seconds=0.85)
@@ -207,27 +205,36 @@ def test_fast_drop_onto_the_sphere_drapes_without_passing_through():
     assert crossed["held"]  # the masses over the sphere rest on it
 
 
-@pytest.mark.parametrize("g, seconds", [(300.0, 0.6), (980.0, 0.4)])
-def test_faster_drop_onto_the_sphere_is_warned_and_holds_at_the_substeps_asked(g, seconds):
-    # Warned, then stable. At 30 g (0.041 units per substep at impact: 1/5 of r, 0.62 grid spacings) and 100 g
-    # (0.075: 0.37 r, 1.1 spacings) the cloth falls through the sphere at 30 substeps: 12 masses cross it (CS184's
-    # own sequential step: 18 and 16). No mass passes the centre and none jumps the sphere in one substep; the
-    # masses stopped on it are pulled in by the falling cloth faster than one Provot pass per substep holds the
-    # stretch (up to 3x), so the sphere test, discrete or swept, is not where it fails. Said up front, with the
-    # substeps that keep the impact within 0.3 spacing and 0.1 r per substep (63 and 113): at those no mass crosses
-    # the sphere and the cloth ends on it (at 100 g wrapped round it, so no check that it sits on top).
-    sc = edit(small("sphere", damping=0.0), sphere={"origin": [0.5, -20.0, 0.5]},
-              simulation={"gravity": [0.0, -g, 0.0]})
-    warned = [w for w in scene_warnings(sc) if "too fast for the sphere" in w]
-    assert len(warned) == 1
-    substeps = int(re.search(r"Use at least (\d+) substeps per frame", warned[0]).group(1))
-    sc = sc.with_simulation(simulation_steps=substeps)
-    assert not any("too fast for the sphere" in w for w in scene_warnings(sc))
-    crossed = _masses_crossing_sphere(sc, seconds=seconds)
-    assert crossed["count"] == 0
-    assert crossed["final_min_distance"] > 0.99 * sc.sphere.radius
-    if g == 300.0:
-        assert crossed["held"]
+@pytest.mark.parametrize("speed", [30.0, 100.0])
+def test_drop_onto_the_sphere_at_speed_never_enters_it(speed, device):
+    # Stable at CS184's 30 substeps: no damping, the sphere 20 units below, gravity chosen so that the cloth hits
+    # it at 30 and at 100 units/s (0.011 and 0.037 units per substep: 0.17 and 0.56 grid spacings, 0.06 and 0.19
+    # of r). The masses stopped on the sphere are pulled back into it by their falling neighbours faster than one
+    # Provot pass per substep holds the stretch, so the contact alone lets them in (at 100 units/s 12
+    # crossings of the sphere and a mass within 0.70 r of its centre); the Provot pass's hold keeps every free mass
+    # outside at every substep, in float32 to within its rounding. Through 0.1 s after the impact: at 100 units/s
+    # the cloth, undamped, then wraps the sphere and slides off it.
+    base = small("sphere", damping=0.0)
+    o, r = np.array([0.5, -20.0, 0.5]), base.sphere.radius
+    fall = 1.0 - (o[1] + r)  # the cloth starts at height 1
+    g = speed * speed / (2.0 * fall)
+    sc = edit(base, sphere={"origin": o.tolist()}, simulation={"gravity": [0.0, -g, 0.0]})
+    assert sc.simulation.simulation_steps == 30
+    sim = Simulator(sc, graph=False, device=device)
+    free = np.ones(sc.cloth.num_points, dtype=bool)
+    free[list(sc.cloth.pinned_indices)] = False
+    prev, nearest, crossed = sim.positions, np.inf, 0
+    for _ in range(int((speed / g + 0.1) / sc.simulation.dt)):
+        sim.step()
+        x = sim.positions
+        nearest = min(nearest, float(np.linalg.norm(x[free] - o, axis=1).min()))
+        axis_distance = np.linalg.norm((x - o)[:, [0, 2]], axis=1)
+        crossed += int(((prev[:, 1] > o[1]) & (x[:, 1] <= o[1]) & (axis_distance < 0.9 * r)).sum())
+        prev = x
+    assert np.isfinite(x).all()
+    assert crossed == 0
+    assert nearest > (1.0 - 1e-4) * r
+    assert nearest < 1.001 * r  # and the cloth did reach the sphere
 
 
 @pytest.mark.parametrize("substeps", [30, 240])

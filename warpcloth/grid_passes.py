@@ -68,8 +68,10 @@ class GridPasses:
                                sphere=collide and s.sphere is not None, **specialise),
             dim, dev, block_dim=TILE)
         # A kernel is compiled at its first launch: a layout builds both forms but compiles only the one it runs.
-        self._provot = PlainLaunch(grid_provot_kernel(dtype, **specialise), dim, dev, block_dim=TILE)
-        self._provot_in_place = PlainLaunch(grid_provot_kernel(dtype, v_in_place=True, **specialise), dim, dev,
+        # The Provot pass keeps the sphere's inside empty (kernels/collide.py sphere_hold_func).
+        holds = dict(specialise, sphere=s.sphere is not None)
+        self._provot = PlainLaunch(grid_provot_kernel(dtype, **holds), dim, dev, block_dim=TILE)
+        self._provot_in_place = PlainLaunch(grid_provot_kernel(dtype, v_in_place=True, **holds), dim, dev,
                                             block_dim=TILE)
         self._dt = dtype(s.simulation.dt)
         if self.fused:
@@ -85,7 +87,7 @@ class GridPasses:
 
     def run_provot(self, mat, last, src, dst) -> None:
         m = self.model
-        self._provot(self._grid, m.rest_length, self.rest_uniform, m.pinned, src.x, src.v, dst.x, dst.v)
+        self._provot(self._grid, m.rest_length, self.rest_uniform, m.pinned, m.colliders, src.x, src.v, dst.x, dst.v)
 
     def run_fused(self, mat, last, src, dst) -> None:
         """Both passes: the Verlet pass writes its positions to a buffer of its own and v to ``dst``, which the
@@ -93,5 +95,5 @@ class GridPasses:
         pass reads only the new positions."""
         m = self.model
         self._verlet(*self._verlet_arguments(mat), src.x, src.v, self._new_x, dst.v)
-        self._provot_in_place(self._grid, m.rest_length, self.rest_uniform, m.pinned, self._new_x, dst.v, dst.x,
-                              dst.v)
+        self._provot_in_place(self._grid, m.rest_length, self.rest_uniform, m.pinned, m.colliders, self._new_x, dst.v,
+                              dst.x, dst.v)

@@ -277,13 +277,14 @@ class Solver:
             passes += self._collider_passes(CachedLaunch, batched)
 
         corrections = CachedLaunch(provot_scatter_kernel(dt, has_pins=m.has_pins), self.copies * g.nh, dev)
-        apply_mean = CachedLaunch(apply_mean_kernel(dt), dim, dev)
+        # The mean of the corrections, then the sphere's inside kept empty (kernels/collide.py sphere_hold_func).
+        apply_mean = CachedLaunch(apply_mean_kernel(dt, sphere=s.sphere is not None, has_pins=m.has_pins), dim, dev)
         acc = wp.empty(dim, dtype=wp.types.vector(4, dt), device=dev)  # written whole by each launch
         one = dt(1.0)
 
         def run_provot(mat: Material, last: State, src: State, dst: State) -> None:
             corrections(g.nw, g.nh, rest_rows, m.pinned, src.x, acc)
-            apply_mean(one, acc, src.x, src.v, dst.x, dst.v)
+            apply_mean(one, n, m.pinned, m.colliders, acc, src.x, src.v, dst.x, dst.v)
 
         passes.append(Pass(("provot",), run_provot))
         return passes
