@@ -69,11 +69,11 @@ def stage_was_active(name: str, scene: Scene, objective: Objective) -> bool:
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_rollout_gradient_matches_finite_differences(name):
+def test_rollout_gradient_matches_finite_differences(name, device):
     frames, params = CASES[name]
     scene = small(name)
-    target = warpcloth.Simulator(other_material(scene, params), precision="float64").rollout(frames)
-    objective = Objective(scene, target, params, frames=frames, precision="float64")
+    target = warpcloth.Simulator(other_material(scene, params), precision="float64", device=device).rollout(frames)
+    objective = Objective(scene, target, params, frames=frames, precision="float64", device=device)
     checks = finite_difference_check(objective, rel_steps=(1e-5, 1e-6, 1e-7))
     assert stage_was_active(name, scene, objective)
     for p in params:
@@ -83,12 +83,31 @@ def test_rollout_gradient_matches_finite_differences(name):
         assert rows[0].tape != 0.0
 
 
-def test_checkpointed_gradient_equals_full_tape():
+@pytest.mark.parametrize("name", list(CASES))
+def test_gradient_is_the_same_on_every_device(name, device):
+    # float64: the tape's loss and gradients on a CUDA device are the CPU's to 1e-9 relative, over the horizons
+    # above, which include each scene's contact.
+    if device == "cpu":
+        pytest.skip("compares a CUDA device with the CPU: run with --devices=cuda:0")
+    frames, params = CASES[name]
+    scene = small(name)
+    target = warpcloth.Simulator(other_material(scene, params), precision="float64").rollout(frames)
+    results = [Objective(scene, target, params, frames=frames, precision="float64", device=d)() for d in ("cpu", device)]
+    (loss_cpu, grad_cpu), (loss_dev, grad_dev) = results
+    assert loss_dev == pytest.approx(loss_cpu, rel=1e-9)
+    for p in params:
+        assert grad_cpu[p] != 0.0
+        assert grad_dev[p] == pytest.approx(grad_cpu[p], rel=1e-9), p
+
+
+def test_checkpointed_gradient_equals_full_tape(device):
     scene = small("selfCollision")
     frames = 3  # 90 substeps: segments of 7 do not divide it
     target = warpcloth.Simulator(other_material(scene, ["ks", "damping"]), precision="float64").rollout(frames)
-    full = Objective(scene, target, ["ks", "damping", "friction"], precision="float64", checkpoint=None)
-    split = Objective(scene, target, ["ks", "damping", "friction"], precision="float64", checkpoint=7)
+    full = Objective(scene, target, ["ks", "damping", "friction"], precision="float64", checkpoint=None,
+                     device=device)
+    split = Objective(scene, target, ["ks", "damping", "friction"], precision="float64", checkpoint=7,
+                      device=device)
     loss_full, grad_full = full()
     loss_split, grad_split = split()
     assert split.last.segment == 7 and full.last.segment == 90
