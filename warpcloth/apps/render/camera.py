@@ -8,6 +8,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ...scene import Scene
+from .errors import RenderInputError, finite_points
 
 __all__ = ["Camera", "default_camera", "fit_camera", "framing_camera", "parse_camera"]
 
@@ -22,8 +23,13 @@ class Camera:
         eye: world position, scene units.
         target: world point at the centre of the image, scene units.
         up: world direction that appears upwards.
-        fov_y: vertical field of view, degrees.
-        near, far: clipping distances, scene units.
+        fov_y: vertical field of view, degrees, in (0, 180).
+        near, far: clipping distances, scene units, ``0 < near < far``.
+
+    Raises:
+        RenderInputError: (option ``"camera"``) a value is not finite, the eye is at the target, ``up`` is zero or
+            along the view direction, or the field of view or the clipping distances are out of range. Each would
+            give a NaN or degenerate view or projection, and so a blank image rather than an error.
     """
 
     eye: tuple[float, float, float]
@@ -33,14 +39,26 @@ class Camera:
     near: float = 0.01
     far: float = 100.0
 
+    def __post_init__(self) -> None:
+        eye, target, up = _vector(self.eye, "eye"), _vector(self.target, "target"), _vector(self.up, "up")
+        _check_direction(eye, target, up)
+        fov = _number(self.fov_y, "field of view fov_y")
+        if not 0.0 < fov < 180.0:
+            raise RenderInputError(
+                "camera", f"field of view fov_y is {fov:g} degrees; accepted: between 0 and 180 degrees, exclusive"
+            )
+        near, far = _number(self.near, "near distance"), _number(self.far, "far distance")
+        if not 0.0 < near < far:
+            raise RenderInputError(
+                "camera", f"clipping distances near {near:g}, far {far:g}; accepted: 0 < near < far (scene units)"
+            )
+
     def view_matrix(self) -> np.ndarray:
         """(4, 4) world-to-camera matrix (camera looks along -z), for column vectors."""
         eye = np.asarray(self.eye, dtype=np.float64)
         forward = np.asarray(self.target, dtype=np.float64) - eye
         forward /= np.linalg.norm(forward)
-        right = np.cross(forward, self.up)
-        if np.linalg.norm(right) < 1e-9:  # looking along up: any perpendicular will do
-            right = np.cross(forward, [0.0, 0.0, 1.0])
+        right = np.cross(forward, self.up)  # not zero: __post_init__ refuses an up along the view
         right /= np.linalg.norm(right)
         up = np.cross(right, forward)
         view = np.eye(4)
@@ -70,6 +88,56 @@ class Camera:
         return np.stack([(ndc[..., 0] + 1.0) * 0.5 * width, (1.0 - ndc[..., 1]) * 0.5 * height], -1)
 
 
+# Below this sine of the angle between up and the view direction, the image's roll is decided by rounding.
+_MIN_UP_SINE = 1e-6
+
+
+def _check_direction(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> None:
+    """Refuses an eye at its target, a zero up and an up along the view: none of them orients the image."""
+    view = target - eye
+    distance = float(np.linalg.norm(view))
+    # Relative to the coordinates' size: points closer than their float64 rounding are one point.
+    if distance <= 1e-9 * max(1.0, float(np.abs(eye).max())):
+        raise RenderInputError(
+            "camera", f"eye {_text(eye)} is at its target {_text(target)}; accepted: an eye away from the target"
+        )
+    up_length = float(np.linalg.norm(up))
+    if up_length == 0.0:
+        raise RenderInputError("camera", "up is (0, 0, 0); accepted: a non-zero direction")
+    if np.linalg.norm(np.cross(view / distance, up / up_length)) < _MIN_UP_SINE:
+        raise RenderInputError(
+            "camera",
+            f"up {_text(up)} is parallel to the view direction {_text(view / distance)} from the eye to the target; "
+            "accepted: an up direction not along the view",
+        )
+
+
+def _number(value: float, name: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError) as e:
+        raise RenderInputError("camera", f"{name} must be a number, got {value!r}") from e
+    if not math.isfinite(number):
+        raise RenderInputError("camera", f"{name} is {number}; accepted: a finite number")
+    return number
+
+
+def _vector(value: tuple[float, float, float], name: str) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise RenderInputError("camera", f"{name} must be three numbers, got {value!r}") from e
+    if v.shape != (3,):
+        raise RenderInputError("camera", f"{name} must be three numbers, got {value!r}")
+    if not np.isfinite(v).all():
+        raise RenderInputError("camera", f"{name} {_text(v)} is not finite; accepted: three finite numbers")
+    return v
+
+
+def _text(v: np.ndarray) -> str:
+    return "(" + ", ".join(f"{x:g}" for x in v) + ")"
+
+
 def default_camera(scene: Scene | None = None, positions: np.ndarray | None = None) -> Camera:
     """CS184's initial view: from +z towards the cloth, at twice 0.9 times its larger side.
 
@@ -87,7 +155,7 @@ def default_camera(scene: Scene | None = None, positions: np.ndarray | None = No
         reference = grid_positions(scene)
         size = max(scene.cloth.width, scene.cloth.height)
     elif positions is not None:
-        reference = np.asarray(positions, dtype=np.float64)
+        reference = finite_points(positions).reshape(-1, 3)
         size = float(np.ptp(reference, axis=0).max()) or 1.0
     else:
         raise ValueError("default_camera needs a scene or positions")
@@ -108,7 +176,7 @@ def framing_camera(scene: Scene, positions: np.ndarray, elevation_deg: float = 2
         scene: the scene (its sphere, if any, is framed too; the plane is unbounded and is not).
         positions: (N, 3) cloth positions, or (F, N, 3) to frame a whole sequence with one view.
     """
-    points = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    points = finite_points(positions).reshape(-1, 3)
     lo, hi = points.min(axis=0), points.max(axis=0)
     if scene.sphere is not None:
         o, r = np.asarray(scene.sphere.origin), scene.sphere.radius
@@ -143,7 +211,7 @@ def fit_camera(
         elevation_deg: angle of the view above the horizontal, degrees.
         margin: how many times the fitted extent the frame spans (1 touches the border).
     """
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = finite_points(points, "points").reshape(-1, 3)
     origins = np.asarray([origin for origin, _ in spheres], dtype=np.float64).reshape(-1, 3)
     centres = np.concatenate([points, origins])
     radii = np.concatenate([np.zeros(len(points)), [float(r) for _, r in spheres]])
@@ -174,17 +242,22 @@ def parse_camera(text: str, base: Camera) -> Camera:
     Missing parts keep ``base``'s values (its target, its field of view).
 
     Raises:
-        ValueError: the text is not 3, 6 or 7 comma-separated numbers.
+        RenderInputError: (option ``"--camera"``) the text is not 3, 6 or 7 comma-separated numbers, or they make
+            no camera (see :class:`Camera`); the message quotes the text.
     """
     try:
         values = [float(v) for v in text.split(",")]
     except ValueError:
         values = []
     if len(values) not in (3, 6, 7):
-        raise ValueError(f"camera must be EX,EY,EZ[,TX,TY,TZ[,FOV_DEGREES]], got {text!r}")
-    camera = replace(base, eye=tuple(values[:3]))
+        raise RenderInputError("--camera", f"{text!r} is not EX,EY,EZ[,TX,TY,TZ[,FOV_DEGREES]] (3, 6 or 7 numbers)")
+    changes: dict = {"eye": tuple(values[:3])}
     if len(values) >= 6:
-        camera = replace(camera, target=tuple(values[3:6]))
+        changes["target"] = tuple(values[3:6])
     if len(values) == 7:
-        camera = replace(camera, fov_y=values[6])
-    return camera
+        changes["fov_y"] = values[6]
+    # One replace, so a valid camera is never refused half-built (a new eye checked against the old target).
+    try:
+        return replace(base, **changes)
+    except RenderInputError as e:
+        raise RenderInputError("--camera", f"{text!r}: {e.problem}") from e

@@ -13,8 +13,19 @@ import numpy as np
 
 from ...geometry import PLANE_HALF_SIZE, plane_square, vertex_normals
 from ...model import SPRING_DIRECTIONS, SPRING_KINDS, grid_springs, grid_triangles, grid_uvs
+from .errors import RenderInputError, finite_points
 
-__all__ = ["Mesh", "cloth_mesh", "grid_triangles", "grid_uvs", "plane_quad", "spring_pairs", "uv_sphere", "vertex_normals"]
+__all__ = [
+    "Mesh",
+    "check_drawable",
+    "cloth_mesh",
+    "grid_triangles",
+    "grid_uvs",
+    "plane_quad",
+    "spring_pairs",
+    "uv_sphere",
+    "vertex_normals",
+]
 
 # CS184 draws the sphere slightly smaller than it collides, so the cloth resting on it never dips into it on screen.
 SPHERE_DRAW_SCALE = 0.92
@@ -45,6 +56,42 @@ class Mesh:
         return np.hstack([self.positions, self.normals, self.uvs, self.dp_du, self.dp_dv]).astype(np.float32)
 
 
+def check_drawable(mesh: Mesh, option: str) -> None:
+    """Refuses a mesh the renderer would draw as nothing or as garbage, naming it as ``option``.
+
+    A mesh with no triangles draws nothing (an image of the background, with no error), and a NaN or infinite
+    vertex makes its triangles vanish or streak across the image; an index past the vertices reads whatever the
+    driver has there.
+
+    Raises:
+        RenderInputError: no triangles, triangles not (T, 3) vertex indices, or a vertex attribute not finite.
+    """
+    triangles = np.asarray(mesh.triangles)
+    if triangles.ndim != 2 or triangles.shape[1] != 3 or len(triangles) == 0:
+        raise RenderInputError(
+            option,
+            f"mesh has no triangles (triangles of shape {triangles.shape}); accepted: a (T, 3) array of vertex "
+            "indices with T >= 1",
+        )
+    vertices = len(mesh.positions)
+    if triangles.min() < 0 or triangles.max() >= vertices:
+        raise RenderInputError(
+            option,
+            f"triangle indices run from {triangles.min()} to {triangles.max()}; accepted: 0 to {vertices - 1}, "
+            "the mesh's vertices",
+        )
+    for name in ("positions", "normals", "uvs", "dp_du", "dp_dv"):
+        values = np.asarray(getattr(mesh, name))
+        if len(values) != vertices:
+            raise RenderInputError(option, f"mesh has {len(values)} {name} for {vertices} vertices; accepted: one each")
+        finite = np.isfinite(values.reshape(vertices, -1)).all(axis=1)
+        if not finite.all():
+            raise RenderInputError(
+                option,
+                f"{int((~finite).sum())} of {vertices} vertices have NaN or infinite {name}; accepted: finite values",
+            )
+
+
 def cloth_mesh(positions: np.ndarray, nw: int, nh: int) -> Mesh:
     """The cloth surface at one frame, with ``uv = (x / (nw - 1), y / (nh - 1))`` as CS184.
 
@@ -55,9 +102,11 @@ def cloth_mesh(positions: np.ndarray, nw: int, nh: int) -> Mesh:
     """
     if nw < 2 or nh < 2:
         raise ValueError(f"a cloth mesh needs at least 2 x 2 points, got {nw} x {nh}")
-    p = np.asarray(positions, dtype=np.float64)
+    p = finite_points(positions)
     if p.shape != (nw * nh, 3):
-        raise ValueError(f"positions must have shape ({nw * nh}, 3) for a {nw} x {nh} cloth, got {p.shape}")
+        raise RenderInputError(
+            "positions", f"must have shape ({nw * nh}, 3) for a {nw} x {nh} cloth, got shape {p.shape}"
+        )
     triangles = grid_triangles(nw, nh)
     grid = p.reshape(nh, nw, 3)
     # Derivatives by finite differences on the grid: u runs along x (columns), v along y (rows).
@@ -80,7 +129,9 @@ def uv_sphere(origin: tuple, radius: float, num_lat: int = 40, num_lon: int = 40
     vertices so the UVs stay continuous.
     """
     if num_lat < 2 or num_lon < 3:
-        raise ValueError(f"a sphere needs at least 2 latitudes and 3 longitudes, got {num_lat} x {num_lon}")
+        raise RenderInputError(
+            "sphere_resolution", f"got {num_lat} x {num_lon}; accepted: at least 2 latitudes and 3 longitudes"
+        )
     theta = np.linspace(0.0, np.pi, num_lat + 1)  # colatitude
     phi = np.linspace(0.0, 2.0 * np.pi, num_lon + 1)
     tt, pp = np.meshgrid(theta, phi, indexing="ij")

@@ -13,7 +13,9 @@ import numpy as np
 from ...scene import Scene
 from . import textures
 from .camera import Camera, framing_camera
-from .meshes import SPHERE_DRAW_SCALE, Mesh, cloth_mesh, plane_quad, spring_pairs, uv_sphere
+from .context import check_image_size, gl_limits
+from .errors import RenderInputError, finite_points
+from .meshes import SPHERE_DRAW_SCALE, Mesh, check_drawable, cloth_mesh, plane_quad, spring_pairs, uv_sphere
 from .programs import MATERIALS, FrameUniforms, Material, WireframeProgram
 
 __all__ = ["SHADERS", "SPRING_COLORS", "SPRING_STYLES", "TERMS", "RenderOptions", "render_frame", "save_png"]
@@ -100,16 +102,24 @@ def render_frame(
         (height, width, 3) uint8 image, row 0 at the top.
 
     Raises:
-        ValueError: unknown shader or term, or positions that do not fit the cloth grid.
+        RenderInputError: an input that cannot be drawn; its ``option`` and message name it and say what is
+            accepted: ``positions`` not finite or not fitting the cloth grid; ``size`` not positive, beyond the
+            OpenGL context's limits or the memory available; ``camera`` degenerate (see :class:`Camera`);
+            ``texture``, ``height_map`` or ``environment`` missing, unreadable, not an image, damaged or too large.
+        ValueError: unknown shader or term.
         TypeError: an unknown option.
     """
     if shader not in SHADERS:
         raise ValueError(f"unknown shader {shader!r} (expected one of: {', '.join(SHADERS)})")
     opts = RenderOptions(**options)
+    positions = _cloth_positions(scene, positions)
+    if camera is not None and not isinstance(camera, Camera):
+        raise RenderInputError("camera", f"must be a Camera, got {type(camera).__name__}")
     camera = camera if camera is not None else framing_camera(scene, positions)
-    width, height = int(size[0]), int(size[1])
     gpu = _gpu()
     ctx = gpu.ctx
+    samples = min(max(int(opts.samples), 0), gpu.limits.max_samples)
+    width, height = check_image_size(size, gpu.limits, samples)
     owned: list[Any] = []  # GPU objects made for this frame, released at the end
     try:
         frame = FrameUniforms(
@@ -130,7 +140,7 @@ def render_frame(
             height_map=gpu.height_map(opts.height_map, owned),
             environment=gpu.environment(opts.environment, owned),
         )
-        target, resolved = _framebuffers(ctx, (width, height), opts.samples, owned)
+        target, resolved = _framebuffers(ctx, (width, height), samples, owned)
         target.use()
         target.clear(*opts.background, 1.0)
         _draw(gpu, scene, positions, shader, frame, opts, owned)
@@ -157,6 +167,20 @@ def save_png(path: str | os.PathLike, image: np.ndarray) -> None:
         Image.fromarray(np.asarray(image, dtype=np.uint8)).save(tmp, format="PNG")
 
 
+def _cloth_positions(scene: Scene, positions: np.ndarray) -> np.ndarray:
+    """The cloth's points as float64 (N, 3), checked before a camera is framed on them or a mesh built."""
+    c = scene.cloth
+    p = finite_points(positions)
+    count = c.num_width_points * c.num_height_points
+    if p.shape != (count, 3):
+        raise RenderInputError(
+            "positions",
+            f"must have shape ({count}, 3) for the scene's {c.num_width_points} x {c.num_height_points} cloth, "
+            f"got shape {p.shape}",
+        )
+    return p
+
+
 def _draw(
     gpu: _Gpu, scene: Scene, positions: np.ndarray, shader: str, frame: FrameUniforms, opts: RenderOptions, owned: list
 ) -> None:
@@ -175,21 +199,24 @@ def _draw(
             width, depth_offset = SPRING_STYLES[kind]
             gpu.wireframe().draw_springs(frame, ends, SPRING_COLORS[kind], width, depth_offset)
     elif opts.draw_cloth:
-        _draw_mesh(surface, cloth, opts.cloth_color, owned)
+        _draw_mesh(surface, cloth, "positions", opts.cloth_color, owned)
     if not opts.colliders:
         return
     if scene.sphere is not None:
         s = scene.sphere
         sphere = uv_sphere(s.origin, s.radius * SPHERE_DRAW_SCALE, *opts.sphere_resolution)
-        _draw_mesh(surface, sphere, opts.sphere_color, owned)
+        _draw_mesh(surface, sphere, "sphere", opts.sphere_color, owned)
     if scene.plane is not None:
         # Cloth resting on the plane sits a hair above it; push the plane back in depth so the cloth wins.
         ctx.polygon_offset = (1.0, 4.0)
-        _draw_mesh(surface, plane_quad(scene.plane.point, scene.plane.normal), opts.plane_color, owned, curved=False)
+        plane = plane_quad(scene.plane.point, scene.plane.normal)
+        _draw_mesh(surface, plane, "plane", opts.plane_color, owned, curved=False)
         ctx.polygon_offset = (0.0, 0.0)
 
 
-def _draw_mesh(material: Material, mesh: Mesh, color: tuple, owned: list, curved: bool = True) -> None:
+def _draw_mesh(material: Material, mesh: Mesh, option: str, color: tuple, owned: list, curved: bool = True) -> None:
+    """Draws ``mesh``, refused (as ``option``) when it would draw nothing or garbage."""
+    check_drawable(mesh, option)
     ctx = material.ctx
     vbo = ctx.buffer(mesh.interleaved().tobytes())
     ibo = ctx.buffer(np.ascontiguousarray(mesh.triangles, dtype=np.int32).tobytes())
@@ -224,18 +251,31 @@ def _terms_mask(terms: str | Iterable[str]) -> tuple[float, float, float]:
 
 
 def _framebuffers(ctx: Any, size: tuple[int, int], samples: int, owned: list) -> tuple[Any, Any]:
-    """The framebuffer drawn into and the single-sample one read back (the same one without multisampling)."""
-    samples = min(max(int(samples), 0), ctx.max_samples)
-    color = ctx.renderbuffer(size, components=4, samples=samples)
-    depth = ctx.depth_renderbuffer(size, samples=samples)
-    target = ctx.framebuffer(color_attachments=[color], depth_attachment=depth)
-    owned += [color, depth, target]
-    if samples == 0:
-        return target, target
-    resolved_color = ctx.renderbuffer(size, components=4)
-    resolved = ctx.framebuffer(color_attachments=[resolved_color])
-    owned += [resolved_color, resolved]
-    return target, resolved
+    """The framebuffer drawn into and the single-sample one read back (the same one without multisampling).
+
+    ``samples`` is within the context's ``max_samples`` and ``size`` within its limits
+    (:func:`~warpcloth.apps.render.context.check_image_size`), yet the driver may still run out of memory.
+    """
+    import moderngl
+
+    def made(obj: Any) -> Any:  # owned at once, so what was made before a failure is still released
+        owned.append(obj)
+        return obj
+
+    try:
+        color = made(ctx.renderbuffer(size, components=4, samples=samples))
+        depth = made(ctx.depth_renderbuffer(size, samples=samples))
+        target = made(ctx.framebuffer(color_attachments=[color], depth_attachment=depth))
+        if samples == 0:
+            return target, target
+        resolved_color = made(ctx.renderbuffer(size, components=4))
+        return target, made(ctx.framebuffer(color_attachments=[resolved_color]))
+    except (moderngl.Error, MemoryError) as e:
+        raise RenderInputError(
+            "size",
+            f"{size[0]}x{size[1]} pixels with {samples} samples: the OpenGL context could not allocate the frame "
+            f"({e}); accepted: a smaller size or fewer samples",
+        ) from e
 
 
 class _Gpu:
@@ -245,6 +285,7 @@ class _Gpu:
         from .context import get_context
 
         self.ctx = get_context()
+        self.limits = gl_limits(self.ctx)
         self._materials: dict[str, Material] = {}
         self._wireframe: WireframeProgram | None = None
         self._defaults: dict[str, Any] = {}
@@ -260,27 +301,30 @@ class _Gpu:
         return self._wireframe
 
     def texture(self, image: Any, owned: list) -> Any:
+        max_size = self.limits.max_texture_size
         if image is None:
-            return self._default("texture", lambda: _upload_image(self.ctx, textures.checker()))
+            return self._default("texture", lambda: _upload_image(self.ctx, textures.checker(), max_size))
         if not isinstance(image, np.ndarray):
-            image = textures.load_image(image)
-        tex = _upload_image(self.ctx, image)
+            image = textures.load_image(_path(image, "texture"), "texture", max_size)
+        tex = _upload_image(self.ctx, image, max_size)
         owned.append(tex)
         return tex
 
     def height_map(self, heights: Any, owned: list) -> Any:
+        max_size = self.limits.max_texture_size
         if heights is None:
-            return self._default("height_map", lambda: _upload_height(self.ctx, textures.noise_height()))
+            return self._default("height_map", lambda: _upload_height(self.ctx, textures.noise_height(), max_size))
         if not isinstance(heights, np.ndarray):
-            heights = textures.load_image(heights).mean(axis=2) / 255.0
-        tex = _upload_height(self.ctx, heights)
+            heights = textures.load_height_map(_path(heights, "height_map"), "height_map", max_size)
+        tex = _upload_height(self.ctx, heights, max_size)
         owned.append(tex)
         return tex
 
     def environment(self, faces: np.ndarray | None, owned: list) -> Any:
+        max_size = self.limits.max_cube_map_size
         if faces is None:
-            return self._default("environment", lambda: _upload_cubemap(self.ctx, textures.sky_cubemap()))
-        tex = _upload_cubemap(self.ctx, faces)
+            return self._default("environment", lambda: _upload_cubemap(self.ctx, textures.sky_cubemap(), max_size))
+        tex = _upload_cubemap(self.ctx, faces, max_size)
         owned.append(tex)
         return tex
 
@@ -295,12 +339,28 @@ def _gpu() -> _Gpu:
     return _Gpu()
 
 
-def _upload_image(ctx: Any, image: np.ndarray) -> Any:
+def _path(value: Any, option: str) -> str | os.PathLike:
+    if not isinstance(value, (str, os.PathLike)):
+        raise RenderInputError(option, f"must be a file path or a NumPy array, got {type(value).__name__}")
+    return value
+
+
+def _check_array(values: np.ndarray, option: str, what: str, max_size: int) -> None:
+    """Refuses an array texture too large to upload, or with NaN or infinite texels (they sample as black)."""
+    textures.check_texture_size((values.shape[1], values.shape[0]), what, option, max_size)
+    if values.dtype.kind not in "uif":
+        raise RenderInputError(option, f"{what} has dtype {values.dtype}; accepted: uint8 or floating-point values")
+    if values.dtype.kind == "f" and not np.isfinite(values).all():
+        raise RenderInputError(option, f"{what} has NaN or infinite values; accepted: finite values in [0, 1]")
+
+
+def _upload_image(ctx: Any, image: np.ndarray, max_size: int) -> Any:
     import moderngl
 
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] not in (3, 4):
-        raise ValueError(f"a texture image must be (H, W, 3) or (H, W, 4), got shape {image.shape}")
+        raise RenderInputError("texture", f"an image must be (H, W, 3) or (H, W, 4), got shape {image.shape}")
+    _check_array(image, "texture", "the image", max_size)
     if image.dtype != np.uint8:
         image = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
     rgb = np.ascontiguousarray(image[..., :3])
@@ -311,12 +371,13 @@ def _upload_image(ctx: Any, image: np.ndarray) -> Any:
     return tex
 
 
-def _upload_height(ctx: Any, heights: np.ndarray) -> Any:
+def _upload_height(ctx: Any, heights: np.ndarray, max_size: int) -> Any:
     import moderngl
 
     h = np.asarray(heights)
     if h.ndim != 2:
-        raise ValueError(f"a height map must be (H, W), got shape {h.shape}")
+        raise RenderInputError("height_map", f"heights must be (H, W), got shape {h.shape}")
+    _check_array(h, "height_map", "the height map", max_size)
     h = h / 255.0 if h.dtype == np.uint8 else h
     data = np.ascontiguousarray(h, dtype=np.float32)
     tex = ctx.texture((data.shape[1], data.shape[0]), 1, data.tobytes(), dtype="f4")
@@ -324,12 +385,15 @@ def _upload_height(ctx: Any, heights: np.ndarray) -> Any:
     return tex
 
 
-def _upload_cubemap(ctx: Any, faces: np.ndarray) -> Any:
+def _upload_cubemap(ctx: Any, faces: np.ndarray, max_size: int) -> Any:
     import moderngl
 
-    faces = np.asarray(faces, dtype=np.uint8)
+    faces = np.asarray(faces)
     if faces.ndim != 4 or faces.shape[0] != 6 or faces.shape[1] != faces.shape[2] or faces.shape[3] != 3:
-        raise ValueError(f"a cubemap must be (6, S, S, 3) uint8 faces, got shape {faces.shape}")
+        raise RenderInputError("environment", f"a cubemap must be (6, S, S, 3) uint8 faces, got shape {faces.shape}")
+    face = "each cubemap face"
+    textures.check_texture_size(faces.shape[1:3], face, "environment", max_size, "GL_MAX_CUBE_MAP_TEXTURE_SIZE")
+    faces = faces.astype(np.uint8, copy=False)
     size = faces.shape[1]
     tex = ctx.texture_cube((size, size), 3, np.ascontiguousarray(faces).tobytes(), alignment=1)
     tex.build_mipmaps()

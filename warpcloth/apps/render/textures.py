@@ -6,9 +6,17 @@ follow the OpenGL upload order: row 0 is v = 0 (and, for cubemap faces, t = 0).
 
 from __future__ import annotations
 
+import contextlib
 import os
+import struct
+import warnings
+import zlib
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
+
+from .errors import RenderInputError
 
 # Sky colours of the default environment (linear RGB in [0, 1]).
 _ZENITH = np.array([0.22, 0.42, 0.82])
@@ -140,12 +148,135 @@ def solid_cubemap(colors: tuple, size: int = 4) -> np.ndarray:
     return _to_uint8(np.broadcast_to(faces, (6, size, size, 3)))
 
 
-def load_image(path: str | os.PathLike) -> np.ndarray:
-    """Reads an image file for the texture shader as ``(H, W, 3)`` uint8; its top row lands at v = 0."""
-    from PIL import Image
+# Modes whose 8-bit conversion to RGB keeps the picture. Deeper integer and floating-point modes hold values past 255
+# that the conversion would clip, so an image in one of them is refused rather than drawn white.
+_EIGHT_BIT_MODES = ("1", "L", "LA", "La", "P", "PA", "RGB", "RGBA", "RGBa", "RGBX", "CMYK", "YCbCr")
+_SIXTEEN_BIT_GREY = ("I;16", "I;16L", "I;16B", "I;16N")
+# What a failing decoder raises: truncated or corrupt data, a chunk too large, a broken header (SyntaxError).
+_DECODE_ERRORS = (OSError, ValueError, SyntaxError, EOFError, struct.error, zlib.error)
 
-    with Image.open(path) as image:
-        return np.asarray(image.convert("RGB"), dtype=np.uint8).copy()
+
+def load_image(path: str | os.PathLike, option: str = "texture", max_size: int | None = None) -> np.ndarray:
+    """Reads an image file for the texture shader as ``(H, W, 3)`` uint8; its top row lands at v = 0.
+
+    Args:
+        path: the image file (any format Pillow reads, in an 8-bit mode).
+        option: the option that named the file, for the messages.
+        max_size: the most texels along a side (the context's ``GL_MAX_TEXTURE_SIZE``), checked before decoding.
+
+    Raises:
+        RenderInputError: the file is missing or unreadable, not an image, damaged, too large to decode or to
+            upload, or not in an 8-bit mode.
+    """
+    with _open_image(path, option, max_size) as image:
+        if image.mode not in _EIGHT_BIT_MODES:
+            raise RenderInputError(
+                option,
+                f"{os.fspath(path)}: image mode {image.mode!r} is not supported; accepted: an 8-bit grey, palette, "
+                "RGB or RGBA image",
+            )
+        return np.asarray(_decoded(image, path, option).convert("RGB"), dtype=np.uint8).copy()
+
+
+def load_height_map(path: str | os.PathLike, option: str = "height_map", max_size: int | None = None) -> np.ndarray:
+    """Reads a height map file as ``(H, W)`` float32 heights in [0, 1]: its grey level (the mean of R, G and B).
+
+    16-bit grey images keep their 16 bits; other modes are read as for :func:`load_image`.
+
+    Raises:
+        RenderInputError: as :func:`load_image`.
+    """
+    with _open_image(path, option, max_size) as image:
+        if image.mode in _SIXTEEN_BIT_GREY:
+            return (np.asarray(_decoded(image, path, option), dtype=np.float64) / 65535.0).astype(np.float32)
+        if image.mode not in _EIGHT_BIT_MODES:
+            raise RenderInputError(
+                option,
+                f"{os.fspath(path)}: image mode {image.mode!r} is not supported; accepted: an 8-bit or 16-bit grey "
+                "image, or an 8-bit palette, RGB or RGBA one",
+            )
+        rgb = np.asarray(_decoded(image, path, option).convert("RGB"), dtype=np.float64)
+        return (rgb.mean(axis=2) / 255.0).astype(np.float32)
+
+
+@contextlib.contextmanager
+def _open_image(path: str | os.PathLike, option: str, max_size: int | None) -> Iterator[Any]:
+    """The opened image, its header read and its size checked, its pixels not yet decoded.
+
+    Every way the file can fail to open becomes a :class:`RenderInputError` naming ``option`` and the file.
+    """
+    image = _open_header(path, option)
+    try:
+        check_texture_size(image.size, f"{os.fspath(path)}: the image", option, max_size)
+        yield image
+    finally:
+        image.close()
+
+
+def _open_header(path: str | os.PathLike, option: str) -> Any:
+    from PIL import Image, UnidentifiedImageError
+
+    name = os.fspath(path)
+    try:
+        with warnings.catch_warnings():
+            # Pillow only warns between MAX_IMAGE_PIXELS and twice that, yet decoding such a file takes gigabytes.
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            return Image.open(path)
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        limit = Image.MAX_IMAGE_PIXELS
+        raise RenderInputError(
+            option,
+            f"{name}: the image is too large to decode safely, a possible decompression bomb ({e}); accepted: "
+            f"images of at most {limit} pixels",
+        ) from e
+    except FileNotFoundError as e:
+        raise RenderInputError(option, f"{name}: no such file; accepted: the path of an image file") from e
+    except UnidentifiedImageError as e:  # an OSError, so before the next clause
+        raise RenderInputError(
+            option, f"{name}: not an image file Pillow can read; accepted: an image file such as PNG or JPEG"
+        ) from e
+    except OSError as e:
+        raise RenderInputError(
+            option, f"{name}: cannot read the file ({e.strerror or e}); accepted: a readable image file"
+        ) from e
+    except _DECODE_ERRORS as e:  # what Pillow's plugins raise on a damaged header
+        raise RenderInputError(option, f"{name}: the image file is damaged ({e}); accepted: a whole image file") from e
+
+
+def check_texture_size(
+    size: tuple[int, int], what: str, option: str, max_size: int | None, limit_name: str = "GL_MAX_TEXTURE_SIZE"
+) -> None:
+    """Refuses a texture of ``size`` (width, height) texels that is empty or beyond ``max_size`` along a side.
+
+    Past the context's limit the upload fails inside moderngl, or leaves a texture that samples as black.
+
+    Args:
+        size: (width, height) texels.
+        what: the texture in the message, e.g. ``"photo.png: the image"``.
+        option: the option that gave it.
+        max_size: the context's limit, or None where it is not known yet.
+        limit_name: the OpenGL name of that limit, for the message.
+
+    Raises:
+        RenderInputError: the size is out of range.
+    """
+    width, height = size
+    if width >= 1 and height >= 1 and (max_size is None or max(width, height) <= max_size):
+        return
+    accepted = f"1 to {max_size}" if max_size is not None else "at least 1"
+    limit = f" ({limit_name} of this OpenGL context)" if max_size is not None else ""
+    raise RenderInputError(option, f"{what} is {width}x{height} pixels; accepted: {accepted} pixels a side{limit}")
+
+
+def _decoded(image: Any, path: str | os.PathLike, option: str) -> Any:
+    """``image`` with its pixels decoded, or an error naming the file when the data is truncated or corrupt."""
+    try:
+        image.load()
+    except _DECODE_ERRORS as e:
+        raise RenderInputError(
+            option, f"{os.fspath(path)}: the image data is damaged or incomplete ({e}); accepted: a whole image file"
+        ) from e
+    return image
 
 
 def _to_uint8(values: np.ndarray) -> np.ndarray:
