@@ -11,7 +11,9 @@ from __future__ import annotations
 import difflib
 import json
 import math
+import numbers
 import os
+import reprlib
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -31,6 +33,15 @@ HORIZONTAL = 0
 VERTICAL = 1
 REFERENCE_DT = 1.0 / 90.0 / 30.0  # CS184's default substep (s): the reference of the "per_second" damping mode
 DAMPING_MODES = ("per_step", "per_second")
+
+# Ranges every scene value, and the quantities derived from them, must keep. The solver runs in float32 by default:
+# a magnitude within [1e-12, 1e12] keeps a product or quotient of two or three scene numbers (mass per point, ks /
+# mass, spacing squared, a dt squared) a normal float32, so that nothing over- or underflows during a step.
+MIN_MAGNITUDE = 1e-12  # smallest non-zero magnitude of any scene number (and of the mass per point, spacing, dt)
+MAX_MAGNITUDE = 1e12  # largest magnitude of any scene number (and of the mass per point, dt)
+MAX_MASSES = 100_000_000  # num_width_points x num_height_points: int32 point indices, and gigabytes of state beyond
+MAX_SUBSTEPS = 1_000_000  # simulation_steps: substeps per frame
+MAX_SEED = 2**63 - 1  # the vertical cloth's offset seed: NumPy takes integers >= 0
 
 
 class SceneError(ValueError):
@@ -163,29 +174,96 @@ def load_scene(scene: str | os.PathLike) -> Scene:
     holds a file named ``sphere``, ``load_scene("sphere")`` reads that file. A shipped scene's ``source`` (used in
     messages) is its name.
 
+    The file must be UTF-8 (a byte-order mark is allowed) JSON with each key once in each object.
+
     Raises:
-        SceneError: the file cannot be read, is not JSON, or does not describe a valid scene; or ``scene`` is
-            neither a file nor a shipped name (the message lists the shipped names). The message names the file,
-            the key and what was expected.
+        SceneError: the file cannot be read, is empty, not UTF-8, not JSON, nested too deeply, repeats a key, or
+            does not describe a valid scene (see :func:`parse_scene`); or ``scene`` is neither a file nor a shipped
+            name (the message lists the shipped names). The message names the file, the key and what was expected.
+        TypeError: ``scene`` is not a path or a name.
     """
-    path = os.fspath(scene)
+    path = _scene_path(scene)
     if not os.path.isfile(path) and path in shipped_scenes():
         from importlib.resources import files
 
-        text = files("warpcloth.scenes").joinpath(f"{path}.json").read_text(encoding="utf-8")
+        raw = files("warpcloth.scenes").joinpath(f"{path}.json").read_bytes()
     elif not os.path.exists(path):
         raise SceneError(f"{path}: no such scene file, and not the name of a shipped scene ({_shipped_hint(path)})")
     else:
         try:
-            with open(path, encoding="utf-8") as f:
-                text = f.read()
+            with open(path, "rb") as f:
+                raw = f.read()
         except OSError as e:
             raise SceneError(f"{path}: cannot read scene file ({e.strerror})") from None
+    data = _parse_json(_decode(raw, path), path)
+    return parse_scene(data, source=path)
+
+
+def _scene_path(scene: Any) -> str:
+    if not isinstance(scene, (str, bytes, os.PathLike)):
+        raise TypeError(f"load_scene: expected a scene file path (str or os.PathLike) or the name of a shipped scene, "
+                        f"got {type(scene).__name__}")
+    return os.fsdecode(scene)
+
+
+_BOMS = (
+    (b"\x00\x00\xfe\xff", "UTF-32 (big-endian)"),
+    (b"\xff\xfe\x00\x00", "UTF-32 (little-endian)"),
+    (b"\xfe\xff", "UTF-16 (big-endian)"),
+    (b"\xff\xfe", "UTF-16 (little-endian)"),
+)
+
+
+def _decode(raw: bytes, path: str) -> str:
+    """The text of a scene file: UTF-8, with or without a byte-order mark; any other encoding is refused."""
+    for bom, encoding in _BOMS:
+        if raw.startswith(bom):
+            raise SceneError(f"{path}: the file is {encoding} encoded (it starts with that byte-order mark); scene "
+                             "files must be UTF-8: save it as UTF-8")
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]
+    nul = raw.find(b"\x00")
+    if nul >= 0:
+        raise SceneError(f"{path}: the file holds a NUL byte at offset {nul}: it is binary, or UTF-16/UTF-32 "
+                         "without a byte-order mark; scene files must be UTF-8 JSON text")
     try:
-        data = json.loads(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{path}: the file is not UTF-8: byte 0x{raw[e.start]:02x} at offset {e.start} is not "
+                         "valid UTF-8 (Latin-1 or another 8-bit encoding?); scene files must be UTF-8: save it as "
+                         "UTF-8") from None
+    if not text.strip():
+        raise SceneError(f"{path}: the file is empty; expected a JSON object with a 'cloth' key")
+    return text
+
+
+class _DuplicateKey(Exception):
+    pass
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
+def _parse_json(text: str, path: str) -> Any:
+    """Parses JSON text, refusing duplicate keys and nesting too deep for the parser with a SceneError."""
+    try:
+        return json.loads(text, object_pairs_hook=_no_duplicates)
     except json.JSONDecodeError as e:
         raise SceneError(f"{path}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
-    return parse_scene(data, source=path)
+    except _DuplicateKey as e:
+        raise SceneError(f"{path}: duplicate key {_shown_key(e.args[0])} in one JSON object; each key may appear "
+                         "once (JSON readers disagree on which value would win)") from None
+    except RecursionError:
+        raise SceneError(f"{path}: JSON nested too deeply to read; a scene nests at most 4 levels "
+                         "(scene, cloth, pinned, [x, y])") from None
+    except ValueError as e:  # e.g. an integer literal beyond Python's digit limit
+        raise SceneError(f"{path}: malformed JSON: {str(e).split(';')[0][:200]}") from None
 
 
 def shipped_scenes() -> tuple[str, ...]:
@@ -207,7 +285,7 @@ def _shipped_hint(given: str) -> str:
     return f"{hint}; did you mean {close[0]!r}?" if close else hint
 
 
-# What each key must hold: (kind, required). Kinds are checked by _field below.
+# What each key must hold. Kinds are checked by _field below.
 _CLOTH_KEYS = {
     "width": "positive",
     "height": "positive",
@@ -226,9 +304,9 @@ _SPHERE_KEYS = {"origin": "vec3", "radius": "positive", "friction": "fraction"}
 _PLANE_KEYS = {"point": "vec3", "normal": "vec3", "friction": "fraction"}
 _SIMULATION_KEYS = {
     "frames_per_sec": "positive",
-    "simulation_steps": "count",
+    "simulation_steps": "substeps",
     "gravity": "vec3",
-    "seed": "int",
+    "seed": "seed",
     "self_collision": "bool",
     "damping_mode": "damping_mode",
 }
@@ -237,15 +315,22 @@ _SIMULATION_KEYS = {
 def parse_scene(data: Any, source: str = "<scene>") -> Scene:
     """Validates a scene dictionary (the parsed JSON) and builds a :class:`Scene`.
 
+    Numbers may be Python or NumPy numbers, lists may be lists, tuples or NumPy arrays (so a scene's own values,
+    ``scene.cloth.pinned`` included, are accepted back). Every non-zero number, and the mass per point, the grid
+    spacing and the substep derived from them, must have a magnitude within [``MIN_MAGNITUDE``,
+    ``MAX_MAGNITUDE``] (what float32 arithmetic keeps finite and normal); the grid holds at most ``MAX_MASSES``
+    masses and a frame at most ``MAX_SUBSTEPS`` substeps.
+
     Raises:
-        SceneError: naming ``source``, the key and what was expected.
+        SceneError: naming ``source``, the key, what was wrong and what is accepted.
     """
     if not isinstance(data, dict):
         raise SceneError(f"{source}: the top level must be a JSON object, got {_kind_of(data)}")
     allowed = {"cloth", "sphere", "plane", "simulation"}
     for key in data:
         if key not in allowed:
-            raise SceneError(f"{source}: unknown top-level key '{key}' (expected one of: {', '.join(sorted(allowed))})")
+            raise SceneError(f"{source}: unknown top-level key '{_key(key)}' (expected one of: "
+                             f"{', '.join(sorted(allowed))})")
     if "cloth" not in data:
         raise SceneError(f"{source}: missing top-level key 'cloth'")
 
@@ -260,17 +345,50 @@ def parse_scene(data: Any, source: str = "<scene>") -> Scene:
     plane = None
     if "plane" in data:
         p = _fields(_section(data, "plane", source), "plane", _PLANE_KEYS, source)
-        norm = math.sqrt(sum(c * c for c in p["normal"]))
-        if norm == 0.0:
-            raise SceneError(f"{source}: 'plane.normal' must be a non-zero vector, got {list(p['normal'])}")
-        p["normal"] = tuple(c / norm for c in p["normal"])
+        p["normal"] = _unit_normal(p["normal"], source)
         plane = Plane(**p)
 
     settings = SimulationSettings()
     if "simulation" in data:
         sim = _section(data, "simulation", source)
         settings = SimulationSettings(**_fields(sim, "simulation", _SIMULATION_KEYS, source, all_optional=True))
+    _check_derived(cloth, settings, source)
     return Scene(cloth=cloth, sphere=sphere, plane=plane, simulation=settings, source=source)
+
+
+def _unit_normal(normal: tuple[float, float, float], source: str) -> tuple[float, float, float]:
+    # hypot scales internally: no square of a component over- or underflows on the way to the length.
+    norm = math.hypot(*normal)
+    if norm == 0.0:
+        raise SceneError(f"{source}: 'plane.normal' must be a non-zero vector, got {list(normal)}")
+    return tuple(c / norm for c in normal)
+
+
+def _check_derived(cloth: Cloth, settings: SimulationSettings, source: str) -> None:
+    """Refuses a scene whose values are each acceptable but whose grid, mass per point, spacing or substep is not."""
+    nw, nh = cloth.num_width_points, cloth.num_height_points
+    if nw * nh > MAX_MASSES:
+        raise SceneError(f"{source}: 'cloth.num_width_points' x 'cloth.num_height_points' = {nw} x {nh} = "
+                         f"{nw * nh} masses, more than the {MAX_MASSES} a scene may hold")
+    _check_derived_magnitude(source, "the mass per point, 'cloth.width' x 'cloth.height' x 'cloth.density' / "
+                             "(num_width_points x num_height_points),", cloth.mass_per_point, "kg")
+    for size, count, axis in ((cloth.width, nw, "width"), (cloth.height, nh, "height")):
+        if count > 1:
+            _check_derived_magnitude(source, f"the grid spacing along the {axis}, 'cloth.{axis}' / "
+                                     f"('cloth.num_{axis}_points' - 1),", size / (count - 1), "units")
+    _check_derived_magnitude(source, "the substep, 1 / ('simulation.frames_per_sec' x 'simulation.simulation_steps'),",
+                             settings.dt, "s")
+
+
+def _check_derived_magnitude(source: str, what: str, value: float, unit: str) -> None:
+    if not MIN_MAGNITUDE <= value <= MAX_MAGNITUDE:
+        raise SceneError(f"{source}: {what} is {value:.3g} {unit}, outside [{_e(MIN_MAGNITUDE)}, "
+                         f"{_e(MAX_MAGNITUDE)}] where float32 arithmetic stays finite and normal; change those keys")
+
+
+def _e(x: float) -> str:
+    """1e12 and 1e-12 as people write them (not 1e+12)."""
+    return f"{x:.0e}".replace("e+", "e")
 
 
 def _kind_of(value: Any) -> str:
@@ -296,7 +414,7 @@ def _fields(
     for key in section:
         if key not in spec and key not in extra_allowed:
             expected = ", ".join(sorted(set(spec) | set(extra_allowed)))
-            raise SceneError(f"{source}: unknown key '{name}.{key}' (expected one of: {expected})")
+            raise SceneError(f"{source}: unknown key '{name}.{_key(key)}' (expected one of: {expected})")
     out = {}
     for key, kind in spec.items():
         if key not in section:
@@ -307,82 +425,188 @@ def _fields(
     return out
 
 
+_MAGNITUDES = f"{_e(MIN_MAGNITUDE)} to {_e(MAX_MAGNITUDE)}"
 _EXPECTED = {
-    "positive": "expected a finite number > 0",
-    "nonnegative": "expected a finite number >= 0",
-    "percent": "expected a finite number in [0, 100]",
-    "fraction": "expected a finite number in [0, 1]",
-    "count": "expected an integer >= 1",
-    "int": "expected an integer",
+    "positive": f"expected a finite number > 0, from {_MAGNITUDES}",
+    "nonnegative": f"expected a finite number >= 0: 0 or from {_MAGNITUDES}",
+    "percent": f"expected a finite number in [0, 100]: 0 or from {_e(MIN_MAGNITUDE)}",
+    "fraction": f"expected a finite number in [0, 1]: 0 or from {_e(MIN_MAGNITUDE)}",
+    "count": f"expected an integer >= 1, at most {MAX_MASSES}",
+    "substeps": f"expected an integer >= 1, at most {MAX_SUBSTEPS}",
+    "seed": "expected an integer >= 0, below 2**63",
     "bool": "expected true or false",
     "orientation": "expected 0 (horizontal) or 1 (vertical)",
-    "vec3": "expected a list of 3 finite numbers",
+    "vec3": f"expected a list of 3 finite numbers, each 0 or of magnitude {_MAGNITUDES}",
     "damping_mode": "expected \"per_step\" or \"per_second\"",
 }
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+class _Refused(Exception):
+    """A value its key does not accept; the argument, where there is one, says what about it is wrong."""
 
 
 def _field(value: Any, where: str, kind: str, source: str) -> Any:
-    def fail() -> SceneError:
-        return SceneError(f"{source}: '{where}' {_EXPECTED[kind]}, got {json.dumps(value)}")
+    value = _plain(value)
+    try:
+        return _CONVERT[kind](value)
+    except _Refused as e:
+        why = f": {e.args[0]}" if e.args else ""
+        raise SceneError(f"{source}: '{where}' {_EXPECTED[kind]}, got {_shown(value)}{why}") from None
 
-    if kind == "damping_mode":
-        if value not in DAMPING_MODES:
-            raise fail()
-        return value
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise fail()
-        return value
-    if kind in ("count", "int", "orientation"):
-        # JSON has one number type; accept 50.0 as 50 but not 50.5.
-        if not _is_number(value) or not math.isfinite(value) or value != int(value):
-            raise fail()
-        value = int(value)
-        if (kind == "count" and value < 1) or (kind == "orientation" and value not in (HORIZONTAL, VERTICAL)):
-            raise fail()
-        return value
-    if kind == "vec3":
-        if not isinstance(value, list) or len(value) != 3:
-            raise fail()
-        if not all(_is_number(c) and math.isfinite(c) for c in value):
-            raise fail()
-        return tuple(float(c) for c in value)
-    if not _is_number(value) or not math.isfinite(value):
-        raise fail()
-    value = float(value)
-    ok = {
-        "positive": value > 0.0,
-        "nonnegative": value >= 0.0,
-        "percent": 0.0 <= value <= 100.0,
-        "fraction": 0.0 <= value <= 1.0,
-    }[kind]
-    if not ok:
-        raise fail()
+
+def _plain(value: Any) -> Any:
+    """NumPy scalars and arrays as Python numbers and lists, and tuples as lists, so that they pass wherever the
+    JSON values do (a scene's own tuples included)."""
+    if isinstance(value, tuple):
+        return list(value)
+    if hasattr(value, "dtype") and hasattr(value, "tolist"):
+        return value.tolist()
     return value
 
 
-def _pins(value: Any, nw: int, nh: int, source: str) -> tuple[tuple[int, int], ...]:
-    if not isinstance(value, list):
-        raise SceneError(f"{source}: 'cloth.pinned' expected a list of [x, y] pairs, got {json.dumps(value)}")
-    pins = []
-    for k, entry in enumerate(value):
-        where = f"cloth.pinned[{k}]"
-        if (
-            not isinstance(entry, list)
-            or len(entry) != 2
-            or not all(_is_number(c) and math.isfinite(c) and c == int(c) for c in entry)
-        ):
-            raise SceneError(f"{source}: '{where}' expected an [x, y] pair of integers, got {json.dumps(entry)}")
-        x, y = int(entry[0]), int(entry[1])
-        if not (0 <= x < nw and 0 <= y < nh):
-            raise SceneError(
-                f"{source}: '{where}' = [{x}, {y}] is outside the {nw} x {nh} grid "
-                f"(x must be in [0, {nw - 1}], y in [0, {nh - 1}])"
-            )
-        pins.append((x, y))
-    return tuple(pins)
+def _is_number(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
+
+def _real(value: Any) -> float:
+    """A finite number whose magnitude, unless it is 0, float32 arithmetic keeps finite and normal."""
+    if not _is_number(value):
+        raise _Refused()
+    try:
+        x = float(value)
+    except OverflowError:
+        raise _Refused("an integer too large for a float") from None
+    if not math.isfinite(x):
+        raise _Refused()
+    if abs(x) > MAX_MAGNITUDE:
+        raise _Refused(f"above {_e(MAX_MAGNITUDE)} in magnitude, where float32 products overflow")
+    if x != 0.0 and abs(x) < MIN_MAGNITUDE:
+        raise _Refused(f"non-zero and below {_e(MIN_MAGNITUDE)} in magnitude, where float32 products underflow")
+    return x
+
+
+def _in_range(low: float, high: float) -> Any:
+    def convert(value: Any) -> float:
+        x = _real(value)
+        if not low <= x <= high:
+            raise _Refused()
+        return x
+
+    return convert
+
+
+def _positive(value: Any) -> float:
+    x = _real(value)
+    if not x > 0.0:
+        raise _Refused()
+    return x
+
+
+def _integer(low: int, high: int, cap: bool = True) -> Any:
+    """An integer in [low, high]; JSON has one number type, so 50.0 passes as 50 but 50.5 does not. ``cap``: high is
+    a limit of size (a message says a value above it is too large), not one of meaning."""
+
+    def convert(value: Any) -> int:
+        if not _is_number(value):
+            raise _Refused()
+        if not isinstance(value, numbers.Integral):
+            try:
+                x = float(value)
+            except OverflowError:
+                raise _Refused("too large") from None
+            if not math.isfinite(x) or x != math.floor(x):
+                raise _Refused()
+            value = x
+        n = int(value)
+        if n > high:
+            raise _Refused("too large") if cap else _Refused()
+        if n < low:
+            raise _Refused()
+        return n
+
+    return convert
+
+
+def _boolean(value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise _Refused()
+    return value
+
+
+def _vec3(value: Any) -> tuple[float, float, float]:
+    if not isinstance(value, list) or len(value) != 3:
+        raise _Refused()
+    return tuple(_real(_plain(c)) for c in value)
+
+
+def _damping_mode(value: Any) -> str:
+    if not isinstance(value, str) or value not in DAMPING_MODES:
+        raise _Refused()
+    return value
+
+
+_CONVERT = {
+    "positive": _positive,
+    "nonnegative": _in_range(0.0, math.inf),
+    "percent": _in_range(0.0, 100.0),
+    "fraction": _in_range(0.0, 1.0),
+    "count": _integer(1, MAX_MASSES),
+    "substeps": _integer(1, MAX_SUBSTEPS),
+    "seed": _integer(0, MAX_SEED),
+    "orientation": _integer(HORIZONTAL, VERTICAL, cap=False),
+    "bool": _boolean,
+    "vec3": _vec3,
+    "damping_mode": _damping_mode,
+}
+
+# How a message shows a value: short whatever its size or depth.
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict, _REPR.maxstring, _REPR.maxother = 3, 6, 4, 60, 60
+
+
+def _shown(value: Any) -> str:
+    """A value as a message shows it: as JSON writes it where JSON can hold it (NaN, Infinity, true, null), and
+    never long, deep or slow to write (a huge integer, a deeply nested list)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 64:
+        return f"an integer of {value.bit_length()} bits"
+    if value is None or isinstance(value, (bool, int, float)) or (isinstance(value, str) and len(value) <= 60):
+        return json.dumps(value)
+    try:
+        return _REPR.repr(value)
+    except ValueError:  # a container of an integer beyond the digit limit of int-to-str
+        return f"a {type(value).__name__}"
+
+
+def _key(key: Any) -> str:
+    """A key as a message names it, cut short."""
+    text = str(key)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _shown_key(key: Any) -> str:
+    return f"'{_key(key)}'"
+
+
+_PIN_COORDINATE = _integer(-(2**63), 2**63 - 1)
+
+
+def _pins(value: Any, nw: int, nh: int, source: str) -> tuple[tuple[int, int], ...]:
+    value = _plain(value)
+    if not isinstance(value, list):
+        raise SceneError(f"{source}: 'cloth.pinned' expected a list of [x, y] pairs, got {_shown(value)}")
+    return tuple(_pin(_plain(entry), f"cloth.pinned[{k}]", nw, nh, source) for k, entry in enumerate(value))
+
+
+def _pin(entry: Any, where: str, nw: int, nh: int, source: str) -> tuple[int, int]:
+    try:
+        if not isinstance(entry, list) or len(entry) != 2:
+            raise _Refused()
+        x, y = (_PIN_COORDINATE(_plain(c)) for c in entry)
+    except _Refused:
+        raise SceneError(f"{source}: '{where}' expected an [x, y] pair of integers, got {_shown(entry)}") from None
+    if not (0 <= x < nw and 0 <= y < nh):
+        raise SceneError(
+            f"{source}: '{where}' = [{x}, {y}] is outside the {nw} x {nh} grid "
+            f"(x must be in [0, {nw - 1}], y in [0, {nh - 1}])"
+        )
+    return x, y

@@ -6,22 +6,13 @@ import math
 
 import numpy as np
 
-from .model import BENDING_KS_SCALE, SPRING_DIRECTIONS, build_grid
+from .model import BENDING_KS_SCALE, SPRING_DIRECTIONS
 from .scene import Scene
 
 __all__ = [
-    "DivergenceError", "PrecisionError", "check_precision", "scene_warnings", "sphere_impact_step", "stable_timestep",
+    "DivergenceError", "PrecisionError", "check_precision", "scene_warnings", "stable_timestep",
     "stiffness_factor",
 ]
-
-# The sphere holds a dropped cloth while one substep at impact stays within these fractions of the grid spacing and
-# of the radius. Measured with no damping (16 x 16 and 31 x 31 grids, r = 0.1 to 0.4, 6 to 100 g): held at 0.30 to
-# 0.39 spacing with 0.07 to 0.10 r, and at 30 substeps up to 0.44 spacing with 0.15 r (r = 0.2); fell through from 0.51
-# spacing with 0.17 r (r = 0.2), 0.36 spacing with 0.24 r (r = 0.1) and 0.56 spacing with 0.09 r (31 x 31). Beyond,
-# the masses stopped on the sphere are pulled in by the falling ones faster than one Provot pass per substep holds
-# the stretch; the contact itself is not what fails (no mass passes the centre or jumps the sphere in one substep).
-SPHERE_IMPACT_SPACING = 0.3
-SPHERE_IMPACT_RADIUS = 0.1
 
 
 class DivergenceError(RuntimeError):
@@ -55,7 +46,11 @@ def stable_timestep(scene: Scene) -> float:
     factor = stiffness_factor(scene)
     if factor <= 0.0 or c.ks <= 0.0:
         return math.inf
-    return 2.0 / math.sqrt(factor * c.ks / c.mass_per_point)
+    # A Scene built by hand, past parse_scene's ranges, may have a mass that underflowed or a ratio that overflows:
+    # its limit is then 0 (no substep is stable), not a ZeroDivisionError or a NaN.
+    mass = c.mass_per_point
+    omega_squared = factor * c.ks / mass if mass > 0.0 else math.inf
+    return 0.0 if math.isinf(omega_squared) else 2.0 / math.sqrt(omega_squared)
 
 
 def stiffness_factor(scene: Scene) -> float:
@@ -109,19 +104,9 @@ def scene_warnings(scene: Scene) -> list[str]:
         out.append(
             f"{scene.source}: the substep dt = {dt:.3g} s exceeds the explicit stability limit {limit:.3g} s for "
             f"ks = {scene.cloth.ks:g} and mass per point {scene.cloth.mass_per_point:.3g} kg; expect divergence. "
-            f"Use at least {math.ceil(1.0 / (scene.simulation.frames_per_sec * limit))} substeps per frame."
+            f"Use at least {_substeps_for(1.0, scene.simulation.frames_per_sec * limit)} substeps per frame."
         )
     spacing = grid_spacing(scene)
-    step = sphere_impact_step(scene)
-    if step > 0.0:
-        limit = min(SPHERE_IMPACT_SPACING * spacing, SPHERE_IMPACT_RADIUS * scene.sphere.radius)
-        if step > limit:
-            out.append(
-                f"{scene.source}: the cloth can reach the sphere at {step:.3g} units per substep, beyond the "
-                f"{limit:.3g} that the sphere holds ({SPHERE_IMPACT_SPACING:g} of the grid spacing, "
-                f"{SPHERE_IMPACT_RADIUS:g} of the radius): too fast for the sphere, the cloth may be pulled through "
-                f"it. Use at least {math.ceil(scene.simulation.simulation_steps * step / limit)} substeps per frame."
-            )
     if scene.self_collision_active and 2.0 * scene.cloth.thickness > spacing:
         out.append(
             f"{scene.source}: 2 * thickness = {2 * scene.cloth.thickness:.3g} exceeds the grid spacing "
@@ -130,24 +115,12 @@ def scene_warnings(scene: Scene) -> list[str]:
     return out
 
 
-def sphere_impact_step(scene: Scene) -> float:
-    """Upper bound on how far a mass moves in the substep it reaches the sphere (scene units; 0 without a sphere).
-
-    A mass starting at rest falls freely at most from the cloth's highest point to the sphere's top, measured along
-    gravity: ``sqrt(2 |g| h) * dt``. The springs and the other colliders only slow it.
-    """
-    sphere = scene.sphere
-    g = np.asarray(scene.simulation.gravity, dtype=np.float64)
-    g_norm = float(np.linalg.norm(g))
-    if sphere is None or g_norm == 0.0:
-        return 0.0
-    down = g / g_norm
-    highest = float(-(build_grid(scene).rest_positions @ down).min())
-    top = float(-(np.asarray(sphere.origin) @ down)) + sphere.radius
-    drop = highest - top
-    if drop <= 0.0:
-        return 0.0
-    return math.sqrt(2.0 * g_norm * drop) * scene.simulation.dt
+def _substeps_for(total: float, per_step: float) -> str:
+    """``ceil(total / per_step)`` as a message writes it; where that is not a finite count, says so."""
+    try:
+        return str(math.ceil(total / per_step))
+    except (ZeroDivisionError, OverflowError, ValueError):
+        return "more than any count of"
 
 
 def check_precision(scene: Scene, precision: str, positions: np.ndarray) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,7 @@ __all__ = ["UsdTrajectory", "read_trajectory", "write_usd"]
 CLOTH_PATH = "/World/Cloth"
 SCENE_KEY = "warpcloth:scene"
 CLOTH_COLOR = (0.75, 0.32, 0.28)
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # points are stored as float32 (point3f[])
 
 
 def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, metadata: dict | None = None) -> None:
@@ -43,13 +45,19 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
     ext = os.path.splitext(path)[1].lower()
     if ext not in (".usda", ".usd", ".usdc"):
         raise ValueError(f"{path}: the output must end in .usda, .usd or .usdc")
-    traj = np.asarray(trajectory, dtype=np.float64)
+    try:
+        traj = np.asarray(trajectory, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: the trajectory must be an array of numbers of shape (frames + 1, N, 3): {e}") from None
     c = scene.cloth
     n = c.num_points
     if traj.ndim != 3 or traj.shape[1:] != (n, 3):
-        raise ValueError(f"trajectory must have shape (frames + 1, {n}, 3) for this scene, got {traj.shape}")
+        raise ValueError(f"{path}: trajectory must have shape (frames + 1, {n}, 3) for this scene, got {traj.shape}")
     if not np.isfinite(traj).all():
-        raise ValueError("trajectory holds non-finite positions; refusing to write them")
+        raise ValueError(f"{path}: trajectory holds non-finite positions; refusing to write them")
+    if traj.size and np.abs(traj).max() > FLOAT32_MAX:
+        raise ValueError(f"{path}: trajectory holds positions up to {np.abs(traj).max():.3g} in magnitude, beyond the "
+                         f"{FLOAT32_MAX:.3g} of the stage's float32 points; refusing to write them as infinities")
 
     with atomic_output(path) as tmp:
         layer_format = "usda" if ext == ".usda" else "usdc"
@@ -132,37 +140,134 @@ def read_trajectory(path: str | os.PathLike, num_points: int | None = None) -> U
         num_points: if given, the mesh must have this many points (the first mesh that has is taken).
 
     Raises:
-        SceneError: the stage cannot be opened, holds no suitable mesh, or its warpcloth scene is invalid.
+        SceneError: naming the file: it is missing, empty, not a USD stage (truncated, random bytes, JSON under a
+            USD name), holds no suitable mesh, a mesh whose points are missing, change count, are non-finite or do
+            not match ``num_points`` or the stage's own scene, or its warpcloth scene is invalid.
     """
-    from pxr import Usd, UsdGeom
-
     path = os.fspath(path)
+    stage = _open_stage(path)
+    prim = _cloth_prim(stage, path, num_points)
+    frames, points = _point_samples(prim, path)
+    if num_points is not None and points.shape[1] != num_points:
+        raise SceneError(f"{path}: the mesh {prim.GetPath()} has {points.shape[1]} points, expected {num_points} "
+                         "(the scene's num_width_points x num_height_points)")
+    scene = _stage_scene(stage, path)
+    if scene is not None and scene.cloth.num_points != points.shape[1]:
+        c = scene.cloth
+        raise SceneError(f"{path}: the mesh {prim.GetPath()} has {points.shape[1]} points, but the stage's own scene "
+                         f"({SCENE_KEY}) has {c.num_width_points} x {c.num_height_points} = {c.num_points}: the "
+                         "stage was edited or is not one warpcloth wrote")
+    return UsdTrajectory(points, frames, float(stage.GetTimeCodesPerSecond()), scene, str(prim.GetPath()))
+
+
+def _open_stage(path: str):
+    """The stage at ``path``, or a SceneError that names the file and says why it is not one."""
+    from pxr import Usd
+
     if not os.path.exists(path):
         raise SceneError(f"{path}: no such stage")
-    stage = Usd.Stage.Open(path)
+    if os.path.isdir(path):
+        raise SceneError(f"{path}: a folder, not a USD stage")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(64)
+    except OSError as e:
+        raise SceneError(f"{path}: cannot read the stage ({e.strerror})") from None
+    if not head:
+        raise SceneError(f"{path}: the file is empty; expected a USD stage (.usda text or .usd/.usdc crate)")
+    if head.lstrip()[:1] in (b"{", b"["):
+        raise SceneError(f"{path}: the file holds JSON (a scene file?), not a USD stage; a stage is what "
+                         "`warpcloth simulate --out` writes")
+    try:
+        stage = Usd.Stage.Open(path)
+    except RuntimeError as e:  # pxr's Tf.ErrorException: a parse error, a truncated or foreign file
+        raise SceneError(f"{path}: cannot open as a USD stage (truncated, damaged or not USD): "
+                         f"{_usd_reason(e)}") from None
     if stage is None:
-        raise SceneError(f"{path}: cannot open as a USD stage")
-    prim = stage.GetPrimAtPath(CLOTH_PATH)
-    if not prim or not prim.IsA(UsdGeom.PointBased):
-        candidates = [p for p in stage.Traverse() if p.IsA(UsdGeom.PointBased)]
-        if num_points is not None:
-            candidates = [p for p in candidates if len(UsdGeom.PointBased(p).GetPointsAttr().Get() or []) == num_points]
-        if len(candidates) != 1:
-            raise SceneError(f"{path}: expected {CLOTH_PATH} or exactly one point-based mesh"
-                             f"{'' if num_points is None else f' with {num_points} points'}, found {len(candidates)}")
-        prim = candidates[0]
+        raise SceneError(f"{path}: cannot open as a USD stage (truncated, damaged or not USD)")
+    return stage
+
+
+def _usd_reason(error: Exception) -> str:
+    """What pxr says went wrong, without its C++ function and source line: "... : 'the reason'"."""
+    text = " ".join(line.strip() for line in str(error).splitlines() if line.strip())
+    found = re.search(r" : '(.*)'", text)
+    return (found.group(1) if found else text or type(error).__name__)[:200]
+
+
+def _point_count(prim) -> int | None:
+    from pxr import UsdGeom
+
     attr = UsdGeom.PointBased(prim).GetPointsAttr()
     times = attr.GetTimeSamples()
-    if not times:
-        times = [Usd.TimeCode.Default()]
-        frames = [0]
-    else:
-        frames = [int(round(t)) for t in times]
-    points = np.stack([np.asarray(attr.Get(t), dtype=np.float64) for t in times])
-    if num_points is not None and points.shape[1] != num_points:
-        raise SceneError(f"{path}: the mesh {prim.GetPath()} has {points.shape[1]} points, expected {num_points}")
-    scene = None
+    value = attr.Get(times[0]) if times else attr.Get()
+    return None if value is None else len(value)
+
+
+def _cloth_prim(stage, path: str, num_points: int | None):
+    """``/World/Cloth``, else the one point-based mesh (with ``num_points`` points, where given)."""
+    from pxr import UsdGeom
+
+    prim = stage.GetPrimAtPath(CLOTH_PATH)
+    if prim and prim.IsA(UsdGeom.PointBased):
+        return prim
+    meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.PointBased)]
+    if not meshes:
+        raise SceneError(f"{path}: the stage holds no cloth mesh: no {CLOTH_PATH} and no other point-based mesh")
+    candidates = meshes if num_points is None else [p for p in meshes if _point_count(p) == num_points]
+    if len(candidates) == 1:
+        return candidates[0]
+    listed = ", ".join(f"{p.GetPath()} ({_point_count(p)} points)" for p in meshes[:6])
+    wanted = "" if num_points is None else f" with {num_points} points (the scene's)"
+    raise SceneError(f"{path}: no {CLOTH_PATH}, and {len(candidates)} point-based meshes{wanted} where one was "
+                     f"expected; the stage has {listed}")
+
+
+def _point_samples(prim, path: str) -> tuple[list[int], np.ndarray]:
+    """The frames and (F, N, 3) float64 points of a mesh, refused unless every sample is N finite points."""
+    from pxr import Usd, UsdGeom
+
+    attr = UsdGeom.PointBased(prim).GetPointsAttr()
+    times = attr.GetTimeSamples()
+    frames = [round(t) for t in times] if times else [0]
+    if len(set(frames)) != len(frames):
+        raise SceneError(f"{path}: the mesh {prim.GetPath()} has time samples that do not round to distinct frames")
+    samples = [attr.Get(t) for t in times] if times else [attr.Get(Usd.TimeCode.Default())]
+    arrays = [_frame_points(value, prim, frame, path) for frame, value in zip(frames, samples)]
+    counts = sorted({len(a) for a in arrays})
+    if len(counts) > 1:
+        raise SceneError(f"{path}: the mesh {prim.GetPath()} changes its point count between frames ({counts[0]} to "
+                         f"{counts[-1]}); a cloth keeps the same points in every frame")
+    points = np.stack(arrays)
+    finite = np.isfinite(points).all(axis=(1, 2))
+    if not finite.all():
+        first = frames[int(np.argmin(finite))]
+        raise SceneError(f"{path}: the mesh {prim.GetPath()} holds non-finite points (NaN or infinity) in "
+                         f"{int((~finite).sum())} of its {len(frames)} frames, first at frame {first}")
+    return frames, points
+
+
+def _frame_points(value, prim, frame: int, path: str) -> np.ndarray:
+    if value is None or len(value) == 0:
+        raise SceneError(f"{path}: the mesh {prim.GetPath()} has no points at frame {frame}")
+    points = np.asarray(value, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise SceneError(f"{path}: the mesh {prim.GetPath()} holds points of shape {points.shape} at frame {frame}, "
+                         "expected (N, 3)")
+    return points
+
+
+def _stage_scene(stage, path: str) -> Scene | None:
+    """The scene kept in the stage's customData, or None for a stage warpcloth did not write."""
     data = stage.GetRootLayer().customLayerData
-    if SCENE_KEY in data:
-        scene = parse_scene(json.loads(data[SCENE_KEY]), source=f"{path} (customData)")
-    return UsdTrajectory(points, frames, float(stage.GetTimeCodesPerSecond()), scene, str(prim.GetPath()))
+    if SCENE_KEY not in data:
+        return None
+    text = data[SCENE_KEY]
+    where = f"{path} (customData {SCENE_KEY})"
+    if not isinstance(text, str):
+        raise SceneError(f"{where}: expected the scene as a JSON string, got {type(text).__name__}")
+    try:
+        scene_data = json.loads(text)
+    except (ValueError, RecursionError) as e:
+        raise SceneError(f"{where}: not a valid JSON scene ({str(e)[:200]})") from None
+    return parse_scene(scene_data, source=f"{path} (customData)")
