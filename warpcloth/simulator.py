@@ -232,25 +232,21 @@ def _check_self_collision_cells(scene: Scene) -> None:
 
 
 def _frame_count(frames) -> int:
-    try:
-        frames = operator.index(frames)
-    except TypeError:
-        raise TypeError(f"frames must be an integer >= 0, got {frames!r}") from None
-    if frames < 0:
-        raise ValueError(f"frames must be >= 0, got {frames}")
-    return frames
+    return _integer_at_least(frames, "frames", 0)
 
 
 def _checked_chunk(asked) -> int | None:
-    if asked is None:
-        return None
+    return None if asked is None else _integer_at_least(asked, "substeps_per_chunk", 1)
+
+
+def _integer_at_least(value, name: str, low: int) -> int:
     try:
-        asked = operator.index(asked)
+        value = operator.index(value)
     except TypeError:
-        raise TypeError(f"substeps_per_chunk must be an integer >= 1 or None, got {asked!r}") from None
-    if asked < 1:
-        raise ValueError(f"substeps_per_chunk must be >= 1 (or None), got {asked}")
-    return asked
+        raise TypeError(f"{name} must be an integer >= {low}, got {value!r}") from None
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value}")
+    return value
 
 
 def _chunk_size(substeps: int, masses: int, cuda: bool, asked: int | None) -> int:
