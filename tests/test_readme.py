@@ -60,7 +60,8 @@ SETUP = re.compile(
     r"\s*(?:&&\s*(?P<rest>.*?))?\s*$"
 )
 PYTEST = re.compile(r"^\s*(?:python3? -m )?pytest\b")
-IGNORED = {".git", ".venv", "venv", "__pycache__", "build", "dist", ".pytest_cache", ".ruff_cache", ".ipynb_checkpoints"}
+IGNORED = {".git", ".venv", "venv", "__pycache__", "build", "dist", ".pytest_cache", ".ruff_cache",
+           ".ipynb_checkpoints"}
 
 
 @dataclass
@@ -145,7 +146,8 @@ def copy_checkout(dest: Path) -> Path:
                                 capture_output=True, check=True).stdout.decode().split("\0")
         paths = [REPO / p for p in listed if p]
     except (OSError, subprocess.CalledProcessError):  # not a git checkout: everything but VCS and build outputs
-        paths = [p for p in REPO.rglob("*") if p.is_file() and not IGNORED & set(p.relative_to(REPO).parts)]
+        paths = [p for p in REPO.rglob("*") if p.is_file() and not any(
+            part in IGNORED or part.endswith(".egg-info") for part in p.relative_to(REPO).parts)]
     for source in paths:
         if source.is_file():  # a tracked file deleted in the working tree is listed but absent
             target = dest / source.relative_to(REPO)
@@ -159,15 +161,17 @@ def block_environment(block: Block, readme: str) -> dict[str, str]:
     if block.directive is None:
         return {}
     words = block.directive.split()
-    assert words and words[0] == "env", f"{block.where()}: unknown readme-test comment {block.directive!r}"
+    if not words or words[0] != "env":
+        pytest.fail(f"{block.where()}: unknown readme-test comment {block.directive!r}", pytrace=False)
     prose = "\n".join(line for line in readme.splitlines() if not DIRECTIVE.match(line))
     overrides = {}
     for word in words[1:]:
         name, sep, value = word.partition("=")
-        assert sep and name, f"{block.where()}: readme-test env takes NAME=VALUE, got {word!r}"
-        assert re.search(rf"\b{re.escape(name)}\b", prose), (
-            f"{block.where()}: the override {name} is not documented in the README; only a documented interface "
-            "may make a block cheaper")
+        if not (sep and name):
+            pytest.fail(f"{block.where()}: readme-test env takes NAME=VALUE, got {word!r}", pytrace=False)
+        if not re.search(rf"\b{re.escape(name)}\b", prose):
+            pytest.fail(f"{block.where()}: the override {name} is not documented in the README; only a documented "
+                        "interface may make a block cheaper", pytrace=False)
         overrides[name] = value
     return overrides
 
@@ -198,10 +202,11 @@ def run_python(section: Section, blocks: list[Block], workdir: Path, total_lines
         pytest.fail(f"{at(min(unbound.values()))}: section {section.title!r} uses names it never defines: {names}. "
                     "A section's python blocks must run on their own.", pytrace=False)
     proc = subprocess.run([sys.executable, "-"], input=source, cwd=workdir, env=environment(env), text=True,
-                          capture_output=True, timeout=TIMEOUT_S)
+                          capture_output=True, timeout=TIMEOUT_S, check=False)
     if proc.returncode != 0:
         lines = [int(n) for n in re.findall(r'File "<stdin>", line (\d+)', proc.stderr)]
-        where = at(lines[-1]) if lines else f"section {section.title!r} (line {section.line})"
+        starts = ", ".join(str(b.line) for b in blocks)
+        where = at(lines[-1]) if lines else f"section {section.title!r}, python blocks from README.md lines {starts}"
         pytest.fail(f"{where}: python exited with {proc.returncode}\n{tail(proc)}", pytrace=False)
 
 
@@ -245,15 +250,17 @@ def run_bash(block: Block, workdir: Path, tmp_path: Path, total_lines: int, env:
         if setup:
             extras = next((x for x in (setup["x1"], setup["x2"], setup["x3"]) if x), "")
             missing = missing_requirements([x for x in extras.split(",") if x])
-            assert not missing, f"{where}: the install it stands for is not this environment: missing {missing}"
+            if missing:
+                pytest.fail(f"{where}: the install it stands for is not this environment: missing "
+                            f"{', '.join(missing)}", pytrace=False)
             line = setup["rest"] or ""
         elif "pip install" in line:
             pytest.fail(f"{where}: installs something other than this repository; the test will not run pip",
                         pytrace=False)
         if PYTEST.match(line):
-            assert block.code[offset].strip() in ci_lines, (
-                f"{where}: runs pytest, which this test cannot run (it is this suite); the line must stand verbatim "
-                f"in {CI_SCRIPT.relative_to(REPO)}, which runs it")
+            if block.code[offset].strip() not in ci_lines:
+                pytest.fail(f"{where}: runs pytest, which this test cannot run (it is this suite); the line must "
+                            f"stand verbatim in {CI_SCRIPT.relative_to(REPO)}, which runs it", pytrace=False)
             line = ""
         code.append(line)
     if not any(line.strip() for line in code):
@@ -262,7 +269,7 @@ def run_bash(block: Block, workdir: Path, tmp_path: Path, total_lines: int, env:
     trap = """trap 'echo "README.md line $LINENO: exit status $?" >&2' ERR"""
     script.write_text(padded([Block("bash", block.line, code, None)], total_lines, first=trap))
     proc = subprocess.run(["bash", "-e", str(script)], cwd=workdir, env=environment(env), text=True,
-                          capture_output=True, timeout=TIMEOUT_S)
+                          capture_output=True, timeout=TIMEOUT_S, check=False)
     if proc.returncode != 0:
         failed = re.findall(r"README\.md line (\d+): exit status", proc.stderr)
         line = f"README.md line {failed[-1]}" if failed else block.where()

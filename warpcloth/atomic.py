@@ -55,7 +55,17 @@ def atomic_output(path: str | os.PathLike, suffix: str | None = None) -> Iterato
             mode = 0o666 & ~umask  # mkstemp makes the file private; give a new file a normal file's permissions
         os.chmod(tmp, mode)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             os.remove(tmp)
+        if isinstance(e, OSError) and path not in str(e):
+            raise _naming(e, path) from None
         raise
+
+
+def _naming(error: OSError, path: str) -> OSError:
+    """``error`` (of the same type and errno) with a message that names the destination: a writer's own message
+    names the temporary file or nothing ("[Errno 28] No space left on device"), neither of which the user knows."""
+    named = type(error)(f"{path}: could not write it: {error.strerror or error}")
+    named.errno = error.errno
+    return named

@@ -110,7 +110,25 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
         for key, value in (metadata or {}).items():
             data[f"warpcloth:{key}"] = value if isinstance(value, (str, int, float, bool)) else json.dumps(value)
         stage.GetRootLayer().customLayerData = data
-        stage.GetRootLayer().Export(tmp, args={"format": layer_format})
+        _export(stage.GetRootLayer(), tmp, layer_format, path)
+
+
+def _export(layer, tmp: str, layer_format: str, path: str) -> None:
+    """Writes ``layer`` to ``tmp``; a failure (a full disk, a file-size limit) is an ``OSError`` naming ``path``.
+
+    USD reports a failed write as a ``Tf.ErrorException`` holding a chain of C++ error records; its first record
+    that quotes the system's reason ("No space left on device", "File too large") is the one a user can act on.
+    """
+    from pxr import Tf
+
+    try:
+        written = layer.Export(tmp, args={"format": layer_format})
+    except Tf.ErrorException as e:
+        reasons = re.findall(r"Error occurred writing file: ([^'\n]+)", str(e))
+        reason = reasons[0] if reasons else str(e).strip().splitlines()[0][:200]
+        raise OSError(f"{path}: could not write the stage: {reason}") from None
+    if not written:
+        raise OSError(f"{path}: could not write the stage (USD's export failed)")
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,12 @@
 """The ``warpcloth`` command line: simulate, render, study, fit and bench.
 
-Exit codes: 0 success; 2 bad input (scene file, arguments, a device that is not there, settings float32 cannot
-represent); 3 the simulation diverged. Errors are one message on stderr, never a traceback, and no output file is
-left half-written. Results go to stdout; notes (kernel compilation, --substeps auto, warnings) to stderr. Warp's own
-log is off unless ``WARPCLOTH_WARP_LOG=1`` (see :mod:`warpcloth._quiet`).
+Exit codes (see :mod:`warpcloth.apps.errors`): 0 success; 1 a bug (one line says so; ``--debug`` or
+``WARPCLOTH_DEBUG=1`` shows the traceback); 2 bad input or an unusable resource (scene file, arguments, a device
+that is not there, an output that cannot be written, settings float32 cannot represent, not enough memory or
+disk); 3 the simulation diverged; 130 interrupted (SIGINT or SIGTERM). Errors are one line on stderr, never a
+traceback, and no output file is left half-written. Results go to stdout; notes (kernel compilation, --substeps
+auto, progress, warnings) to stderr. Warp's own log is off unless ``WARPCLOTH_WARP_LOG=1`` (see
+:mod:`warpcloth._quiet`).
 """
 
 from __future__ import annotations
@@ -13,47 +16,66 @@ import os
 import re
 import sys
 import time
+from collections.abc import Callable
 
 from .._quiet import WARP_LOG_ENV
+from .errors import (
+    DEBUG_ENV,
+    EXIT_BAD_INPUT,
+    EXIT_DIVERGED,
+    EXIT_OK,
+    MAX_FRAMES,
+    PROGRESS_ENV,
+    Activity,
+    BadInput,
+    Progress,
+    check_disk,
+    check_memory,
+    check_outputs,
+    debug_requested,
+    integer,
+    number,
+    run_command,
+)
 
-EXIT_OK = 0
-EXIT_BAD_INPUT = 2
-EXIT_DIVERGED = 3
+__all__ = ["EXIT_BAD_INPUT", "EXIT_DIVERGED", "EXIT_OK", "BadInput", "build_parser", "main", "progress_printer"]
 
-
-class BadInput(Exception):
-    """A command's input is wrong; :func:`main` prints the message and exits 2."""
+# Bytes per mass per frame of a stage: points and normals, 3 floats each, about 12 characters a float in text
+# (.usda) or 4 bytes in a binary crate (.usd, .usdc).
+USD_BYTES_PER_MASS_FRAME = {".usda": 2 * 3 * 12, ".usd": 2 * 3 * 4, ".usdc": 2 * 3 * 4}
+# A run is announced (with its cost) beyond these: mass-substeps per frame, substeps in all, and the
+# self-collision radius (2 * thickness) in grid spacings, beyond which every mass meets many neighbours.
+COSTLY_MASS_SUBSTEPS_PER_FRAME = 4_000_000
+COSTLY_SUBSTEPS = 1_000_000
+COSTLY_COLLISION_SPACINGS = 4.0
+# Substeps per frame beyond which the count is a typo: 1e5 substeps at 90 fps is a substep of 0.1 microseconds.
+MAX_SUBSTEPS = 100_000
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # argparse's own errors exit 2 too, with our prefix
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_BAD_INPUT, f"warpcloth: error: {message}\n")
+    def error(self, message: str):  # argparse's own errors exit 2 too, on one line with our prefix
+        self.exit(EXIT_BAD_INPUT, f"warpcloth: error: {message} (see '{self.prog} --help')\n")
 
 
-def progress_printer(label: str, stream=None):
-    """A progress callback ``(done, total)`` that draws a bar on a terminal and stays silent otherwise.
+def frames_type(minimum: int = 1):
+    """The argparse type of a frame count: ``minimum`` to :data:`MAX_FRAMES`."""
+    return integer(minimum, MAX_FRAMES, "a frame count")
 
-    The rate counts from the first call on, so that the first frame's kernel compilation does not drag it down.
-    """
-    stream = stream or sys.stderr
-    if not stream.isatty():
-        return None
-    first = None  # (done, time) at the first call
 
-    def show(done: int, total: int) -> None:
-        nonlocal first
-        now = time.perf_counter()
-        first = first or (done, now)
-        width = 30
-        filled = int(width * done / max(total, 1))
-        rate = f", {(done - first[0]) / max(now - first[1], 1e-9):.1f} frames/s" if done > first[0] else ""
-        stream.write(f"\r{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames{rate}")
-        if done == total:
-            stream.write("\n")
-        stream.flush()
+def substeps_type(text: str) -> int | str:
+    """The argparse type of ``--substeps``: ``auto`` or a count from 1 to :data:`MAX_SUBSTEPS`."""
+    if text == "auto":
+        return text
+    try:
+        return integer(1, MAX_SUBSTEPS)(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a substep count from 1 to {MAX_SUBSTEPS}, "
+                                         f"got {text!r}") from None
 
-    return show
+
+def progress_printer(label: str, stream=None, activity: Activity | None = None) -> Progress:
+    """A progress callback ``(done, total)``: a bar on a terminal, a line every few seconds otherwise."""
+    return Progress(label, activity, stream)
 
 
 def scene_help(what: str = "scene") -> str:
@@ -68,12 +90,14 @@ def _add_simulate(sub) -> None:
                        description="Simulate a CS184 scene and write the cloth as an animated USD stage.")
     p.add_argument("scene", help=scene_help())
     p.add_argument("--out", required=True, help="output stage: .usda (text), .usd or .usdc (binary crate)")
-    p.add_argument("--frames", type=int, default=90, help="frames to simulate (default 90 = 1 s at 90 fps)")
+    p.add_argument("--frames", type=frames_type(), default=90,
+                   help=f"frames to simulate, 1 to {MAX_FRAMES} (default 90 = 1 s at 90 fps)")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:0 (default cpu)")
-    p.add_argument("--substeps", default=None,
-                   help="substeps per frame (default: the scene's simulation_steps, 30 for CS184 scenes), or 'auto': "
-                        "the smallest stable count that keeps the position error under --tolerance")
-    p.add_argument("--tolerance", type=float, default=1e-2,
+    p.add_argument("--substeps", type=substeps_type, default=None,
+                   help=f"substeps per frame, 1 to {MAX_SUBSTEPS} (default: the scene's simulation_steps, 30 for "
+                        "CS184 scenes), or 'auto': the smallest stable count that keeps the position error under "
+                        "--tolerance")
+    p.add_argument("--tolerance", type=number(0.0, strict=True), default=1e-2,
                    help="position error (scene units) that --substeps auto must stay under (default 0.01)")
     p.add_argument("--precision", choices=("float32", "float64"), default="float32")
     p.set_defaults(run=_run_simulate)
@@ -87,38 +111,119 @@ def _run_simulate(args) -> int:
     from ..stability import scene_warnings
     from ..usd import write_usd
 
-    if args.frames < 0:
-        return _bad_input(f"--frames must be >= 0, got {args.frames}")
-    if os.path.splitext(args.out)[1].lower() not in (".usda", ".usd", ".usdc"):
-        return _bad_input(f"--out {args.out}: the output must end in .usda, .usd or .usdc")
-    out_dir = os.path.dirname(os.path.abspath(args.out))
-    if not os.path.isdir(out_dir):
-        return _bad_input(f"--out {args.out}: the folder {out_dir} does not exist")
+    activity = _activity(args)
+    ext = os.path.splitext(args.out)[1].lower()
+    if ext not in USD_BYTES_PER_MASS_FRAME:
+        raise BadInput(f"--out {args.out}: the output must end in .usda (text), .usd or .usdc (binary)")
+    check_outputs({"--out": args.out}, {"the scene": args.scene if os.path.isfile(args.scene) else None})
     scene = load_scene(args.scene)
+    check_room(args.out, scene.cloth.num_points, args.frames)
+    activity.will_write(args.out)
     # Kernels compile (once, then load from Warp's cache) in the pilot runs of --substeps auto, the simulator's
     # set-up and the first frame: that time is reported on its own, and the ms per step start after it.
+    activity.at("preparing the simulation")
     with KernelCompilation():
         scene = _with_substeps(scene, args)
         for warning in scene_warnings(scene):
             print(f"warpcloth: warning: {warning}", file=sys.stderr)
         start = time.perf_counter()
         sim = Simulator(scene, device=args.device, precision=args.precision)
-        trajectory = sim.rollout(min(args.frames, 1))
-    progress = progress_printer("simulating")
-    if progress is not None and args.frames:
-        progress(1, args.frames)
+        trajectory = sim.rollout(1)
+    progress = progress_printer("simulating", activity=activity)
+    progress(1, args.frames)
     later = time.perf_counter()
-    if args.frames > 1:
-        shown = None if progress is None else (lambda done, total: progress(done + 1, total + 1))
-        trajectory = np.concatenate([trajectory, sim.rollout(args.frames - 1, progress=shown)[1:]])
+    trajectory = np.concatenate([trajectory, simulate_rest(sim, args.frames, progress)])
     end = time.perf_counter()
+    activity.at(f"writing {args.out}")
+    progress.note(f"writing {args.out} ...")
     write_usd(args.out, scene, trajectory,
               metadata={"device": str(sim.device), "precision": args.precision, "frames": args.frames})
+    activity.wrote(args.out)
     steps = (args.frames - 1) * scene.simulation.simulation_steps
     per_step = f", {(end - later) / steps * 1e3:.3f} ms per step after the first frame" if steps > 0 else ""
     frames = f"{args.frames} frame{'' if args.frames == 1 else 's'}"
     print(f"wrote {args.out}: {frames} of {scene.cloth.num_points} masses in {end - start:.2f} s{per_step}")
     return EXIT_OK
+
+
+def _activity(args) -> Activity:
+    # main() puts one in the arguments; a command run on its own (from a test, say) gets a fresh one.
+    activity = getattr(args, "activity", None)
+    return activity if activity is not None else Activity()
+
+
+def trajectory_bytes(masses: int, frames: int) -> int:
+    """Bytes of the float64 positions a rollout of ``frames`` frames holds in memory."""
+    return (frames + 1) * masses * 3 * 8
+
+
+def check_room(out: str, masses: int, frames: int) -> None:
+    """Refuses a stage that will not fit: the positions in memory (twice: the rollout and the stage being
+    written) and the file on the disk of ``out``.
+
+    Raises:
+        BadInput: the message says how much is needed and how much there is.
+    """
+    ext = os.path.splitext(out)[1].lower()
+    stage = (frames + 1) * masses * USD_BYTES_PER_MASS_FRAME.get(ext, USD_BYTES_PER_MASS_FRAME[".usda"])
+    check_memory(2 * trajectory_bytes(masses, frames), f"{frames} frames of {masses} masses")
+    check_disk(out, stage, "--out")
+
+
+def costly_reasons(scene, frames: int) -> list[str]:
+    """Why a run of ``frames`` frames of ``scene`` costs far more than the usual one, if it does."""
+    from ..stability import grid_spacing
+
+    masses, substeps = scene.cloth.num_points, scene.simulation.simulation_steps
+    reasons = []
+    if masses * substeps > COSTLY_MASS_SUBSTEPS_PER_FRAME:
+        reasons.append(f"{masses} masses x {substeps} substeps per frame")
+    if frames * substeps > COSTLY_SUBSTEPS:
+        reasons.append(f"{frames * substeps:,} substeps in all")
+    if scene.self_collision_active:
+        spacings = 2.0 * scene.cloth.thickness / grid_spacing(scene)
+        if spacings > COSTLY_COLLISION_SPACINGS:
+            reasons.append(f"a self-collision radius of {spacings:.0f} grid spacings (2 x thickness)")
+    return reasons
+
+
+def simulate_rest(sim, frames: int, progress: Callable[[int, int], None]):
+    """Frames 2 to ``frames`` of ``sim``, whose first frame has run: (frames - 1, N, 3) positions.
+
+    A far-beyond-usual run (:func:`costly_reasons`) is announced once on stderr, with its cost estimated from the
+    second frame: the first one also compiled kernels, which would make the estimate much too long.
+    """
+    import numpy as np
+
+    parts = [np.empty((0, *sim.positions.shape))]
+    done = 1
+    if frames > 1 and costly_reasons(sim.scene, frames):
+        probe = time.perf_counter()
+        parts.append(sim.rollout(1)[1:])
+        done = 2
+        progress(done, frames)
+        announce_cost(sim.scene, frames, time.perf_counter() - probe)
+    if frames > done:
+        offset = done
+        parts.append(sim.rollout(frames - done, progress=lambda k, n: progress(k + offset, n + offset))[1:])
+    return np.concatenate(parts)
+
+
+def announce_cost(scene, frames: int, seconds_per_frame: float, stream=None) -> None:
+    """Says once, on stderr, what a far-beyond-usual run will cost (masses, substeps, memory, time), then goes on."""
+    from .errors import format_duration, format_size
+
+    reasons = costly_reasons(scene, frames)
+    if not reasons:
+        return
+    stream = stream or sys.stderr
+    masses, substeps = scene.cloth.num_points, scene.simulation.simulation_steps
+    memory = format_size(trajectory_bytes(masses, frames))
+    total = format_duration(seconds_per_frame * frames)
+    stream.write(f"warpcloth: note: a costly run ({'; '.join(reasons)}): {frames} frames of {masses} masses at "
+                 f"{substeps} substeps per frame hold about {memory} of positions; a frame takes "
+                 f"{seconds_per_frame:.2f} s, so all {frames} take about {total}\n")
+    stream.flush()
 
 
 def _with_substeps(scene, args):
@@ -234,11 +339,6 @@ def device_problem(name: str) -> str | None:
     return f"--device {name}: no such Warp device here (available: {', '.join(present)})"
 
 
-def _bad_input(message: str) -> int:
-    print(f"warpcloth: error: {message}", file=sys.stderr)
-    return EXIT_BAD_INPUT
-
-
 # Subcommands that live with their features: (module, function adding the subparser). Imported when the parser is
 # built, but each module keeps its heavy imports (moderngl, pxr) inside the functions that run the command.
 _FEATURE_COMMANDS: tuple[tuple[str, str], ...] = (
@@ -269,8 +369,13 @@ def _optional_commands(sub) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="warpcloth", description="A differentiable CS184 cloth simulator on NVIDIA Warp.",
-                     epilog="Warp's own log (its banner, a line per kernel module, the CUDA-driver warning) is off; "
-                            f"set {WARP_LOG_ENV}=1 to see it.")
+                     epilog="Exit codes: 0 success, 1 a bug, 2 bad input or an unusable resource, 3 the simulation "
+                            "diverged, 130 interrupted. Warp's own log (its banner, a line per kernel module, the "
+                            f"CUDA-driver warning) is off; set {WARP_LOG_ENV}=1 to see it. Progress goes to stderr: "
+                            f"a bar on a terminal, otherwise a line every {PROGRESS_ENV} seconds (default 5).")
+    # main() takes --debug out of the arguments wherever it stands; it is declared here for --help.
+    parser.add_argument("--debug", action="store_true",
+                        help=f"print the traceback of an error too (or set {DEBUG_ENV}=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     _add_simulate(sub)
@@ -279,25 +384,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ..scene import SceneError
-    from ..stability import DivergenceError, PrecisionError
+    """Runs the command line ``argv`` (default ``sys.argv[1:]``); returns its exit code.
 
+    argparse's own errors (and ``--help``) raise ``SystemExit`` with code 2 (0), as argparse does.
+    """
     # Importing warpcloth quieted Warp (no banner, no module-load lines, no missing-driver warning on a machine
     # without a GPU) unless WARPCLOTH_WARP_LOG=1: see warpcloth/_quiet.py.
-    args = build_parser().parse_args(argv)
-    device = getattr(args, "device", None)
-    if device is not None and (problem := device_problem(device)):
-        return _bad_input(problem)
-    try:
+    debug, argv = debug_requested(sys.argv[1:] if argv is None else list(argv))
+    activity = Activity()
+
+    def command() -> int:
+        args = build_parser().parse_args(argv)
+        args.activity = activity
+        device = getattr(args, "device", None)
+        if device is not None and (problem := device_problem(device)):
+            raise BadInput(problem)
         return args.run(args)
-    except (SceneError, PrecisionError, BadInput) as e:
-        return _bad_input(str(e))
-    except DivergenceError as e:
-        print(f"warpcloth: error: {e}", file=sys.stderr)
-        return EXIT_DIVERGED
-    except KeyboardInterrupt:
-        print("warpcloth: interrupted", file=sys.stderr)
-        return 130
+
+    # Parsing runs inside too: an interrupt while the parser imports the commands' modules is an interrupt.
+    return run_command(command, activity, debug)
 
 
 if __name__ == "__main__":

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import json
 import os
-import sys
-import tempfile
+
+from .errors import MAX_FRAMES, Activity, BadInput, check_outputs, error_message, fail, integer, number
 
 __all__ = ["add_fit_arguments", "add_fit_command", "run_fit"]
 
@@ -37,15 +37,18 @@ def add_fit_arguments(parser) -> None:
     parser.add_argument("--params", default="ks,damping",
                         help="comma-separated parameters to fit among ks, damping, density, friction, "
                              "sphere_friction, plane_friction (default ks,damping)")
-    parser.add_argument("--frames", type=int, default=None, help="horizon in frames (default: the target's last)")
+    parser.add_argument("--frames", type=integer(1, MAX_FRAMES, "a frame count"), default=None,
+                        help="horizon in frames (default: the target's last)")
     parser.add_argument("--initial", default=None,
                         help="starting values overriding the scene's, e.g. ks=2500,damping=0.4")
     parser.add_argument("--out", default=None, help="write the fitted scene JSON here")
     parser.add_argument("--report", default=None, help="write a JSON report (values, loss, history) here")
     parser.add_argument("--device", default="cpu", help="Warp device (default cpu)")
     parser.add_argument("--precision", choices=("float32", "float64"), default="float32")
-    parser.add_argument("--max-iterations", type=int, default=50, help="iterations of the last stage (default 50)")
-    parser.add_argument("--time-limit", type=float, default=None, help="seconds after which no new step starts")
+    parser.add_argument("--max-iterations", type=integer(1, 1_000_000, "an iteration count"), default=50,
+                        help="iterations of the last stage (default 50)")
+    parser.add_argument("--time-limit", type=number(0.0, strict=True, what="a number of seconds"), default=None,
+                        help="seconds after which no new step starts")
     parser.add_argument("--no-curriculum", action="store_true", help="fit the full horizon from the start")
     parser.add_argument("--truncate", default="auto",
                         help="substeps each loss term is differentiated back through: auto (default: one frame "
@@ -57,23 +60,18 @@ def add_fit_arguments(parser) -> None:
 
 def run_fit(args) -> int:
     """Runs ``warpcloth fit``; returns the exit code (0 done, 2 bad input, 3 diverged)."""
-    import numpy as np
-
     from ..diff.fit import fit
     from ..diff.loss import load_target
     from ..diff.params import resolve_parameters
     from ..scene import load_scene
-    from .cli import EXIT_BAD_INPUT, EXIT_OK
+    from .cli import EXIT_OK
 
-    def bad(message: str) -> int:
-        print(f"warpcloth: error: {message}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-
-    scene = load_scene(args.scene)
-    for path, what in ((args.out, "--out"), (args.report, "--report")):
-        if path is not None and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
-            return bad(f"{what} {path}: the folder {os.path.dirname(os.path.abspath(path))} does not exist")
+    activity = _activity(args)
     try:
+        # A fit must never overwrite what it reads: its scene, its target, or one of its outputs with the other.
+        scene_file = args.scene if os.path.isfile(args.scene) else None
+        check_outputs({"--out": args.out, "--report": args.report}, {"the scene": scene_file, "--target": args.target})
+        scene = load_scene(args.scene)
         params = resolve_parameters(scene, args.params)
         initial = _parse_initial(args.initial)
         checkpoint = _parse_checkpoint(args.checkpoint, "--checkpoint")
@@ -83,18 +81,21 @@ def run_fit(args) -> int:
         if args.frames is not None and args.frames < 1:
             raise ValueError(f"--frames must be >= 1, got {args.frames}")
         truth_scene = None
+        activity.at(f"reading {args.target}")
         if args.target.lower().endswith(".npy"):
-            target = load_target(np.load(args.target), scene.cloth.num_points)
+            target = load_target(_load_npy(args.target), scene.cloth.num_points)
         else:
-            from ..usd import read_trajectory
+            from .render_cli import read_stage
 
-            trajectory = read_trajectory(args.target, num_points=scene.cloth.num_points)
+            trajectory = read_stage(args.target, num_points=scene.cloth.num_points)
             target = load_target(trajectory, scene.cloth.num_points)
             truth_scene = trajectory.scene  # what a stage written by warpcloth was simulated from
-    except (ValueError, OSError) as e:
-        return bad(str(e))
+    except (BadInput, ValueError, OSError) as e:
+        return fail(error_message(e))
+    activity.will_write(args.out, args.report)
 
     def show(info) -> None:
+        activity.at(f"fitting, stage {info['stage']} of {info['stages']}", info["iteration"], unit="step")
         values = "  ".join(f"{n} {v:.6g}" for n, v in info["params"].items())
         print(f"stage {info['stage']}/{info['stages']} ({info['frames']} frames)  step {info['iteration']:3d}  "
               f"loss {info['loss']:.4e}  {values}  [{info['elapsed_s']:.1f} s]", flush=True)
@@ -105,7 +106,7 @@ def run_fit(args) -> int:
                      time_limit=args.time_limit, curriculum=None if args.no_curriculum else "auto",
                      checkpoint=checkpoint, truncate=truncate, progress=show)
     except ValueError as e:
-        return bad(str(e))
+        return fail(error_message(e))
 
     # A shipped scene (given by name, see load_scene) is recorded by its name.
     scene_path = os.path.abspath(args.scene) if os.path.isfile(args.scene) else scene.source
@@ -123,13 +124,24 @@ def run_fit(args) -> int:
         if truth_scene is not None:
             line += f"; the target's scene has {truth[p.name]:.6g}"
         print(line + ")")
-    if args.out is not None:
-        _write_json(args.out, result.scene.to_dict())
-        print(f"wrote {args.out}")
-    if args.report is not None:
-        _write_json(args.report, report)
-        print(f"wrote {args.report}")
+    for path, data in ((args.out, result.scene.to_dict()), (args.report, report)):
+        if path is not None:
+            activity.at(f"writing {path}")
+            _write_json(path, data)
+            activity.wrote(path)
+            print(f"wrote {path}")
     return EXIT_OK
+
+
+def _load_npy(path: str):
+    import numpy as np
+
+    try:
+        return np.load(path)  # no pickles: a target is numbers, and a pickle could run code
+    except FileNotFoundError:
+        raise BadInput(f"--target {path}: no such file") from None
+    except (ValueError, OSError, EOFError) as e:
+        raise BadInput(f"--target {path}: not a NumPy .npy array of positions ({error_message(e)})") from None
 
 
 def _parse_initial(text: str | None) -> dict[str, float]:
@@ -162,17 +174,15 @@ def _parse_checkpoint(text: str, option: str):
 
 
 def _write_json(path: str, data) -> None:
-    # Write beside the destination and rename over it, so a failure never leaves a half-written file.
-    fd, tmp = tempfile.mkstemp(suffix=".json", prefix=".tmp-", dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; give it a normal file's permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    from ..atomic import atomic_output
+
+    # Whole or not at all: a failure or an interrupt never leaves a half-written file or a temporary one.
+    with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=2)
+        f.write("\n")
+
+
+def _activity(args) -> Activity:
+    # main() puts one in the arguments; a command run on its own (from a test, say) gets a fresh one.
+    activity = getattr(args, "activity", None)
+    return activity if activity is not None else Activity()

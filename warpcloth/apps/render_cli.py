@@ -8,13 +8,29 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
 import numpy as np
 
-EXIT_OK = 0
-EXIT_BAD_INPUT = 2
+from .errors import (
+    EXIT_BAD_INPUT,
+    EXIT_OK,
+    MAX_FRAMES,
+    Activity,
+    BadInput,
+    check_memory,
+    check_out_folder,
+    check_outputs,
+    error_message,
+    fail,
+    integer,
+    one_line,
+)
+
+__all__ = ["EXIT_BAD_INPUT", "EXIT_OK", "add_render_command", "add_study_command", "load_frame", "run_render"]
+
 DEFAULT_FRAME = 90  # a scene is simulated this many frames unless --frame says otherwise, as `simulate` does
+MAX_SIDE = 16384  # pixels: the largest texture OpenGL implementations commonly allow; beyond, the image is a typo
+MAX_SAMPLES = 64  # multisampling samples per pixel: more than any driver offers
 
 
 def add_render_command(subparsers) -> None:
@@ -48,7 +64,7 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shader", choices=SHADERS, default="phong", help="material (default phong)")
     parser.add_argument(
         "--frame",
-        type=int,
+        type=integer(0, MAX_FRAMES, "a frame number"),
         default=None,
         help=f"frame to render: a scene is simulated up to it (default {DEFAULT_FRAME}); "
         "a stage's frame number (default its last)",
@@ -81,7 +97,12 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--springs", default=None, help="wireframe spring types, e.g. structural,shearing")
     parser.add_argument("--background", default="0.25,0.25,0.25", help="R,G,B clear colour in [0, 1]")
-    parser.add_argument("--samples", type=int, default=4, help="multisampling samples per pixel (0 for none)")
+    parser.add_argument(
+        "--samples",
+        type=integer(0, MAX_SAMPLES, "a sample count"),
+        default=4,
+        help="multisampling samples per pixel (0 for none)",
+    )
     parser.add_argument("--device", default="cpu", help="Warp device when simulating a scene (default cpu)")
 
 
@@ -92,7 +113,12 @@ def add_study_arguments(parser: argparse.ArgumentParser) -> None:
     d = StudySettings()
     parser.add_argument("--out", default="study", help="output folder (default ./study)")
     parser.add_argument("--sheets", default=None, help=f"comma-separated subset of: {', '.join(SHEETS)}")
-    parser.add_argument("--frames", type=int, default=d.frames, help=f"frames to the rest state (default {d.frames})")
+    parser.add_argument(
+        "--frames",
+        type=integer(1, MAX_FRAMES, "a frame count"),
+        default=d.frames,
+        help=f"frames to the rest state (default {d.frames})",
+    )
     parser.add_argument("--size", default="x".join(map(str, d.size)), help="panel size WIDTHxHEIGHT")
     parser.add_argument("--device", default=d.device, help="Warp device (default cpu)")
     parser.add_argument("--ks", default=_numbers(d.ks_values), help="spring constants compared")
@@ -109,23 +135,34 @@ def add_study_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_render(args: argparse.Namespace) -> int:
-    """Runs ``warpcloth render``; returns the exit code."""
+    """Runs ``warpcloth render``; returns the exit code (0, or 2 for bad input)."""
     from .render.camera import default_camera, framing_camera, parse_camera
     from .render.renderer import render_frame, save_png
 
+    activity = _activity(args)
     try:
         size = parse_size(args.size)
         resolution = parse_resolution(args.sphere_resolution)
         background = _floats(args.background, 3, "--background")
         springs = tuple(s.strip() for s in args.springs.split(",")) if args.springs else None
         if not args.out.lower().endswith(".png"):
-            raise ValueError(f"--out {args.out}: the output must be a .png file")
-        scene, positions = load_frame(args.input, args.frame, args.device)
+            raise BadInput(f"--out {args.out}: the output must be a .png file")
+        inputs = {"the input": args.input, "--texture": args.texture, "--height-map": args.height_map}
+        check_outputs({"--out": args.out}, inputs)
+        for option in ("--texture", "--height-map"):
+            path = inputs[option]
+            if path is not None and not os.path.isfile(path):
+                raise BadInput(f"{option} {path}: no such image file")
+        check_memory(size[0] * size[1] * 4 * max(args.samples, 1) * 2, f"a {size[0]}x{size[1]} image")
+        require_opengl()
+        activity.will_write(args.out)
+        scene, positions = load_frame(args.input, args.frame, args.device, activity)
         camera = framing_camera(scene, positions)
         if args.camera == "cs184":
             camera = default_camera(scene)
         elif args.camera is not None:
             camera = parse_camera(args.camera, camera)
+        activity.at("rendering")
         image = render_frame(
             scene,
             positions,
@@ -142,19 +179,25 @@ def run_render(args: argparse.Namespace) -> int:
             background=background,
             samples=args.samples,
         )
-    except (ValueError, OSError) as e:  # SceneError is a ValueError: bad input too
-        return _bad_input(str(e))
+    except (BadInput, ValueError, OSError) as e:  # SceneError is a ValueError: bad input too
+        return fail(error_message(e))
+    activity.at(f"writing {args.out}")
     save_png(args.out, image)
+    activity.wrote(args.out)
     print(f"wrote {args.out}: {args.shader}, {size[0]}x{size[1]}")
     return EXIT_OK
 
 
 def run_study_cli(args: argparse.Namespace) -> int:
-    """Runs ``warpcloth study``; returns the exit code."""
+    """Runs ``warpcloth study``; returns the exit code (0, or 2 for bad input)."""
     from .study import SHEETS, run_study
 
+    activity = _activity(args)
     try:
         sheets = [s.strip() for s in args.sheets.split(",")] if args.sheets else list(SHEETS)
+        unknown = [s for s in sheets if s not in SHEETS]
+        if unknown:
+            raise BadInput(f"--sheets: unknown sheet {', '.join(unknown)} (expected some of: {', '.join(SHEETS)})")
         changes = {
             "frames": args.frames,
             "size": parse_size(args.size),
@@ -162,22 +205,44 @@ def run_study_cli(args: argparse.Namespace) -> int:
             "ks_values": _floats(args.ks, None, "--ks"),
             "density_values": _floats(args.density, None, "--density"),
             "damping_values": _floats(args.damping, None, "--damping"),
-            "self_collision_frames": tuple(
-                int(v) for v in _floats(args.self_collision_frames, 3, "--self-collision-frames")
-            ),
+            "self_collision_frames": _frame_list(args.self_collision_frames, 3, "--self-collision-frames"),
             "sphere_resolutions": tuple(parse_resolution(r) for r in args.sphere_resolutions.split(",")),
         }
-        if args.frames < 1:
-            raise ValueError(f"--frames must be >= 1, got {args.frames}")
-        paths = run_study(args.out, sheets, progress=_progress_factory(), **changes)
-    except ValueError as e:
-        return _bad_input(str(e))
+        paths = [os.path.join(args.out, f"{name}.png") for name in sheets]
+        check_study_folder(args.out, paths)
+        frames = max(args.frames, *changes["self_collision_frames"])
+        check_memory(_trajectory_bytes(_largest_shipped_cloth(), frames), f"a study of {frames} frames")
+        require_opengl()
+        activity.will_write(*paths)
+        paths = run_study(args.out, sheets, progress=_progress_factory(activity), **changes)
+    except (BadInput, ValueError, OSError) as e:
+        return fail(error_message(e))
     for path in paths:
         print(f"wrote {path}")
     return EXIT_OK
 
 
-def load_frame(path: str, frame: int | None, device: str = "cpu"):
+def check_study_folder(folder: str, paths: list[str]) -> None:
+    """Refuses, before any work, a study folder that is a file or cannot be created, and sheets that cannot be
+    written in it."""
+    check_out_folder(folder, {f"--out {folder}: sheet {os.path.basename(p)[:-4]}:": p for p in paths})
+
+
+def require_opengl() -> None:
+    """Refuses, before any simulation, a machine where no headless OpenGL context can be made.
+
+    Raises:
+        BadInput: the message says which packages provide one.
+    """
+    from .render.context import get_context
+
+    try:
+        get_context()
+    except RuntimeError as e:
+        raise BadInput(str(e)) from None
+
+
+def load_frame(path: str, frame: int | None, device: str = "cpu", activity: Activity | None = None):
     """The scene and the cloth positions of one frame of a scene JSON (simulated) or of a USD stage.
 
     Returns:
@@ -186,11 +251,10 @@ def load_frame(path: str, frame: int | None, device: str = "cpu"):
     Raises:
         ValueError: the frame is not in the stage, or the stage holds no warpcloth scene.
         SceneError: the file is not a valid scene or stage.
+        BadInput: the file is not a USD stage pxr can read, or the simulation would not fit in memory.
     """
     if os.path.splitext(path)[1].lower() in (".usda", ".usdc", ".usd"):
-        from ..usd import read_trajectory
-
-        trajectory = read_trajectory(path)
+        trajectory = read_stage(path)
         if trajectory.scene is None:
             raise ValueError(f"{path}: the stage has no warpcloth scene (write it with `warpcloth simulate`)")
         if frame is None:
@@ -202,21 +266,41 @@ def load_frame(path: str, frame: int | None, device: str = "cpu"):
         return trajectory.scene, trajectory.points[trajectory.frames.index(frame)]
     from ..scene import load_scene
     from ..simulator import Simulator
+    from .cli import simulate_rest
 
     scene = load_scene(path)
     frame = DEFAULT_FRAME if frame is None else frame
     if frame < 0:
         raise ValueError(f"--frame must be >= 0, got {frame}")
+    check_memory(_trajectory_bytes(scene.cloth.num_points, frame), f"simulating {frame} frames")
+    if frame == 0:
+        return scene, Simulator(scene, device=device).rollout(0)[-1]
     simulator = Simulator(scene, device=device)
-    trajectory = simulator.rollout(frame, progress=_progress_factory()(f"simulating {os.path.basename(path)}"))
-    return scene, trajectory[-1]
+    progress = _progress_factory(activity)(f"simulating {os.path.basename(path)}")
+    last = simulator.rollout(1)[-1]
+    progress(1, frame)
+    # Frame by frame as `simulate` goes, so that a far-beyond-usual run says what it will cost.
+    rest = simulate_rest(simulator, frame, progress)
+    return scene, rest[-1] if len(rest) else last
+
+
+def read_stage(path: str, num_points: int | None = None):
+    """:func:`warpcloth.usd.read_trajectory`, with pxr's own errors (a file that is not a stage) as BadInput."""
+    from ..usd import read_trajectory
+
+    try:
+        return read_trajectory(path, num_points=num_points)
+    except RuntimeError as e:
+        if not type(e).__module__.startswith("pxr"):  # only pxr's parse errors say the file is bad
+            raise
+        raise BadInput(f"{path}: cannot read it as a USD stage ({one_line(str(e))[:200]})") from None
 
 
 def parse_size(text: str) -> tuple[int, int]:
     """``"800x600"`` -> ``(800, 600)``."""
     parts = text.lower().split("x")
-    if len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts):
-        raise ValueError(f"size must be WIDTHxHEIGHT in pixels, e.g. 800x600, got {text!r}")
+    if len(parts) != 2 or not all(p.isdigit() and 0 < int(p) <= MAX_SIDE for p in parts):
+        raise ValueError(f"--size must be WIDTHxHEIGHT in pixels, each 1 to {MAX_SIDE}, e.g. 800x600, got {text!r}")
     return int(parts[0]), int(parts[1])
 
 
@@ -241,16 +325,36 @@ def _floats(text: str, count: int | None, option: str) -> tuple[float, ...]:
     return values
 
 
+def _frame_list(text: str, count: int, option: str) -> tuple[int, ...]:
+    values = _floats(text, count, option)
+    if not all(v == int(v) and 0 <= v <= MAX_FRAMES for v in values):
+        raise ValueError(f"{option} expects {count} comma-separated frame numbers from 0 to {MAX_FRAMES}, got {text!r}")
+    return tuple(int(v) for v in values)
+
+
 def _numbers(values) -> str:
     return ",".join(f"{v:g}" for v in values)
 
 
-def _progress_factory():
-    from .cli import progress_printer  # the bar `simulate` draws: on a terminal only
+def _trajectory_bytes(masses: int, frames: int) -> int:
+    from .cli import trajectory_bytes
 
-    return progress_printer
+    return trajectory_bytes(masses, frames)
 
 
-def _bad_input(message: str) -> int:
-    print(f"warpcloth: error: {message}", file=sys.stderr)
-    return EXIT_BAD_INPUT
+def _largest_shipped_cloth() -> int:
+    from ..scene import load_scene
+
+    return max(load_scene(name).cloth.num_points for name in ("pinned2", "sphere", "selfCollision"))
+
+
+def _activity(args: argparse.Namespace) -> Activity:
+    # main() puts one in the arguments; a command run on its own (from a test, say) gets a fresh one.
+    activity = getattr(args, "activity", None)
+    return activity if activity is not None else Activity()
+
+
+def _progress_factory(activity: Activity | None = None):
+    from .cli import progress_printer  # the progress `simulate` shows: a bar on a terminal, else a line now and then
+
+    return lambda label: progress_printer(label, activity=activity)

@@ -253,7 +253,7 @@ class _Study:
             label = f"simulation {len(self._done) + 1}/{len(self._planned)}: {name} ({what})"
             callback = self.progress(label) if self.progress is not None else None
             sim = Simulator(self.scene(name, **changed), device=self.settings.device)
-            self._done[key] = sim.rollout(self._planned[key], progress=callback)
+            self._done[key] = _rollout(sim, self._planned[key], callback)
         return self._done[key][: frames + 1]
 
     def fitted_camera(self, panels: Sequence[Panel]) -> Camera:
@@ -269,6 +269,19 @@ class _Study:
         # A value equal to the scene's own is no change: ks = 5000 on pinned2 is the shipped run.
         base = self.scene(name).cloth
         return (name, tuple(sorted((k, v) for k, v in cloth.items() if getattr(base, k) != v)))
+
+
+def _rollout(sim, frames: int, progress: Callable[[int, int], None] | None) -> np.ndarray:
+    """``sim.rollout(frames)``, frame by frame as ``warpcloth simulate`` goes: a far-beyond-usual run (a study of
+    very many frames) says on stderr what it will cost before it goes on."""
+    from .cli import simulate_rest
+
+    progress = progress or (lambda done, total: None)
+    first = sim.rollout(min(frames, 1))
+    if frames < 1:
+        return first
+    progress(1, frames)
+    return np.concatenate([first, simulate_rest(sim, frames, progress)])
 
 
 def _close_camera(scene: Scene) -> Camera:

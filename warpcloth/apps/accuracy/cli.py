@@ -10,6 +10,7 @@ import os
 import sys
 import time
 
+from ..errors import Activity, BadInput, check_out_folder, error_message, fail, integer, number
 from ..machine import cpu_name as _cpu_name
 
 __all__ = ["add_bench_arguments", "run_bench"]
@@ -41,6 +42,16 @@ def _float_list(text: str) -> tuple[float, ...]:
     return values
 
 
+def _precision_list(text: str) -> tuple[str, ...]:
+    import argparse
+
+    values = tuple(v.strip() for v in text.split(",") if v.strip())
+    unknown = [v for v in values if v not in ("float32", "float64")]
+    if not values or unknown:
+        raise argparse.ArgumentTypeError(f"expected float32, float64 or float32,float64, got {text!r}")
+    return values
+
+
 def add_bench_arguments(subparsers) -> None:
     """Adds the ``accuracy`` parser to the ``bench`` subcommand's subparsers."""
     from .sweep import DEFAULT_SUBSTEPS, REFERENCE_SUBSTEPS, REST_TIME, SAMPLE_TIMES
@@ -55,17 +66,18 @@ def add_bench_arguments(subparsers) -> None:
     p.add_argument("--scenes", nargs="+", default=list(CS184_SCENES), metavar="SCENE",
                    help="shipped scene names or scene JSON files (default: the five CS184 scenes)")
     p.add_argument("--substeps", type=_int_list, default=DEFAULT_SUBSTEPS, metavar="S1,S2,...",
-                   help="substep counts per frame (default: %s)" % ",".join(map(str, DEFAULT_SUBSTEPS)))
-    p.add_argument("--precisions", type=lambda t: tuple(t.split(",")), default=("float32", "float64"),
+                   help=f"substep counts per frame (default: {','.join(map(str, DEFAULT_SUBSTEPS))})")
+    p.add_argument("--precisions", type=_precision_list, default=("float32", "float64"),
                    metavar="P1,P2", help="float32, float64 or both (default)")
     p.add_argument("--times", type=_float_list, default=SAMPLE_TIMES, metavar="T1,T2,...",
-                   help="sample times in seconds (default: %s)" % ",".join(f"{t:g}" for t in SAMPLE_TIMES))
-    p.add_argument("--rest-time", type=float, default=REST_TIME,
+                   help=f"sample times in seconds (default: {','.join(f'{t:g}' for t in SAMPLE_TIMES)})")
+    p.add_argument("--rest-time", type=number(0.0, strict=True, what="a time in seconds"), default=REST_TIME,
                    help=f"the late sample time reported as rest, seconds (default {REST_TIME:g})")
-    p.add_argument("--reference-substeps", type=int, default=REFERENCE_SUBSTEPS,
+    p.add_argument("--reference-substeps", type=integer(2, 10_000_000, "a substep count"), default=REFERENCE_SUBSTEPS,
                    help=f"substeps per frame of the float64 reference (default {REFERENCE_SUBSTEPS})")
     p.add_argument("--device", default="cpu", help="Warp device (default cpu)")
-    p.add_argument("--jobs", type=int, default=1, help="runs in parallel, one process each (default 1)")
+    p.add_argument("--jobs", type=integer(1, 1024, "a number of processes"), default=1,
+                   help="runs in parallel, one process each (default 1)")
     p.add_argument("--out", default="docs", help="folder of accuracy.json, accuracy.md, accuracy.png (default docs)")
     p.add_argument("--no-plot", action="store_true", help="skip the matplotlib plot")
     p.set_defaults(run=run_bench)
@@ -95,8 +107,13 @@ def _quiet_warp() -> None:
 
 
 def _init_worker() -> None:
+    import signal
+
     import warp as wp
 
+    # Ctrl-C reaches the whole process group: the main process alone handles it (it ends the workers), so that
+    # the workers print no traceback of their own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _quiet_warp()
     wp.init()
 
@@ -107,18 +124,20 @@ def run_bench(args) -> int:
 
     import warp as wp
 
-    from .sweep import SweepSettings, sweep
     from .report import write_all
+    from .sweep import SweepSettings, sweep
 
-    for p in args.precisions:
-        if p not in ("float32", "float64"):
-            print(f"warpcloth: error: --precisions: unknown precision {p!r}", file=sys.stderr)
-            return 2
-    if args.reference_substeps < 2 * max(args.substeps):
-        print(f"warpcloth: error: --reference-substeps {args.reference_substeps} must be at least twice the "
-              f"largest of --substeps ({max(args.substeps)})", file=sys.stderr)
-        return 2
-    scenes = dict(_resolve_scene(name) for name in args.scenes)
+    activity = getattr(args, "activity", None) or Activity()
+    try:
+        if args.reference_substeps < 2 * max(args.substeps):
+            raise BadInput(f"--reference-substeps {args.reference_substeps} must be at least twice the largest of "
+                           f"--substeps ({max(args.substeps)})")
+        names = ["accuracy.json", "accuracy.md"] + ([] if args.no_plot else ["accuracy.png"])
+        paths = [os.path.join(args.out, name) for name in names]
+        check_out_folder(args.out, {f"--out {args.out}: {os.path.basename(p)}:": p for p in paths})
+        scenes = dict(_resolve_scene(name) for name in args.scenes)
+    except (BadInput, ValueError, OSError) as e:  # SceneError is a ValueError
+        return fail(error_message(e))
     settings = SweepSettings(substeps=tuple(args.substeps), precisions=tuple(args.precisions),
                              times=tuple(args.times), rest_time=args.rest_time,
                              reference_substeps=args.reference_substeps, device=args.device)
@@ -129,9 +148,10 @@ def run_bench(args) -> int:
     def progress(line: str) -> None:
         print(f"[{time.perf_counter() - start:7.1f} s] {line}", file=sys.stderr, flush=True)
 
+    activity.will_write(*paths)
+    activity.at("sweeping")
     if args.jobs > 1:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
 
         # Compile every kernel once here, so that the workers find them in the kernel cache.
         from .sweep import run_samples
@@ -139,9 +159,10 @@ def run_bench(args) -> int:
         for scene in scenes.values():
             for precision in settings.precisions:
                 run_samples(scene.with_simulation(damping_mode="per_second"), 30, precision, [1], args.device)
-        with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=_init_worker) as pool:
-            result = sweep(scenes, settings, progress=progress, map_fn=pool.map)
+        # A multiprocessing pool rather than concurrent.futures: leaving its block on an interrupt terminates the
+        # workers at once, where an executor would wait for the runs under way.
+        with multiprocessing.get_context("spawn").Pool(args.jobs, initializer=_init_worker) as pool:
+            result = sweep(scenes, settings, progress=progress, map_fn=pool.imap)
     else:
         result = sweep(scenes, settings, progress=progress)
     result["meta"] = {
@@ -151,6 +172,7 @@ def run_bench(args) -> int:
         "elapsed_s": time.perf_counter() - start,
     }
     command = "warpcloth bench accuracy " + " ".join(_command_line(args))
+    activity.at(f"writing the reports into {args.out}")
     paths = write_all(args.out, result, command=command.strip(), plot=not args.no_plot)
     print("wrote " + ", ".join(paths))
     return 0

@@ -11,8 +11,9 @@ import math
 import os
 import platform
 
-from .sweep import CS184_DEFAULT
+from ...atomic import atomic_output
 from ...stability import PrecisionError, check_precision
+from .sweep import CS184_DEFAULT
 
 __all__ = ["recommend", "write_json", "write_markdown", "write_plot"]
 
@@ -20,7 +21,8 @@ TOLERANCES = (1e-2, 3e-3, 1e-3, 3e-4, 1e-4)  # scene units (metres in the CS184 
 
 
 def write_json(path: str, result: dict) -> None:
-    with open(path, "w", encoding="utf-8") as f:
+    # Each report is written whole or not at all (atomic_output): an interrupt never leaves half of one.
+    with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
         json.dump(result, f, indent=1, allow_nan=True)
         f.write("\n")
 
@@ -320,7 +322,7 @@ def write_markdown(path: str, result: dict, plot_name: str | None = "accuracy.pn
             add(f"| {r['substeps']}{mark} | {r['precision']} | {_fmt(r['wall_s_per_simulated_s'])} | "
                 + " | ".join(cells) + " |")
     add("")
-    with open(path, "w", encoding="utf-8") as f:
+    with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as f:
         f.write("\n".join(lines))
 
 
@@ -440,8 +442,11 @@ def write_plot(path: str, result: dict) -> None:
     fig.legend(loc="lower center", ncol=6, fontsize=8, frameon=False)
     fig.suptitle("warpcloth: error against wall time, per scene and precision (one point per substep count)")
     fig.tight_layout(rect=(0, 0.06, 1, 0.97))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, dpi=110, format=os.path.splitext(path)[1][1:] or "png")
+    finally:
+        plt.close(fig)
 
 
 def write_all(out_dir: str, result: dict, command: str = "", plot: bool = True) -> list[str]:
