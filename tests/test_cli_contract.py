@@ -210,6 +210,15 @@ def test_a_read_only_folder_is_refused(work, capsys):
     assert list(locked.iterdir()) == []
 
 
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux's /proc")
+@pytest.mark.parametrize("command", [["simulate", "pinned2", "--frames", "2", "--out", "/proc/o.usda"],
+                                     ["render", "pinned2", "--frame", "1", "--out", "/proc/o.png"]])
+def test_an_output_on_a_virtual_file_system_is_refused_first(work, capsys, command):
+    # /proc reports its folders writable to root and no free space: only creating a file there shows the truth.
+    code, line = run_main(capsys, *command)
+    assert code == 2 and f"{command[-1]}: cannot create a file in the output's folder /proc" in line, line
+
+
 # --- unreadable inputs ------------------------------------------------------------------------------------------
 
 

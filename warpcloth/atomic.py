@@ -31,7 +31,21 @@ def check_writable(path: str | os.PathLike, what: str = "output") -> str:
         raise PermissionError(f"{path}: the {what}'s folder {folder} is not writable")
     if os.path.exists(path) and not os.access(path, os.W_OK):
         raise PermissionError(f"{path}: the {what} exists and is not writable")
+    _probe(folder, path, what)
     return path
+
+
+def _probe(folder: str, path: str, what: str) -> None:
+    """Creates and removes a file in ``folder``: the one test a read-only mount, a virtual file system (/proc,
+    /sys) or a full inode table cannot pass by permission bits alone."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".probe", dir=folder)
+    except OSError as e:
+        named = type(e)(f"{path}: cannot create a file in the {what}'s folder {folder} ({e.strerror or e})")
+        named.errno = e.errno
+        raise named from None
+    os.close(fd)
+    os.remove(probe)
 
 
 @contextlib.contextmanager
