@@ -392,9 +392,12 @@ def test_a_costly_run_says_what_it_will_cost_then_goes_on(work, capsys):
     args = ["simulate", "pinned2", "--frames", "2", "--substeps", "2000", "--precision", "float64", "--out", "c.usda"]
     assert main(args) == 0
     lines = [x for x in capsys.readouterr().err.splitlines() if not COMPILED.fullmatch(x)]
-    assert len(lines) == 1, lines
-    assert lines[0].startswith("warpcloth: note: a costly run (2500 masses x 2000 substeps per frame): 2 frames")
-    assert re.search(r"a frame takes [0-9.]+ s, so all 2 take about \d+ s$", lines[0]), lines[0]
+    assert len(lines) == 2, lines
+    # Said before the first frame, which can itself take minutes, then with the estimate after the second.
+    assert lines[0] == ("warpcloth: note: a costly run (2500 masses x 2000 substeps per frame): setting up 2500 "
+                        "masses and timing the first frames to estimate the rest")
+    assert lines[1].startswith("warpcloth: note: a costly run (2500 masses x 2000 substeps per frame): 2 frames")
+    assert re.search(r"a frame takes [0-9.]+ s, so all 2 take about \d+ s$", lines[1]), lines[1]
     assert (work / "c.usda").exists()
 
 

@@ -126,6 +126,7 @@ def _run_simulate(args) -> int:
         scene = _with_substeps(scene, args)
         for warning in scene_warnings(scene):
             print(f"warpcloth: warning: {warning}", file=sys.stderr)
+        forewarn_cost(scene, args.frames)
         start = time.perf_counter()
         sim = Simulator(scene, device=args.device, precision=args.precision)
         trajectory = sim.rollout(1)
@@ -207,6 +208,17 @@ def simulate_rest(sim, frames: int, progress: Callable[[int, int], None]):
         offset = done
         parts.append(sim.rollout(frames - done, progress=lambda k, n: progress(k + offset, n + offset))[1:])
     return np.concatenate(parts)
+
+
+def forewarn_cost(scene, frames: int, stream=None) -> None:
+    """Says, before the first frame, that a far-beyond-usual run is starting: its first frame (which also compiles
+    kernels) can itself take minutes, and the estimate (:func:`announce_cost`) comes only after the second."""
+    reasons = costly_reasons(scene, frames)
+    if reasons:
+        stream = stream or sys.stderr
+        stream.write(f"warpcloth: note: a costly run ({'; '.join(reasons)}): setting up {scene.cloth.num_points} "
+                     "masses and timing the first frames to estimate the rest\n")
+        stream.flush()
 
 
 def announce_cost(scene, frames: int, seconds_per_frame: float, stream=None) -> None:
