@@ -108,3 +108,57 @@ def test_a_signal_while_writing_leaves_the_old_stage(tmp_path):
     assert rest[-1] == "warpcloth: interrupted (SIGINT) while writing s.usda; existing s.usda left as it was", rest
     assert os.listdir(tmp_path) == ["s.usda"]  # the half-written temporary file is gone
     assert out.read_bytes() == OLD
+
+
+# A command inside one long C call (a Warp kernel that spins for a minute on the CPU, as one substep of a huge
+# cloth would) while it writes an output: Python hears a signal only between bytecodes, so the main thread must
+# answer while the work waits in the call, remove the temporary file and end.
+STUCK = """
+import sys
+import warp as wp
+from warpcloth.apps.errors import Activity, run_command
+from warpcloth.atomic import atomic_output
+
+@wp.kernel
+def spin(n: int, out: wp.array(dtype=float)):
+    s = float(0.0)
+    for i in range(n):
+        for j in range(n):
+            s = s + wp.sin(float(i + j))
+    out[0] = s
+
+def command():
+    out = wp.zeros(1, dtype=float, device="cpu")
+    wp.launch(spin, 1, inputs=[1, out], device="cpu")  # compiled here, before the write starts
+    with atomic_output(sys.argv[1]) as tmp:
+        open(tmp, "w").write("half a stage")
+        print("writing", flush=True, file=sys.stderr)
+        wp.launch(spin, 1, inputs=[200_000, out], device="cpu")
+    return 0
+
+activity = Activity()
+activity.will_write(sys.argv[1])
+sys.exit(run_command(command, activity))
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_during_a_long_call_is_answered_within_the_grace(tmp_path, signum):
+    (tmp_path / "s.usda").write_bytes(OLD)
+    script = tmp_path.parent / f"{tmp_path.name}-stuck.py"  # a file: Warp reads a kernel's source from it
+    script.write_text(STUCK)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p))
+    proc = subprocess.Popen([sys.executable, str(script), "s.usda"], cwd=tmp_path, env=env, stderr=subprocess.PIPE,
+                            text=True)
+    assert proc.stderr.readline().strip() == "writing"
+    time.sleep(0.5)  # well inside the call
+    start = time.monotonic()
+    proc.send_signal(signum)
+    err = proc.stderr.read()
+    code, elapsed = proc.wait(timeout=120), time.monotonic() - start
+    assert code == 130, err
+    assert elapsed < 3.0  # the grace of one second, then the process ends without waiting for the call
+    assert "Traceback" not in err
+    assert err.strip() == f"warpcloth: interrupted ({signal.Signals(signum).name}); existing s.usda left as it was"
+    assert (tmp_path / "s.usda").read_bytes() == OLD
+    assert sorted(os.listdir(tmp_path)) == ["s.usda"]

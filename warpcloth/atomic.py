@@ -15,7 +15,10 @@ import stat
 import tempfile
 from collections.abc import Iterator
 
-__all__ = ["atomic_output", "check_writable"]
+__all__ = ["atomic_output", "check_writable", "remove_unfinished"]
+
+# The temporary files of the writes under way in this process, for remove_unfinished.
+_UNFINISHED: set[str] = set()
 
 
 def check_writable(path: str | os.PathLike, what: str = "output") -> str:
@@ -59,6 +62,7 @@ def atomic_output(path: str | os.PathLike, suffix: str | None = None) -> Iterato
     suffix = os.path.splitext(path)[1] if suffix is None else suffix
     fd, tmp = tempfile.mkstemp(suffix=suffix, prefix=f".{os.path.basename(path)}.", dir=folder)
     os.close(fd)
+    _UNFINISHED.add(tmp)
     try:
         yield tmp
         try:
@@ -75,6 +79,16 @@ def atomic_output(path: str | os.PathLike, suffix: str | None = None) -> Iterato
         if isinstance(e, OSError) and path not in str(e):
             raise _naming(e, path) from None
         raise
+    finally:
+        _UNFINISHED.discard(tmp)
+
+
+def remove_unfinished() -> None:
+    """Removes the temporary files of the writes still under way, for a process that must end while one of its
+    threads is inside a write (the command line, interrupted in a long C call): the destinations stay as they were."""
+    for tmp in list(_UNFINISHED):
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
 
 
 def _naming(error: OSError, path: str) -> OSError:

@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import math
 import os
 import shutil
 import signal
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator
@@ -396,6 +398,56 @@ def fail(message: str) -> int:
     return EXIT_BAD_INPUT
 
 
+# How long an interrupted command may take to unwind (remove its temporary files) once its current C call returns.
+STOP_GRACE_S = 1.0
+
+
+class _StuckInterrupt(KeyboardInterrupt):
+    """An interrupt whose command did not unwind within :data:`STOP_GRACE_S`: it is inside one long C call."""
+
+    def __init__(self, signal_name: str) -> None:
+        super().__init__(signal_name)
+        self.signal_name = signal_name
+
+
+def _in_worker(command: Callable[[], int]) -> int:
+    """Runs ``command`` in a worker thread while this (the main) thread waits for it.
+
+    Python runs signal handlers in the main thread between bytecodes only, and one Warp launch on a large cloth
+    (a substep of a 1000 x 1000 cloth with self-collision) is a single C call of many seconds: work in the main
+    thread would hear Ctrl-C only when that call returns. Waiting here instead, the main thread hears it at once,
+    raises ``KeyboardInterrupt`` in the worker (where it lands as soon as the worker is back in Python, so that the
+    work unwinds as it would in the main thread), and gives it :data:`STOP_GRACE_S` to do so.
+    """
+    outcome: dict[str, object] = {}
+    # An event, not Thread.join: a join that an interrupt breaks can leave is_alive() False (CPython 3.11).
+    done = threading.Event()
+
+    def work() -> None:
+        try:
+            outcome["value"] = command()
+        except BaseException as e:  # noqa: BLE001  handed to the main thread, which reports it
+            outcome["error"] = e
+        finally:
+            done.set()
+
+    worker = threading.Thread(target=work, name="warpcloth-command", daemon=True)
+    worker.start()
+    try:
+        while not done.wait(0.1):
+            pass
+    except KeyboardInterrupt as e:
+        signal_name = e.args[0] if e.args else "SIGINT"
+        ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(worker.ident),
+                                                   ctypes.py_object(KeyboardInterrupt))
+        if not done.wait(STOP_GRACE_S):
+            raise _StuckInterrupt(signal_name) from None
+        raise
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["value"]
+
+
 def run_command(command: Callable[[], int], activity: Activity, debug: bool = False) -> int:
     """Runs ``command`` with SIGINT and SIGTERM raising ``KeyboardInterrupt`` and maps its outcome to an exit code.
 
@@ -414,7 +466,15 @@ def run_command(command: Callable[[], int], activity: Activity, debug: bool = Fa
 
     try:
         with interrupts_raise():
-            return command()
+            return _in_worker(command)
+    except _StuckInterrupt as e:
+        # The work is still inside one long C call: say where it stopped, remove what it was writing, and end
+        # the process now, before Python's exit handlers (Warp's among them) run beside that call.
+        from ..atomic import remove_unfinished
+
+        remove_unfinished()
+        report(activity.interrupted_message(e.signal_name), EXIT_INTERRUPTED)
+        os._exit(EXIT_INTERRUPTED)
     except KeyboardInterrupt as e:
         return report(activity.interrupted_message(e.args[0] if e.args else "SIGINT"), EXIT_INTERRUPTED)
     except DivergenceError as e:
