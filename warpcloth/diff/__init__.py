@@ -1,7 +1,9 @@
 """Differentiable cloth: gradients of a rollout's loss by ``wp.Tape`` (with checkpointing) and parameter fitting.
 
 ``loss_and_grad`` and ``fit`` are the entry points; ``Objective`` keeps one scene's taped buffers for repeated
-evaluations; ``finite_difference_check`` compares the tape with central differences.
+evaluations (and runs several parameter points as copies of one rollout); ``finite_difference_check`` compares the
+tape with central differences. ``fit`` reports which parameters the target determines and how well
+(``FitResult.determined``, ``FitResult.uncertainty``) and runs several starts batched (``starts=K``).
 
 What the gradient is. The tape differentiates the same kernels as the forward simulation (``Solver`` built with
 ``differentiable=True``: every stage writes new arrays; self-collision lists its candidate pairs off the tape and

@@ -3,17 +3,22 @@
 Fits here have a handful of parameters and each evaluation is a whole rollout, so what matters is few
 evaluations: BFGS curvature, a first step of a set length, steps capped so that one step cannot jump far into an
 unstable material, and an evaluation that fails (a rollout that diverged) treated as an infinite loss.
+
+:func:`minimize_steps` is the same search written as a generator that yields the points it needs evaluated and
+receives ``(f, grad)`` for each, so that several searches can be run in lock step and their evaluations batched
+(the copies of one rollout); :func:`minimize` drives it with a function.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-__all__ = ["Minimum", "minimize"]
+__all__ = ["Minimum", "minimize", "minimize_steps"]
 
 ARMIJO = 1e-4  # sufficient decrease: f(u + s) <= f(u) + ARMIJO * g.s
 MAX_BACKTRACKS = 6  # each one is a whole rollout: give up early at the loss's resolution floor
@@ -40,8 +45,20 @@ class Minimum:
     evaluations: int
 
 
-def minimize(
-    fg: Callable[[np.ndarray], tuple[float, np.ndarray]],
+def minimize(fg: Callable[[np.ndarray], tuple[float, np.ndarray]], u0: np.ndarray, lower: np.ndarray,
+             upper: np.ndarray, **options: Any) -> Minimum:
+    """Minimises ``f`` (given with its gradient by ``fg``: ``u -> (f, grad)``, ``f = inf`` where it cannot be
+    evaluated) over the box ``[lower, upper]``; ``options`` as :func:`minimize_steps`."""
+    steps = minimize_steps(u0, lower, upper, **options)
+    try:
+        u = next(steps)
+        while True:
+            u = steps.send(fg(u))
+    except StopIteration as stop:
+        return stop.value
+
+
+def minimize_steps(
     u0: np.ndarray,
     lower: np.ndarray,
     upper: np.ndarray,
@@ -53,13 +70,14 @@ def minimize(
     first_step: float = 0.25,
     max_step: float = 1.0,
     hessian_step: float | None = None,
+    inverse_hessian: np.ndarray | None = None,
     deadline: float | None = None,
     callback: Callable[[np.ndarray, float, np.ndarray], None] | None = None,
-) -> Minimum:
-    """Minimises ``f`` (given with its gradient by ``fg``) over the box ``[lower, upper]``.
+) -> Generator[np.ndarray, tuple[float, np.ndarray], Minimum]:
+    """:func:`minimize` as a generator: yields each point to evaluate, is sent ``(f, grad)`` there, and returns the
+    :class:`Minimum` (as ``StopIteration.value``; ``result = yield from minimize_steps(...)``).
 
     Args:
-        fg: ``u -> (f, grad)``; ``f = inf`` marks a point where the function cannot be evaluated.
         xtol: stop when a step moves no coordinate by more than this.
         gtol: stop when the projected gradient's largest entry is below this.
         ftol: stop when ``f`` falls to this or below.
@@ -71,19 +89,23 @@ def minimize(
             (one evaluation per coordinate) instead of the Polyak steepest-descent step: parameters of very
             different sensitivity that trade off against each other (ks and damping) then get a Newton step at
             once (a diagonally scaled step where the Hessian is not positive definite).
+        inverse_hessian: if given (and ``hessian_step`` is not), the starting inverse Hessian, e.g. a Gauss-Newton
+            one; it is dropped like any other once it gives a direction that does not descend.
         deadline: ``time.perf_counter()`` value after which no new iteration starts.
         callback: called with ``(u, f, g)`` after every accepted step.
     """
     lower, upper = np.asarray(lower, float), np.asarray(upper, float)
     u = np.clip(np.asarray(u0, float), lower, upper)
-    f, g = fg(u)
+    f, g = yield u
     evaluations = 1
     if not np.isfinite(f):
         return Minimum(u, f, g, DIVERGED, 0, evaluations)
     h_inv = None
     if hessian_step is not None and len(u) > 0:
-        h_inv, extra = _inverse_hessian(fg, u, g, lower, upper, hessian_step)
+        h_inv, extra = yield from _inverse_hessian(u, g, lower, upper, hessian_step)
         evaluations += extra
+    elif inverse_hessian is not None and len(u) > 0:
+        h_inv = np.array(inverse_hessian, dtype=float)
     for iteration in range(max_iterations):
         if f <= ftol:
             return Minimum(u, f, g, CONVERGED_LOSS, iteration, evaluations)
@@ -113,7 +135,7 @@ def minimize(
             s = u_new - u
             if np.max(np.abs(s)) < 1e-3 * xtol:
                 break
-            f_new, g_new = fg(u_new)
+            f_new, g_new = yield u_new
             evaluations += 1
             if np.isfinite(f_new) and f_new <= f + ARMIJO * float(g @ s):
                 accepted = True
@@ -147,7 +169,7 @@ def minimize(
     return Minimum(u, f, g, MAX_ITERATIONS, max_iterations, evaluations)
 
 
-def _inverse_hessian(fg, u, g, lower, upper, step):
+def _inverse_hessian(u, g, lower, upper, step):
     """Inverse of the forward-difference Hessian of the gradient at ``u``; where that is not positive definite, the
     inverse of its diagonal's magnitudes; None where a diagonal entry is 0."""
     n = len(u)
@@ -157,7 +179,7 @@ def _inverse_hessian(fg, u, g, lower, upper, step):
         h = step if u[i] + step <= upper[i] else -step
         e = np.zeros(n)
         e[i] = h
-        f_i, g_i = fg(np.clip(u + e, lower, upper))
+        f_i, g_i = yield np.clip(u + e, lower, upper)
         evaluations += 1
         if not np.isfinite(f_i):
             return None, evaluations
