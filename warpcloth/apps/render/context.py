@@ -7,9 +7,9 @@ GPU machine.
 
 from __future__ import annotations
 
-import functools
 import operator
 import os
+import threading
 from dataclasses import dataclass
 from importlib.resources import files
 from typing import Any
@@ -22,9 +22,13 @@ from .errors import RenderInputError
 GL_VERSION = 330
 
 
-@functools.cache
+# A GL context is current in the thread that made it, and nowhere else: each thread gets its own (the command line
+# runs each command in a worker thread, a test or a notebook in the main one).
+_THREAD = threading.local()
+
+
 def get_context() -> Any:
-    """The process's headless moderngl context, created on first use.
+    """The calling thread's headless moderngl context, created on its first use there.
 
     Returns:
         A ``moderngl.Context`` with its ``includes`` filled with the shared GLSL files of ``warpcloth.shaders``.
@@ -32,6 +36,13 @@ def get_context() -> Any:
     Raises:
         RuntimeError: no EGL context could be created; the message says which packages provide one.
     """
+    ctx = getattr(_THREAD, "context", None)
+    if ctx is None:
+        ctx = _THREAD.context = _new_context()
+    return ctx
+
+
+def _new_context() -> Any:
     import moderngl
 
     try:

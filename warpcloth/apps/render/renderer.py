@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import functools
 import os
+import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -279,7 +279,7 @@ def _framebuffers(ctx: Any, size: tuple[int, int], samples: int, owned: list) ->
 
 
 class _Gpu:
-    """The context, its compiled programs and the default textures, kept for the life of the process."""
+    """A thread's context, its compiled programs and the default textures, kept for the life of the thread."""
 
     def __init__(self) -> None:
         from .context import get_context
@@ -334,9 +334,14 @@ class _Gpu:
         return self._defaults[key]
 
 
-@functools.cache
+_THREAD = threading.local()  # a thread's _Gpu: its programs and textures live in that thread's context
+
+
 def _gpu() -> _Gpu:
-    return _Gpu()
+    gpu = getattr(_THREAD, "gpu", None)
+    if gpu is None:
+        gpu = _THREAD.gpu = _Gpu()
+    return gpu
 
 
 def _path(value: Any, option: str) -> str | os.PathLike:
