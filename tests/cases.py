@@ -13,9 +13,9 @@ import zlib
 from pathlib import Path
 
 import numpy as np
+import oracle
 import warp as wp
 
-import oracle
 from warpcloth.grid_passes import GridPasses
 from warpcloth.options import SolverOptions
 from warpcloth.scene import Scene, load_scene, parse_scene
@@ -344,3 +344,35 @@ def small(name: str, n: int = 12) -> Scene:
         # (0.0289) stay out of reach, so pairs are in contact all along without entering and leaving it.
         c["thickness"] = 0.0125
     return parse_scene(data, source=f"{name} {n}x{n}")
+
+
+def render_scene(n: int = 12, orientation: int = 1, sphere: bool = False, plane: bool = False) -> Scene:
+    """A 1 x 1 cloth of n x n points (vertical: orientation 1), with a sphere and a plane where asked: what the
+    rendering tests draw."""
+    cloth = {
+        "damping": 0.2,
+        "density": 150.0,
+        "ks": 5000.0,
+        "enable_structural": True,
+        "enable_shearing": True,
+        "enable_bending": True,
+        "orientation": orientation,
+        "width": 1,
+        "height": 1,
+        "num_width_points": n,
+        "num_height_points": n,
+        "thickness": 0.0095,
+    }
+    data = {"cloth": cloth}
+    if sphere:
+        data["sphere"] = {"origin": [0.5, 0.2, 0.5], "radius": 0.2, "friction": 0.3}
+    if plane:
+        data["plane"] = {"point": [0, 0, 0], "normal": [0, 1, 0], "friction": 0.5}
+    return parse_scene(data)
+
+
+def flat_positions(n: int, vertical: bool, level: float = 0.0) -> np.ndarray:
+    """A flat n x n cloth spanning [0, 1]^2: in the xy-plane at z = level, or the xz-plane at y = level."""
+    u, v = np.meshgrid(np.linspace(0.0, 1.0, n), np.linspace(0.0, 1.0, n))
+    u, v, c = u.ravel(), v.ravel(), np.full(n * n, level)
+    return np.stack([u, v, c], 1) if vertical else np.stack([u, c, v], 1)

@@ -10,8 +10,8 @@ import os
 
 import numpy as np
 import pytest
+from cases import flat_positions, render_scene
 
-from warpcloth import parse_scene
 from warpcloth.apps.render import Camera, default_camera, render_frame
 from warpcloth.apps.render.meshes import cloth_mesh, grid_triangles, spring_pairs, uv_sphere, vertex_normals
 from warpcloth.apps.render.textures import checker, solid_cubemap
@@ -20,36 +20,6 @@ SIZE = (160, 120)
 BLACK = (0.0, 0.0, 0.0)
 LIGHT = np.array([0.5, 2.0, 2.0])
 SPHERE_CAMERA = Camera(eye=(0.5, 0.45, 1.6), target=(0.5, 0.2, 0.5))
-
-
-def make_scene(n: int = 12, orientation: int = 1, sphere: bool = False, plane: bool = False):
-    cloth = {
-        "damping": 0.2,
-        "density": 150.0,
-        "ks": 5000.0,
-        "enable_structural": True,
-        "enable_shearing": True,
-        "enable_bending": True,
-        "orientation": orientation,
-        "width": 1,
-        "height": 1,
-        "num_width_points": n,
-        "num_height_points": n,
-        "thickness": 0.0095,
-    }
-    data = {"cloth": cloth}
-    if sphere:
-        data["sphere"] = {"origin": [0.5, 0.2, 0.5], "radius": 0.2, "friction": 0.3}
-    if plane:
-        data["plane"] = {"point": [0, 0, 0], "normal": [0, 1, 0], "friction": 0.5}
-    return parse_scene(data)
-
-
-def flat_positions(n: int, vertical: bool, level: float = 0.0) -> np.ndarray:
-    """A flat n x n cloth spanning [0, 1]^2: in the xy-plane at z = level, or the xz-plane at y = level."""
-    u, v = np.meshgrid(np.linspace(0.0, 1.0, n), np.linspace(0.0, 1.0, n))
-    u, v, c = u.ravel(), v.ravel(), np.full(n * n, level)
-    return np.stack([u, v, c], 1) if vertical else np.stack([u, c, v], 1)
 
 
 def render(scene, positions, shader="phong", camera=None, **options) -> np.ndarray:
@@ -63,7 +33,7 @@ def mask(image: np.ndarray) -> np.ndarray:
 
 
 def sphere_only(shader: str, **options) -> np.ndarray:
-    scene = make_scene(sphere=True)
+    scene = render_scene(sphere=True)
     return render(scene, flat_positions(12, True), shader, SPHERE_CAMERA, draw_cloth=False, **options)
 
 
@@ -71,7 +41,7 @@ def sphere_only(shader: str, **options) -> np.ndarray:
 
 
 def test_default_camera_is_cs184s():
-    scene = make_scene(orientation=0)
+    scene = render_scene(orientation=0)
     camera = default_camera(scene)
     # ClothSimulator::init: target = mean position with y halved; eye 2 * 0.9 * max(width, height) along +z.
     np.testing.assert_allclose(camera.target, (0.5, 0.5, 0.5))
@@ -80,7 +50,7 @@ def test_default_camera_is_cs184s():
 
 
 def test_cloth_coverage_matches_projected_quad():
-    scene = make_scene()
+    scene = render_scene()
     camera = Camera(eye=(0.5, 0.5, 2.2), target=(0.5, 0.5, 0.0))
     image = render(scene, flat_positions(12, True), camera=camera)
     corners = camera.project(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=float), SIZE)
@@ -128,7 +98,7 @@ def test_spring_pairs_follow_cs184_topology():
 
 
 def test_specular_highlight_where_the_light_reflects_to_the_eye():
-    scene = make_scene()
+    scene = render_scene()
     camera = Camera(eye=(0.5, 0.0, 1.5), target=(0.5, 0.5, 0.0))
     image = render(scene, flat_positions(12, True), camera=camera, terms="specular").astype(float).sum(axis=2)
     # Reference: Blinn-Phong's specular term on the plane z = 0 (normal +z towards the eye), at its maximum.
@@ -178,13 +148,13 @@ def test_displacement_silhouette_follows_the_tessellation():
 def test_mirror_pixels_take_the_cubemap_colours():
     faces = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (0, 1, 1), (1, 0, 1)]  # +X -X +Y -Y +Z -Z
     environment = solid_cubemap(faces)
-    scene = make_scene()
+    scene = render_scene()
     # A cloth facing the eye sends the view rays back towards +z; one seen from above sends them up, to +y.
     front = render(
         scene, flat_positions(12, True), "mirror", Camera((0.5, 0.5, 1.8), (0.5, 0.5, 0.0)), environment=environment
     )
     above = render(
-        make_scene(orientation=0),
+        render_scene(orientation=0),
         flat_positions(12, False, 1.0),
         "mirror",
         Camera((0.5, 2.6, 0.7), (0.5, 1.0, 0.5)),
@@ -205,7 +175,7 @@ def test_toon_has_few_distinct_intensities():
 
 def test_texture_shows_the_checker_pattern():
     squares, colors = 4, ((1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
-    scene = make_scene()
+    scene = render_scene()
     camera = Camera(eye=(0.5, 0.5, 2.0), target=(0.5, 0.5, 0.0))
     image = render(scene, flat_positions(12, True), "texture", camera, texture=checker(256, squares, colors))
     # Vertical cloth: u runs along x, v along y, and texture row 0 is v = 0.
@@ -217,13 +187,13 @@ def test_texture_shows_the_checker_pattern():
 
 def test_normal_shader_shows_the_facing_normal():
     image = render(
-        make_scene(orientation=0), flat_positions(12, False, 1.0), "normal", Camera((0.5, 2.6, 0.7), (0.5, 1.0, 0.5))
+        render_scene(orientation=0), flat_positions(12, False, 1.0), "normal", Camera((0.5, 2.6, 0.7), (0.5, 1.0, 0.5))
     )
     np.testing.assert_allclose(image[mask(image)].mean(axis=0), (127.5, 255, 127.5), atol=1)
 
 
 def test_wireframe_colours_springs_by_type():
-    scene = make_scene()
+    scene = render_scene()
     camera = Camera(eye=(0.5, 0.5, 1.6), target=(0.5, 0.5, 0.0))
     colours = {}
     for kind in ("structural", "shearing", "bending"):
@@ -251,7 +221,7 @@ def test_wireframe_shows_bending_springs_beside_the_collinear_structural_ones():
     from warpcloth.apps.render.renderer import SPRING_COLORS
 
     n = 12
-    scene = make_scene(n)
+    scene = render_scene(n)
     camera = Camera(eye=(0.5, 0.5, 1.8), target=(0.5, 0.5, 0.0))
     positions = flat_positions(n, True)
     image = render(scene, positions, "wireframe", camera)
@@ -275,7 +245,7 @@ def test_wireframe_shows_bending_springs_beside_the_collinear_structural_ones():
 
 
 def test_colliders_are_drawn():
-    scene = make_scene(sphere=True, plane=True)
+    scene = render_scene(sphere=True, plane=True)
     camera = Camera(eye=(0.5, 0.6, 1.6), target=(0.5, 0.1, 0.5))
     with_colliders = render(scene, flat_positions(12, True, -5.0), camera=camera)
     without = render(scene, flat_positions(12, True, -5.0), camera=camera, colliders=False)
@@ -292,7 +262,7 @@ def test_cloth_mesh_uvs_and_tangents():
 
 
 def test_bad_requests_are_refused():
-    scene = make_scene()
+    scene = render_scene()
     with pytest.raises(ValueError, match="unknown shader"):
         render(scene, flat_positions(12, True), "glossy")
     with pytest.raises(ValueError, match="terms"):
@@ -327,7 +297,7 @@ def test_usd_stage_renders_the_same_frame_as_its_scene(tmp_path):
 
     from warpcloth import Simulator, load_scene, write_usd
 
-    data = make_scene(n=8, orientation=0, sphere=True).to_dict()
+    data = render_scene(n=8, orientation=0, sphere=True).to_dict()
     data["simulation"]["self_collision"] = False  # keeps the two simulations bit-identical and quick
     scene_path = tmp_path / "small.json"
     scene_path.write_text(json.dumps(data))
@@ -357,7 +327,7 @@ def test_cli_camera_cs184_is_the_fixed_initial_view_that_a_falling_cloth_leaves(
         assert words in camera_option.help, words
     # Undamped and free, the cloth falls about 2 units in 60 frames: out of CS184's initial view, in the default one.
     scene_path = tmp_path / "falling.json"
-    scene_path.write_text(json.dumps(make_scene(n=6, orientation=0).with_cloth(damping=0.0).to_dict()))
+    scene_path.write_text(json.dumps(render_scene(n=6, orientation=0).with_cloth(damping=0.0).to_dict()))
     background = round(0.25 * 255)
     drawn = {}
     for camera in ("cs184", None):
@@ -400,7 +370,7 @@ def _inside(camera: Camera, points: np.ndarray, size: tuple[int, int]) -> bool:
 def test_row_camera_frames_the_union_of_two_different_cloths():
     from warpcloth.apps.study import Panel, row_camera
 
-    scene = make_scene(sphere=True)
+    scene = render_scene(sphere=True)
     flat = flat_positions(12, vertical=False, level=1.0)  # spread out above the sphere
     hanging = flat_positions(12, vertical=True, level=0.5) * [0.6, 1.0, 1.0] - [0.0, 0.9, 0.0]  # narrow and low
     panels = [Panel(scene, flat), Panel(scene, hanging)]
@@ -416,7 +386,7 @@ def test_row_camera_frames_the_union_of_two_different_cloths():
     assert all(distance[c] < distance[camera] for c in alone) and alone[0] != alone[1]
     assert not _inside(alone[0], hanging, size) and not _inside(alone[1], flat, size)
     # As near as it can be: without a sphere the outermost point lies on the margin (1.08) of the frame.
-    bare = make_scene()
+    bare = render_scene()
     fitted = row_camera([Panel(bare, flat), Panel(bare, hanging)], aspect)
     ndc = np.abs(fitted.project(np.concatenate([flat, hanging]), size) / np.array(size) * 2.0 - 1.0)
     assert ndc.max() == pytest.approx(1.0 / 1.08, abs=1e-6)

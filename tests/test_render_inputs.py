@@ -14,9 +14,9 @@ import zlib
 
 import numpy as np
 import pytest
+from cases import flat_positions, render_scene
 from PIL import Image
 
-from warpcloth import parse_scene
 from warpcloth.apps.render import Camera, RenderInputError, parse_camera, render_frame
 from warpcloth.apps.render import context as render_context
 from warpcloth.apps.render.meshes import check_drawable, uv_sphere
@@ -28,27 +28,12 @@ GOOD_CAMERA = Camera(eye=(0.5, 0.5, 2.0), target=(0.5, 0.5, 0.0))
 
 @pytest.fixture(scope="module")
 def scene():
-    cloth = {
-        "damping": 0.2,
-        "density": 150.0,
-        "ks": 5000.0,
-        "enable_structural": True,
-        "enable_shearing": True,
-        "enable_bending": True,
-        "orientation": 1,
-        "width": 1,
-        "height": 1,
-        "num_width_points": N,
-        "num_height_points": N,
-        "thickness": 0.0095,
-    }
-    return parse_scene({"cloth": cloth})
+    return render_scene(N)
 
 
 @pytest.fixture(scope="module")
 def positions():
-    u, v = np.meshgrid(np.linspace(0.0, 1.0, N), np.linspace(0.0, 1.0, N))
-    return np.stack([u.ravel(), v.ravel(), np.zeros(N * N)], 1)
+    return flat_positions(N, vertical=True)
 
 
 @pytest.fixture(scope="module")
