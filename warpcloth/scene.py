@@ -1,9 +1,10 @@
 """CS184 ClothSim scene files: reading, validating and describing them.
 
 The format is the one of the CS184 skeleton's ``loadObjectsFromFile`` (see ``scenes/`` for the five original
-files): top-level objects ``cloth`` (required), ``sphere`` and ``plane`` (optional), plus one optional object of
-our own, ``simulation``, whose defaults reproduce CS184. Units are the scene's own: lengths in scene units
-(metres by convention), density in kg per square unit, ``ks`` in N per unit length, damping in percent per step.
+files): top-level objects ``cloth`` (required), ``sphere`` and ``plane`` (optional), plus optional keys of our
+own: ``simulation``, whose defaults reproduce CS184, and ``meshes``, triangle-mesh colliders read from OBJ or USD
+files (paths relative to the scene file). Units are the scene's own: lengths in scene units (metres by convention),
+density in kg per square unit, ``ks`` in N per unit length, damping in percent per step.
 """
 
 from __future__ import annotations
@@ -19,7 +20,10 @@ from typing import Any
 
 __all__ = [
     "Cloth",
+    "Keyframe",
+    "MeshCollider",
     "Plane",
+    "Pose",
     "Scene",
     "SceneError",
     "SimulationSettings",
@@ -96,6 +100,47 @@ class Plane:
 
 
 @dataclass(frozen=True)
+class Pose:
+    """A placement ``x -> translate + R (scale * x)``, as USD's xformOpOrder [translate, rotateXYZ, scale]."""
+
+    translate: tuple[float, float, float] = (0.0, 0.0, 0.0)  # scene units
+    rotate: tuple[float, float, float] = (0.0, 0.0, 0.0)  # degrees about x, then y, then z (USD's rotateXYZ)
+    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)  # along the mesh's own axes
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"translate": list(self.translate), "rotate": list(self.rotate), "scale": list(self.scale)}
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """The pose of a moving mesh collider at one frame (frame 0 is the initial state)."""
+
+    frame: int
+    pose: Pose
+
+
+@dataclass(frozen=True)
+class MeshCollider:
+    """A triangle-mesh collider (``meshes`` in a scene); contact as for the plane, along each mass's motion.
+
+    Its vertices at frame f are ``K(f) T P(f)``: ``P(f)`` the file's points (a USD stage's time samples at time code
+    f, its prim transform applied), ``T`` the static ``transform``, ``K(f)`` the keyframes' pose interpolated
+    linearly between keyframes and held before the first and after the last (the identity without keyframes).
+    """
+
+    mesh: str  # absolute path of the OBJ or USD file
+    friction: float  # in [0, 1], as for the plane
+    transform: Pose = field(default_factory=Pose)
+    keyframes: tuple[Keyframe, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"mesh": self.mesh, "friction": self.friction, "transform": self.transform.to_dict()}
+        if self.keyframes:
+            out["keyframes"] = [{"frame": k.frame, **k.pose.to_dict()} for k in self.keyframes]
+        return out
+
+
+@dataclass(frozen=True)
 class SimulationSettings:
     """Our own optional ``simulation`` object; the defaults are CS184's."""
 
@@ -129,6 +174,7 @@ class Scene:
     plane: Plane | None = None
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
     source: str = "<scene>"  # where the scene came from, for messages
+    meshes: tuple[MeshCollider, ...] = ()  # triangle-mesh colliders, resolved after the plane and the sphere
 
     @property
     def self_collision_active(self) -> bool:
@@ -154,6 +200,8 @@ class Scene:
         sim = asdict(self.simulation)
         sim["gravity"] = list(sim["gravity"])
         out["simulation"] = sim
+        if self.meshes:
+            out["meshes"] = [m.to_dict() for m in self.meshes]  # absolute paths: valid from any folder
         return out
 
 
@@ -196,6 +244,10 @@ def load_scene(scene: str | os.PathLike) -> Scene:
         except OSError as e:
             raise SceneError(f"{path}: cannot read scene file ({e.strerror})") from None
     data = _parse_json(_decode(raw, path), path)
+    if not os.path.isfile(path):  # a shipped scene: its mesh files ship beside it
+        from importlib.resources import files
+
+        return parse_scene(data, source=path, base_dir=str(files("warpcloth.scenes")))
     return parse_scene(data, source=path)
 
 
@@ -312,8 +364,12 @@ _SIMULATION_KEYS = {
 }
 
 
-def parse_scene(data: Any, source: str = "<scene>") -> Scene:
+def parse_scene(data: Any, source: str = "<scene>", base_dir: str | os.PathLike | None = None) -> Scene:
     """Validates a scene dictionary (the parsed JSON) and builds a :class:`Scene`.
+
+    ``base_dir``: the folder that relative mesh paths are relative to; by default the folder of ``source`` where
+    that is a file, else the current folder. A mesh file must exist (its contents are read and checked when a
+    simulation is built from the scene).
 
     Numbers may be Python or NumPy numbers, lists may be lists, tuples or NumPy arrays (so a scene's own values,
     ``scene.cloth.pinned`` included, are accepted back). Every non-zero number, and the mass per point, the grid
@@ -326,7 +382,7 @@ def parse_scene(data: Any, source: str = "<scene>") -> Scene:
     """
     if not isinstance(data, dict):
         raise SceneError(f"{source}: the top level must be a JSON object, got {_kind_of(data)}")
-    allowed = {"cloth", "sphere", "plane", "simulation"}
+    allowed = {"cloth", "sphere", "plane", "simulation", "meshes"}
     for key in data:
         if key not in allowed:
             raise SceneError(f"{source}: unknown top-level key '{_key(key)}' (expected one of: "
@@ -353,7 +409,82 @@ def parse_scene(data: Any, source: str = "<scene>") -> Scene:
         sim = _section(data, "simulation", source)
         settings = SimulationSettings(**_fields(sim, "simulation", _SIMULATION_KEYS, source, all_optional=True))
     _check_derived(cloth, settings, source)
-    return Scene(cloth=cloth, sphere=sphere, plane=plane, simulation=settings, source=source)
+    meshes = _mesh_colliders(data["meshes"], source, _base_dir(source, base_dir)) if "meshes" in data else ()
+    return Scene(cloth=cloth, sphere=sphere, plane=plane, simulation=settings, source=source, meshes=meshes)
+
+
+MESH_FORMATS = (".obj", ".usda", ".usd", ".usdc")
+MAX_KEYFRAME = 10_000_000  # a keyframe's frame: the collider's frames are precomputed up to the last one
+_MESH_KEYS = {"mesh": "mesh_path", "friction": "fraction"}
+_POSE_KEYS = {"translate": "vec3", "rotate": "vec3", "scale": "scale"}
+
+
+def _base_dir(source: str, base_dir: str | os.PathLike | None) -> str:
+    if base_dir is not None:
+        return os.fspath(base_dir)
+    return os.path.dirname(os.path.abspath(source)) if os.path.isfile(source) else os.getcwd()
+
+
+def _mesh_colliders(value: Any, source: str, base_dir: str) -> tuple[MeshCollider, ...]:
+    value = _plain(value)
+    if not isinstance(value, list):
+        raise SceneError(f"{source}: 'meshes' expected a list of mesh colliders such as "
+                         f"[{{\"mesh\": \"table.obj\", \"friction\": 0.3}}], got {_shown(value)}")
+    return tuple(_mesh_collider(entry, f"meshes[{k}]", source, base_dir) for k, entry in enumerate(value))
+
+
+def _mesh_collider(entry: Any, where: str, source: str, base_dir: str) -> MeshCollider:
+    if not isinstance(entry, dict):
+        raise SceneError(f"{source}: '{where}' must be a JSON object such as {{\"mesh\": \"table.obj\", "
+                         f"\"friction\": 0.3}}, got {_kind_of(entry)}")
+    values = _fields(entry, where, _MESH_KEYS, source, extra_allowed={"transform", "keyframes"})
+    path = _mesh_file(values["mesh"], f"{where}.mesh", source, base_dir)
+    transform = Pose()
+    if "transform" in entry:
+        transform = _pose(entry["transform"], f"{where}.transform", source)
+    keyframes = _keyframes(entry.get("keyframes", []), f"{where}.keyframes", source)
+    return MeshCollider(mesh=path, friction=values["friction"], transform=transform, keyframes=keyframes)
+
+
+def _mesh_file(name: str, where: str, source: str, base_dir: str) -> str:
+    if os.path.splitext(name)[1].lower() not in MESH_FORMATS:
+        raise SceneError(f"{source}: '{where}' = {_shown(name)} is not an OBJ or USD file: expected a name ending "
+                         f"in {', '.join(MESH_FORMATS)}")
+    path = os.path.normpath(os.path.join(base_dir, os.path.expanduser(name)))
+    if not os.path.isfile(path):
+        why = "a folder, not a file" if os.path.isdir(path) else "no such file"
+        raise SceneError(f"{source}: '{where}' = {_shown(name)}: {why} ({path}; a relative path is relative to "
+                         "the scene file's folder)")
+    return path
+
+
+def _pose(value: Any, where: str, source: str) -> Pose:
+    if not isinstance(value, dict):
+        raise SceneError(f"{source}: '{where}' must be a JSON object with some of translate, rotate, scale, got "
+                         f"{_kind_of(value)}")
+    return Pose(**_fields(value, where, _POSE_KEYS, source, all_optional=True))
+
+
+def _keyframes(value: Any, where: str, source: str) -> tuple[Keyframe, ...]:
+    value = _plain(value)
+    if not isinstance(value, list):
+        raise SceneError(f"{source}: '{where}' expected a list of keyframes such as [{{\"frame\": 0}}, "
+                         f"{{\"frame\": 90, \"translate\": [0, 1, 0]}}], got {_shown(value)}")
+    out: list[Keyframe] = []
+    for k, entry in enumerate(value):
+        here = f"{where}[{k}]"
+        if not isinstance(entry, dict):
+            raise SceneError(f"{source}: '{here}' must be a JSON object with a frame and some of translate, "
+                             f"rotate, scale, got {_kind_of(entry)}")
+        if "frame" not in entry:
+            raise SceneError(f"{source}: missing key '{here}.frame' ({_EXPECTED['frame']})")
+        frame = _field(entry["frame"], f"{here}.frame", "frame", source)
+        pose = _pose({key: v for key, v in entry.items() if key != "frame"}, here, source)
+        if out and frame <= out[-1].frame:
+            raise SceneError(f"{source}: '{here}.frame' = {frame} does not come after the frame {out[-1].frame} "
+                             "of the keyframe before it: keyframes must be in increasing frame order")
+        out.append(Keyframe(frame=frame, pose=pose))
+    return tuple(out)
 
 
 def _unit_normal(normal: tuple[float, float, float], source: str) -> tuple[float, float, float]:
@@ -438,6 +569,9 @@ _EXPECTED = {
     "orientation": "expected 0 (horizontal) or 1 (vertical)",
     "vec3": f"expected a list of 3 finite numbers, each 0 or of magnitude {_MAGNITUDES}",
     "damping_mode": "expected \"per_step\" or \"per_second\"",
+    "mesh_path": "expected the path of an OBJ or USD file, relative to the scene file's folder",
+    "scale": f"expected a number > 0 or a list of 3 numbers > 0, each from {_MAGNITUDES}",
+    "frame": f"expected an integer >= 0, at most {MAX_KEYFRAME}",
 }
 
 
@@ -539,6 +673,19 @@ def _vec3(value: Any) -> tuple[float, float, float]:
     return tuple(_real(_plain(c)) for c in value)
 
 
+def _scale(value: Any) -> tuple[float, float, float]:
+    components = value if isinstance(value, list) else [value] * 3
+    if len(components) != 3:
+        raise _Refused()
+    return tuple(_positive(_plain(c)) for c in components)
+
+
+def _mesh_path(value: Any) -> str:
+    if not isinstance(value, str) or not value.strip() or "\x00" in value:
+        raise _Refused()
+    return value
+
+
 def _damping_mode(value: Any) -> str:
     if not isinstance(value, str) or value not in DAMPING_MODES:
         raise _Refused()
@@ -556,6 +703,9 @@ _CONVERT = {
     "orientation": _integer(HORIZONTAL, VERTICAL, cap=False),
     "bool": _boolean,
     "vec3": _vec3,
+    "scale": _scale,
+    "mesh_path": _mesh_path,
+    "frame": _integer(0, MAX_KEYFRAME),
     "damping_mode": _damping_mode,
 }
 
