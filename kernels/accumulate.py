@@ -1,8 +1,9 @@
 """Applying accumulated corrections: every mass moves by the mean of the corrections added to it.
 
-The CPU forward solver's Provot kernel adds each correction and a count of 1 to a ``vec4`` per mass (xyz: sum,
-w: count). This kernel turns those sums into the order-independent mean (see kernels/provot.py). Masses that must
-not move (pinned ones) are never given a correction, so they keep ``count = 0``. The self-collision over its
+The CPU forward solver's Provot kernel adds each correction and its weight to a ``vec4`` per mass (xyz: sum, w:
+summed weights; the self-collision's weights are 1, a count). This kernel turns those sums into the
+order-independent mean, the sum divided by the larger of 1 and the weights (see kernels/provot.py). Masses that
+must not move (pinned ones) are never given a correction, so they keep ``w = 0``. The self-collision over its
 neighbour list takes the same means inside its own pass (kernels/self_collision.py); Provot's in a pass of their
 own, which is cheaper than taking them inside the scatter kernel (docs/benchmarks.md).
 """
@@ -44,7 +45,7 @@ def apply_mean_kernel(dtype, *, sphere: bool = False, has_pins: bool = True):
         x = x_in[tid]
         v = v_in[tid]
         if a[3] > dtype(0.0):
-            delta = vec3(a[0], a[1], a[2]) * (scale / a[3])
+            delta = vec3(a[0], a[1], a[2]) * (scale / wp.max(a[3], dtype(1.0)))
             x = x + delta
             v = v + delta
         if wp.static(sphere):

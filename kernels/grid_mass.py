@@ -10,7 +10,7 @@ import warp as wp
 
 from .collide import colliders_func, colliders_struct
 from .integrate import KS_SCALES, hooke_func
-from .provot import MAX_STRETCH, share_func
+from .provot import MAX_STRETCH, share_func, weight_func
 from .stencil import DIRECTION_OFFSETS, neighbour_test_func, pinned_func, stencil_inside, vector_type
 
 vec6 = functools.cache(lambda dtype: wp.types.vector(6, dtype))
@@ -155,12 +155,13 @@ def advance_func(dtype, directions: tuple[int, ...], *, uniform_rest: bool, plan
 
 @functools.cache
 def spring_correction_func(dtype, *, has_pins: bool):
-    """``correction(e, limit, pinned, j) -> (delta, 1)`` for a spring from a free mass to mass j along ``e`` longer
-    than ``limit``: the mass's share of bringing it back to ``limit`` (all of it if j is pinned, else half);
-    ``(0, 0)`` for one that is not."""
+    """``correction(e, limit, pinned, j) -> (delta, weight)`` for a spring from a free mass to mass j along ``e``
+    longer than ``limit``: the mass's share of bringing it back to ``limit`` (all of it if j is pinned, else half)
+    and its weight in the mean (kernels/provot.py ``weight_func``); ``(0, 0)`` for one that is not."""
     vec3 = vector_type(dtype)
     share_of = share_func(dtype)
     is_pinned = pinned_func(has_pins)
+    weight = weight_func(dtype)
 
     @wp.func
     def correction(e: vec3, limit: dtype, pinned: wp.array(dtype=wp.int32), j: int):
@@ -168,9 +169,11 @@ def spring_correction_func(dtype, *, has_pins: bool):
         # exact test follows).
         if wp.dot(e, e) > dtype(0.99) * limit * limit:
             length = wp.length(e)
+            w = weight(length, limit)
             if length > limit:
-                return e * (share_of(is_pinned(pinned, j)) * (length - limit) / length), 1
-        return vec3(dtype(0.0)), 0
+                return e * (share_of(is_pinned(pinned, j)) * (length - limit) / length), w
+            return vec3(dtype(0.0)), w
+        return vec3(dtype(0.0)), dtype(0.0)
 
     return correction
 
@@ -203,8 +206,9 @@ def spring_correction_at_func(dtype, read, *, uniform_rest: bool, has_pins: bool
 def provot_mean_func(dtype, *, uniform_rest: bool, has_pins: bool, split: bool = False, interior: bool = False,
                      direct: bool = False):
     """``provot_mean(xs, c, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned) -> delta``: the mean
-    correction of a free mass's over-stretched springs (zero if none), positions read, and ``split`` and
-    ``interior`` meant, as in :func:`advance_func`; ``split`` takes :func:`provot_mean_two_step_func`'s forms."""
+    correction of a free mass's over-stretched springs, its divisor continuous (kernels/provot.py; zero if none),
+    positions read, and ``split`` and ``interior`` meant, as in :func:`advance_func`; ``split`` takes
+    :func:`provot_mean_two_step_func`'s forms."""
     vec3 = vector_type(dtype)
     if split:
         checked, inner = (provot_mean_two_step_func(dtype, uniform_rest=uniform_rest, has_pins=has_pins,
@@ -228,7 +232,7 @@ def provot_mean_func(dtype, *, uniform_rest: bool, has_pins: bool, split: bool =
     def provot_mean(xs: wp.array(dtype=vec3), c: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
                     rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32)):
         total = vec3(dtype(0.0))
-        count = int(0)
+        weights = dtype(0.0)
         for d in range(wp.static(len(DIRECTION_OFFSETS))):
             dx = wp.static(DIRECTION_OFFSETS[d][0])
             dy = wp.static(DIRECTION_OFFSETS[d][1])
@@ -237,10 +241,9 @@ def provot_mean_func(dtype, *, uniform_rest: bool, has_pins: bool, split: bool =
                 if has_neighbour(px + s * dx, py + s * dy, nw, nh):
                     delta, n = correction_at(xs, c, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform, pinned)
                     total += delta
-                    count += n
-        if count > 0:
-            return total / dtype(count)
-        return total
+                    weights += n
+        # The mean with kernels/provot.py's continuous divisor: zero where no spring is over its limit.
+        return total / wp.max(weights, dtype(1.0))
 
     return provot_mean
 
@@ -278,7 +281,7 @@ def provot_mean_two_step_func(dtype, *, uniform_rest: bool, has_pins: bool, dire
                        pinned: wp.array(dtype=wp.int32)):
         # provot_mean_func's arithmetic, in its order (directions, then the anchor before the far end).
         total = vec3(dtype(0.0))
-        count = int(0)
+        weights = dtype(0.0)
         k = int(0)
         while k < 12:
             d = k // 2
@@ -288,11 +291,10 @@ def provot_mean_two_step_func(dtype, *, uniform_rest: bool, has_pins: bool, dire
             if has_neighbour(px + s * dx, py + s * dy, nw, nh):
                 delta, n = correction_at(xs, c, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform, pinned)
                 total += delta
-                count += n
+                weights += n
             k += 1
-        if count > 0:
-            return total / dtype(count)
-        return total
+        # The mean with kernels/provot.py's continuous divisor: zero where no spring is over its limit.
+        return total / wp.max(weights, dtype(1.0))
 
     @wp.func
     def provot_mean_two_step(xs: wp.array(dtype=vec3), c: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,

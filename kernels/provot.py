@@ -6,6 +6,17 @@ The mean, not the sum: a mass pulled by several over-stretched springs at once w
 pinned2 the summed form diverges. One pass of the mean form does not clamp every spring exactly to 1.1 * rest; the
 tests measure how far it stays. All springs are constrained, enabled or not, as in CS184.
 
+The divisor of the mean is continuous, so that the step is continuous in the positions (and so in the material):
+a plain mean's divisor jumps by one when a spring crosses its limit, which moves a mass already corrected by its
+other springs by a finite amount, and a loss then has a jump wherever that happens. Instead each spring counts in
+the divisor with a weight that rises smoothly from 0 at ``1 - RAMP`` of its limit to 1 at the limit
+(:func:`weight_func`), and the sum of the corrections is divided by the larger of 1 and the summed weights. A
+spring counts fully by the time it is corrected and its correction starts from zero, so nothing jumps. The divisor
+is never below the plain mean's: a form that counted an entering spring less (a weight rising past the limit)
+corrects more strongly than the mean, and measured on pinned2 without damping it adds energy, where the plain
+mean and CS184's own pass remove it. Where no spring of a mass is within 0.5% below its limit this is the plain
+mean bit for bit (docs/gradients.md).
+
 Two forms, as for the spring forces (see kernels/integrate.py): ``grid_provot_kernel`` (kernels/grid_step.py)
 gathers per mass (CUDA and the differentiable solver); the CPU forward solver visits each spring once with
 ``provot_scatter_kernel``, adds its corrections and counts to both ends, and applies the means with
@@ -22,6 +33,22 @@ from .integrate import rest_lengths_type
 from .stencil import pinned_func, vector_type
 
 MAX_STRETCH = 1.1
+RAMP = 0.005  # a spring counts in the mean from (1 - RAMP) * its limit, fully from its limit on
+
+
+@functools.cache
+def weight_func(dtype):
+    """``weight(length, limit)``: a spring's weight in the mean of its masses' corrections, smoothstep from 0 at
+    ``(1 - RAMP) * limit`` to 1 at ``limit`` (continuous with its derivative, so the tape sees no kink at either
+    end). A caller rules out shorter springs first: every spring of length above ``0.995 * limit`` must be given
+    its weight, which the callers' first test (squared length above ``0.99 * limit^2``) guarantees."""
+
+    @wp.func
+    def weight(length: dtype, limit: dtype):
+        t = wp.clamp((length - (dtype(1.0) - dtype(RAMP)) * limit) / (dtype(RAMP) * limit), dtype(0.0), dtype(1.0))
+        return t * t * (dtype(3.0) - dtype(2.0) * t)
+
+    return weight
 
 
 @functools.cache
@@ -40,8 +67,8 @@ def share_func(dtype):
 def provot_scatter_kernel(dtype, has_pins: bool = True):
     """Kernel adding each over-stretched spring's corrections to its free ends; one thread per grid row, in order.
 
-    Launched over ``K * nh`` rows (K copies); ``acc_out`` gets, per mass, xyz: summed correction, w: count, which
-    kernels/accumulate.py turns into the mean. Each correction is computed as in
+    Launched over ``K * nh`` rows (K copies); ``acc_out`` gets, per mass, xyz: summed correction, w: summed weight
+    (:func:`weight_func`), which kernels/accumulate.py turns into the weighted mean. Each correction is computed as in
     :func:`~kernels.grid_step.grid_provot_kernel`, bit for bit; only the order of the sums differs. As in
     :func:`~kernels.integrate.spring_force_kernel`, a thread carries along its row the positions the next masses
     read again, and reads each mass's six rest lengths as one vector. Nothing has been added to a mass when the
@@ -53,6 +80,7 @@ def provot_scatter_kernel(dtype, has_pins: bool = True):
     vec4 = wp.types.vector(4, dtype)
     share_of = share_func(dtype)
     is_pinned = pinned_func(has_pins)
+    weight = weight_func(dtype)
 
     @wp.func
     def correct(acc_out: wp.array(dtype=vec4), xi: vec3, xj: vec3, rest: dtype, pinned_i: int, pinned_j: int,
@@ -61,16 +89,19 @@ def provot_scatter_kernel(dtype, has_pins: bool = True):
         d = xj - xi
         limit = dtype(MAX_STRETCH) * rest
         # Most springs are not over-stretched: rule them out without a square root (0.99: rounding margin).
+        # (nor those further than RAMP below the limit, which have no weight: weight_func).
         if wp.dot(d, d) > dtype(0.99) * limit * limit:
             length = wp.length(d)
+            w = weight(length, limit)
+            excess = dtype(0.0)
             if length > limit:
                 excess = (length - limit) / length
-                if pinned_i == 0:
-                    c = d * (share_of(pinned_j) * excess)
-                    mine += vec4(c[0], c[1], c[2], dtype(1.0))
-                if pinned_j == 0:
-                    c = -d * (share_of(pinned_i) * excess)
-                    wp.atomic_add(acc_out, j, vec4(c[0], c[1], c[2], dtype(1.0)))
+            if pinned_i == 0:
+                c = d * (share_of(pinned_j) * excess)
+                mine += vec4(c[0], c[1], c[2], w)
+            if pinned_j == 0:
+                c = -d * (share_of(pinned_i) * excess)
+                wp.atomic_add(acc_out, j, vec4(c[0], c[1], c[2], w))
         return mine
 
     @wp.kernel(module="unique")

@@ -84,6 +84,8 @@ def _changed(scene: Scene, change: str) -> Scene:
         return scene.with_cloth(pinned=pins)
     if change == "no-self-collision":
         return scene.with_simulation(self_collision=False)
+    if change == "friction-ramp":  # friction ramping in over 2 cm of penetration instead of CS184's at entry
+        return scene.with_simulation(friction_ramp=0.02)
     if change == "damped-substeps":  # other damping and substep count, so dt and 1 / substeps differ
         return scene.with_cloth(damping=3.0).with_simulation(simulation_steps=45)
     if change.startswith("small"):
@@ -104,6 +106,7 @@ STAGE_CASES = [
     "selfCollision:small20:damped-substeps",
     "sphere+plane",
     "sphere+plane:small20:no-self-collision",
+    "sphere+plane:small20:no-self-collision:friction-ramp",
 ]
 
 

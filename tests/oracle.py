@@ -16,6 +16,7 @@ STRUCTURAL, SHEARING, BENDING = 0, 1, 2
 BENDING_KS_SCALE = 0.2  # CS184 bending springs are weaker: ks_eff = 0.2 * ks
 SURFACE_OFFSET = 1e-4  # a mass crossing the plane is put this far back on the side it came from
 PROVOT_MAX_STRETCH = 1.1  # Provot: a spring may be at most 10% longer than its rest length after a step
+PROVOT_WEIGHT_RAMP = 0.005  # a spring counts in the mean of the corrections from 0.5% below its limit
 
 # (dx, dy, kind) of the springs each mass (x, y) gets towards (x + dx, y + dy), in CS184 order.
 _SPRING_OFFSETS = (
@@ -133,6 +134,15 @@ def self_collision(scene, x, chunk: int = 512) -> np.ndarray:
     return out
 
 
+def friction_at(scene, friction: float, depth: np.ndarray) -> np.ndarray:
+    """The friction met at penetration ``depth``: CS184's, all of it, unless the scene ramps it in over a depth."""
+    ramp = scene.simulation.friction_ramp
+    if ramp == 0.0:
+        return np.full_like(depth, friction)
+    t = np.clip(depth / ramp, 0.0, 1.0)
+    return friction * t * t * (3.0 - 2.0 * t)
+
+
 def collide_sphere(scene, x, x_last) -> np.ndarray:
     s = scene.sphere
     o = np.asarray(s.origin, dtype=np.float64)
@@ -142,7 +152,8 @@ def collide_sphere(scene, x, x_last) -> np.ndarray:
     hit = ~_pinned_mask(scene) & (dist < s.radius) & (dist > 0)
     target = o + s.radius * _unit(d, dist)
     out = x.copy()
-    out[hit] = x_last[hit] + (1.0 - s.friction) * (target[hit] - x_last[hit])
+    keep = 1.0 - friction_at(scene, s.friction, s.radius - dist)
+    out[hit] = x_last[hit] + keep[hit, None] * (target[hit] - x_last[hit])
     return out
 
 
@@ -159,7 +170,8 @@ def collide_plane(scene, x, x_last) -> np.ndarray:
     side = np.where(prev >= 0, offset, -offset)
     target = x - cur[:, None] * n + side[:, None] * n  # projected onto the plane, nudged back to `prev`'s side
     out = x.copy()
-    out[hit] = x_last[hit] + (1.0 - pl.friction) * (target[hit] - x_last[hit])
+    keep = 1.0 - friction_at(scene, pl.friction, np.abs(cur))
+    out[hit] = x_last[hit] + keep[hit, None] * (target[hit] - x_last[hit])
     return out
 
 
@@ -175,18 +187,18 @@ def provot(scene, x, springs) -> np.ndarray:
     # Share of the excess each end takes: half each if both free, all of it for the free end of a pinned pair.
     share_a = np.where(pb, 1.0, 0.5)
     share_b = np.where(pa, 1.0, 0.5)
+    # Each spring's weight in the divisor of the mean: 3t^2 - 2t^3 of how far it is into the last 0.5% below its limit.
+    t = np.clip(1.0 + excess / (PROVOT_WEIGHT_RAMP * PROVOT_MAX_STRETCH * rest), 0.0, 1.0)
+    weight = t * t * (3.0 - 2.0 * t)
     total = np.zeros_like(x)
-    count = np.zeros(len(x))
-    sel = over & ~pa
-    np.add.at(total, a[sel], (share_a * excess)[sel, None] * u[sel])
-    np.add.at(count, a[sel], 1.0)
-    sel = over & ~pb
-    np.add.at(total, b[sel], -(share_b * excess)[sel, None] * u[sel])
-    np.add.at(count, b[sel], 1.0)
-    out = x.copy()
-    moved = count > 0
-    out[moved] += total[moved] / count[moved, None]  # mean, not sum, of the corrections
-    return out
+    weights = np.zeros(len(x))
+    excess = np.where(over, excess, 0.0)
+    np.add.at(total, a[~pa], (share_a * excess)[~pa, None] * u[~pa])
+    np.add.at(weights, a[~pa], weight[~pa])
+    np.add.at(total, b[~pb], -(share_b * excess)[~pb, None] * u[~pb])
+    np.add.at(weights, b[~pb], weight[~pb])
+    # Mean, not sum, of the corrections, its divisor the summed weights but at least 1 (continuous in x).
+    return x + total / np.maximum(weights, 1.0)[:, None]
 
 
 def hold_outside_sphere(scene, x) -> np.ndarray:

@@ -99,6 +99,7 @@ GRID_PASS_CASES = [
     ("selfCollision:small14:no-self-collision", 40, 1),
     ("plane:small12:no-self-collision", 40, 1),
     ("sphere+plane:small12:no-self-collision", 20, 3),
+    ("sphere+plane:small12:no-self-collision:friction-ramp", 40, 1),
 ]
 
 

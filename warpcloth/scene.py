@@ -153,6 +153,10 @@ class SimulationSettings:
     # another material). "per_second": cloth.damping is that percent at CS184's default substep (1/2700 s) and the
     # per-step factor is rescaled so the displacement decays by the same amount per second at any substep count.
     damping_mode: str = "per_step"
+    # The depth (scene units) over which the sphere's and plane's friction ramps in with penetration: 0, CS184's,
+    # applies all of it on the step a mass enters (a jump a gradient cannot see); a small depth such as the
+    # cloth's thickness makes contact continuous for fits (kernels/collide.py friction_at_func, docs/gradients.md).
+    friction_ramp: float = 0.0
 
     @property
     def dt(self) -> float:
@@ -361,6 +365,7 @@ _SIMULATION_KEYS = {
     "seed": "seed",
     "self_collision": "bool",
     "damping_mode": "damping_mode",
+    "friction_ramp": "nonnegative",
 }
 
 

@@ -125,6 +125,7 @@ def _device_model(scene: Scene, device, dtype, copies: int) -> DeviceModel:
         if scene.plane is not None else (zero, zero, dtype(0.0)))
     colliders.sphere_origin, colliders.sphere_radius = (
         (vec3(*scene.sphere.origin), dtype(scene.sphere.radius)) if scene.sphere is not None else (zero, dtype(0.0)))
+    colliders.friction_ramp = dtype(scene.simulation.friction_ramp)
     with wp.ScopedDevice(device):
         return DeviceModel(scene=scene, grid=grid, device=device, dtype=dtype, vec3=vec3, copies=copies,
                            rest_length=wp.array(grid.rest_length, dtype=dtype),
@@ -300,15 +301,15 @@ class Solver:
 
             def run_plane(mat: Material, last: State, src: State, dst: State) -> None:
                 collide_plane(n, m.pinned, col.plane_point, col.plane_normal, col.plane_offset, mat.plane_friction,
-                              last.x, src.x, src.v, dst.x, dst.v)
+                              col.friction_ramp, last.x, src.x, src.v, dst.x, dst.v)
 
             passes.append(Pass(("plane",), run_plane))
         if s.sphere is not None:
             collide_sphere = launcher(sphere_kernel(self.dtype, batched=batched), dim, dev)
 
             def run_sphere(mat: Material, last: State, src: State, dst: State) -> None:
-                collide_sphere(n, m.pinned, col.sphere_origin, col.sphere_radius, mat.sphere_friction, last.x, src.x,
-                               src.v, dst.x, dst.v)
+                collide_sphere(n, m.pinned, col.sphere_origin, col.sphere_radius, mat.sphere_friction,
+                               col.friction_ramp, last.x, src.x, src.v, dst.x, dst.v)
 
             passes.append(Pass(("sphere",), run_sphere))
         return passes
