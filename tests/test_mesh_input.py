@@ -1,12 +1,31 @@
-"""Mesh cloths in: OBJ and USD reading, and the checks a cloth mesh must pass."""
+"""Mesh cloths in: OBJ and USD reading, the checks a cloth mesh must pass, the spring and mass rules against
+independent NumPy constructions, the CS184 grid as a quad mesh, and the scene keys of a mesh cloth."""
 
+import itertools
+import json
+import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from warpcloth import SceneError
+from warpcloth import SceneError, load_scene, parse_scene
+from warpcloth.cloth_mesh import cloth_mesh_from_grid
 from warpcloth.mesh_io import MeshError, PolygonMesh, check_cloth_mesh, polygon_mesh, read_mesh, write_obj
+from warpcloth.mesh_model import (
+    build_cloth_mesh,
+    cloth_mesh_from_polygons,
+    grid_quad_mesh,
+    mesh_scene_from_grid,
+    mesh_springs,
+    vertex_masses,
+)
+from warpcloth.model import build_grid, grid_triangles
+
+STRUCTURAL, SHEARING, BENDING = 0, 1, 2
+MATERIAL = {"ks": 5000.0, "density": 150.0, "damping": 0.2, "thickness": 0.0095}
 
 
 def write(path: Path, text: str) -> Path:
@@ -218,3 +237,342 @@ def test_near_duplicates_within_the_tolerance_only():
                 check_cloth_mesh(mesh)
         else:
             check_cloth_mesh(mesh)
+
+
+# -- springs, against independent constructions -------------------------------------------------------------------
+
+
+def spring_set(a, b, kind) -> set[tuple[int, int, int]]:
+    return {(max(i, j), min(i, j), k) for i, j, k in zip(np.asarray(a).tolist(), np.asarray(b).tolist(),
+                                                        np.asarray(kind).tolist())}
+
+
+def scrambled(points: np.ndarray, faces: list[list[int]], seed: int) -> tuple[np.ndarray, list[list[int]]]:
+    """The same mesh with its vertices renumbered at random, each face starting at a random corner and some
+    faces wound the other way: the rules must not depend on any of these."""
+    rng = np.random.default_rng(seed)
+    new = rng.permutation(len(points))
+    out = []
+    for f in faces:
+        f = [int(new[i]) for i in f]
+        f = f[::-1] if rng.uniform() < 0.5 else f
+        k = int(rng.integers(len(f)))
+        out.append(f[k:] + f[:k])
+    moved = np.empty_like(points)
+    moved[new] = points
+    return moved, out
+
+
+def quad_grid_with_cells(keep) -> tuple[np.ndarray, list[list[int]]]:
+    """A flat quad mesh of the unit cells (x, y) for which ``keep[y][x]``, its unused vertices dropped."""
+    keep = np.asarray(keep, dtype=bool)
+    faces = []
+    for y, x in zip(*np.nonzero(keep)):
+        faces.append([(y, x), (y, x + 1), (y + 1, x + 1), (y + 1, x)])
+    corners = sorted({c for f in faces for c in f})
+    number = {c: i for i, c in enumerate(corners)}
+    tilt = np.array([[0.8, 0.6, 0.0], [-0.48, 0.64, 0.6], [0.36, -0.48, 0.8]])  # orthonormal: lines stay lines
+    points = np.array([[x * 0.1, y * 0.1, 0.0] for y, x in corners]) @ tilt.T
+    return points, [[number[c] for c in f] for f in faces]
+
+
+def geometric_quad_springs(points, faces) -> set[tuple[int, int, int]]:
+    """CS184's rule on a flat patch of a square grid, by geometry: edges, the two diagonals of every quad, and
+    every pair of a vertex's edge-neighbours that lie on one straight line through it."""
+    out, neighbours = set(), {}
+    for f in faces:
+        for k in range(4):
+            i, j = f[k], f[(k + 1) % 4]
+            out.add((max(i, j), min(i, j), STRUCTURAL))
+            neighbours.setdefault(i, set()).add(j)
+            neighbours.setdefault(j, set()).add(i)
+        for i, j in ((f[0], f[2]), (f[1], f[3])):
+            out.add((max(i, j), min(i, j), SHEARING))
+    for v, near in neighbours.items():
+        for p, r in itertools.combinations(sorted(near), 2):
+            d1, d2 = points[p] - points[v], points[r] - points[v]
+            if np.dot(d1, d2) < -(1 - 1e-9) * np.linalg.norm(d1) * np.linalg.norm(d2):
+                out.add((max(p, r), min(p, r), BENDING))
+    return out
+
+
+@pytest.mark.parametrize("keep", [
+    np.ones((3, 4)),  # a rectangle
+    [[1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 0, 0], [1, 1, 0, 0]],  # an L: its inner corner has three quads
+    [[1, 1, 1, 1, 1], [1, 1, 0, 1, 1], [1, 1, 1, 1, 1], [1, 1, 1, 1, 1]],  # a hole
+], ids=["rectangle", "L", "hole"])
+def test_quad_springs_against_the_grid_rule_by_geometry(keep):
+    points, faces = quad_grid_with_cells(keep)
+    expected = geometric_quad_springs(points, faces)
+    for seed in range(3):
+        p, f = scrambled(points, faces, seed)
+        a, b, kind = mesh_springs(mesh_from_faces(p, f))
+        new = np.random.default_rng(seed).permutation(len(points))
+        renamed = {(max(new[i], new[j]), min(new[i], new[j]), k) for i, j, k in expected}
+        assert spring_set(a, b, kind) == renamed
+        assert len(a) == len(renamed)  # one spring per pair
+
+
+def test_irregular_quad_vertices_bend_no_line():
+    """Five quads around a vertex (and three around another): no straight line runs through either."""
+    ring = [[math.cos(2 * math.pi * k / 5), math.sin(2 * math.pi * k / 5), 0.0] for k in range(5)]
+    mids = [[1.6 * math.cos(2 * math.pi * (k + 0.5) / 5), 1.6 * math.sin(2 * math.pi * (k + 0.5) / 5), 0.0]
+            for k in range(5)]
+    points = np.array([[0.0, 0.0, 0.0]] + ring + mids)
+    faces = [[0, 1 + k, 6 + k, 1 + (k + 1) % 5] for k in range(5)]
+    a, b, kind = mesh_springs(mesh_from_faces(points, faces))
+    bends = {(i, j) for i, j, k in zip(a.tolist(), b.tolist(), kind.tolist()) if k == BENDING}
+    # Only along the border: ring vertex k's two boundary edges run to mids k - 1 and k, with two quads between
+    # them on the inside (a boundary vertex with two quads: a straight border, by the rule's topology).
+    expected = {(max(6 + k, 6 + (k - 1) % 5), min(6 + k, 6 + (k - 1) % 5)) for k in range(5)}
+    assert bends == expected
+
+
+def triangle_oracle(faces) -> set[tuple[int, int, int]]:
+    """Edges of the triangles; across each edge two triangles share, their two other vertices (bending)."""
+    out = set()
+    for f in faces:
+        for k in range(3):
+            i, j = f[k], f[(k + 1) % 3]
+            out.add((max(i, j), min(i, j), STRUCTURAL))
+    for f, g in itertools.combinations(faces, 2):
+        shared = set(f) & set(g)
+        if len(shared) == 2:
+            (p,), (r,) = set(f) - shared, set(g) - shared
+            out.add((max(p, r), min(p, r), BENDING))
+    return out
+
+
+def irregular_triangles(seed: int = 0, n: int = 5):
+    """A jittered, non-planar grid, each cell split along a random diagonal."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.arange(n), np.arange(n))
+    points = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1) * 0.1
+    points += rng.uniform(-0.02, 0.02, size=points.shape)
+    faces = []
+    for cy in range(n - 1):
+        for cx in range(n - 1):
+            a, b, c, d = cy * n + cx, cy * n + cx + 1, (cy + 1) * n + cx, (cy + 1) * n + cx + 1
+            faces += [[a, b, d], [a, d, c]] if rng.uniform() < 0.5 else [[a, b, c], [b, d, c]]
+    return points, faces
+
+
+def test_triangle_springs_against_brute_force():
+    points, faces = irregular_triangles()
+    expected = triangle_oracle(faces)
+    p, f = scrambled(points, faces, 7)
+    a, b, kind = mesh_springs(mesh_from_faces(p, f))
+    new = np.random.default_rng(7).permutation(len(points))
+    assert spring_set(a, b, kind) == {(max(new[i], new[j]), min(new[i], new[j]), k) for i, j, k in expected}
+
+
+def test_mixed_faces_and_a_polygon_by_hand():
+    """Two quads in a row, a triangle on each end, a hexagon below (split into its fan from vertex 0)."""
+    points = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0], [1, 1, 0], [2, 1, 0], [-1, 0.5, 0],
+                       [3, 0.5, 0], [0.5, -1, 0], [1.5, -1, 0], [2.2, -0.5, 0]], dtype=float)
+    faces = [[0, 1, 4, 3], [1, 2, 5, 4], [6, 0, 3], [2, 7, 5], [0, 8, 9, 10, 2, 1]]
+    a, b, kind = mesh_springs(mesh_from_faces(points, faces))
+    edges = {(0, 1), (1, 4), (4, 3), (3, 0), (1, 2), (2, 5), (5, 4), (6, 0), (3, 6), (2, 7), (7, 5),
+             (0, 8), (8, 9), (9, 10), (10, 2)}
+    fan = {(0, 9), (0, 10), (0, 2)}  # the hexagon's fan: (0, 8, 9), (0, 9, 10), (0, 10, 2), (0, 2, 1)
+    shear = {(0, 4), (1, 3), (1, 5), (2, 4)}
+    bend = {(0, 2), (3, 5),  # through 1 and 4: two quads on one side, the boundary on the other
+            (8, 10), (9, 2), (10, 1)}  # across the fan's inner edges (0, 9), (0, 10), (0, 2)
+    # (0, 2) is also a fan edge: one spring, structural. Triangle (6, 0, 3) and (2, 7, 5) share edges with quads
+    # only, and the fan triangle (0, 2, 1) shares (0, 1) and (1, 2) with quads: no triangle pairs there.
+    expected = ({(max(e), min(e), STRUCTURAL) for e in edges | fan} | {(max(e), min(e), SHEARING) for e in shear}
+                | {(max(e), min(e), BENDING) for e in bend - fan})
+    assert spring_set(a, b, kind) == expected
+
+
+def test_springs_order_and_rest_lengths():
+    points, faces = irregular_triangles(seed=2)
+    mesh = mesh_from_faces(points, faces)
+    cm = cloth_mesh_from_polygons(mesh, density=2.0)
+    keys = list(zip(cm.spring_a.tolist(), cm.spring_kind.tolist(), cm.spring_b.tolist()))
+    assert keys == sorted(keys) and (cm.spring_a > cm.spring_b).all()
+    expected = [math.dist(points[i], points[j]) for i, j in zip(cm.spring_a.tolist(), cm.spring_b.tolist())]
+    assert np.allclose(cm.rest_length, expected, rtol=1e-15)
+    again = cloth_mesh_from_polygons(mesh_from_faces(points, faces), density=2.0)
+    assert np.array_equal(again.spring_a, cm.spring_a) and np.array_equal(again.spring_b, cm.spring_b)
+
+
+# -- masses -------------------------------------------------------------------------------------------------------
+
+
+def heron(p, q, r) -> float:
+    a, b, c = math.dist(p, q), math.dist(q, r), math.dist(r, p)
+    s = (a + b + c) / 2
+    return math.sqrt(max(s * (s - a) * (s - b) * (s - c), 0.0))
+
+
+def test_area_masses_against_heron():
+    rng = np.random.default_rng(5)
+    points = np.array([[0, 0, 0], [1, 0, 0.1], [2.2, 0.1, 0], [0, 1, -0.1], [1.1, 1.2, 0.2], [2, 1, 0],
+                       [1, 2.1, 0.1], [2.5, 2, 0]]) + rng.uniform(-0.05, 0.05, size=(8, 3))
+    faces = [[0, 1, 4, 3], [1, 2, 5, 4], [3, 4, 6], [4, 5, 7, 6]]
+    density = 150.0
+    expected = np.zeros(len(points))
+    total = 0.0
+    for f in faces:
+        area = sum(heron(points[f[0]], points[f[k]], points[f[k + 1]]) for k in range(1, len(f) - 1))
+        total += area
+        for i in f:
+            expected[i] += density * area / len(f)
+    mesh = mesh_from_faces(points, faces)
+    masses = vertex_masses(mesh, density, "area")
+    assert np.allclose(masses, expected, rtol=1e-12)
+    assert masses.sum() == pytest.approx(density * total, rel=1e-12)
+    uniform = vertex_masses(mesh, density, "uniform")
+    assert np.allclose(uniform, density * total / len(points), rtol=1e-12)
+
+
+def test_uniform_mass_is_cs184s_on_the_grid():
+    scene = load_scene("pinned2")
+    mesh = grid_quad_mesh(build_grid(scene))
+    assert np.allclose(vertex_masses(mesh, scene.cloth.density, "uniform"), scene.cloth.mass_per_point, rtol=1e-14)
+    area = vertex_masses(mesh, scene.cloth.density, "area")
+    h2 = (1 / 49) ** 2 * scene.cloth.density
+    assert area[51] == pytest.approx(h2, rel=1e-12) and area[1] == pytest.approx(h2 / 2, rel=1e-12)
+    assert area[0] == pytest.approx(h2 / 4, rel=1e-12)
+
+
+# -- the CS184 grid as a quad mesh --------------------------------------------------------------------------------
+
+
+def small_grid_scene(nw: int, nh: int, pinned, orientation: int = 0):
+    data = json.loads(Path(__file__).resolve().parent.parent.joinpath("scenes", "pinned2.json").read_text())
+    data["cloth"].update(num_width_points=nw, num_height_points=nh, pinned=pinned, orientation=orientation)
+    return parse_scene(data, source="small")
+
+
+@pytest.mark.parametrize("nw, nh, pinned, orientation", [
+    (7, 5, [[0, 0], [6, 0]], 0),  # pinned2-like
+    (6, 6, [[0, 0], [0, 5], [5, 0], [5, 5]], 0),  # pinned4-like
+    (5, 8, [], 1),  # vertical, selfCollision-like: z offsets
+    (2, 3, [[1, 2]], 0),
+])
+def test_grid_as_quad_obj_has_the_grids_springs(tmp_path, nw, nh, pinned, orientation):
+    scene = small_grid_scene(nw, nh, pinned, orientation)
+    grid = build_grid(scene)
+    mesh_scene = mesh_scene_from_grid(scene, tmp_path / "grid.obj")
+    assert mesh_scene.cloth.mass == "uniform"
+    cm = build_cloth_mesh(mesh_scene)
+    a, b, kind, rest = grid.spring_list()
+    assert spring_set(cm.spring_a, cm.spring_b, cm.spring_kind) == spring_set(a, b, kind)
+    assert cm.num_springs == len(a)
+    grid_rest = {(max(i, j), min(i, j)): r for i, j, r in zip(a.tolist(), b.tolist(), rest.tolist())}
+    mesh_rest = {(i, j): r for i, j, r in zip(cm.spring_a.tolist(), cm.spring_b.tolist(), cm.rest_length.tolist())}
+    assert mesh_rest == grid_rest  # the OBJ holds the grid's float64 positions exactly
+    assert np.array_equal(cm.rest_positions, grid.rest_positions)
+    assert np.allclose(cm.mass, grid.mass, rtol=1e-15, atol=0)
+    assert np.array_equal(cm.pinned, grid.pinned)
+    cs184 = {tuple(np.roll(t, -int(np.argmin(t)))) for t in grid_triangles(nw, nh).tolist()}
+    assert {tuple(np.roll(t, -int(np.argmin(t)))) for t in cm.triangles.tolist()} == cs184
+    assert np.array_equal(cm.uvs, cloth_mesh_from_grid(grid).uvs)
+
+
+def test_build_cloth_mesh_of_a_grid_scene_is_the_grids():
+    scene = small_grid_scene(4, 3, [[0, 0]])
+    cm, expected = build_cloth_mesh(scene), cloth_mesh_from_grid(build_grid(scene))
+    for name in ("spring_a", "spring_b", "spring_kind", "rest_length", "mass", "pinned", "triangles"):
+        assert np.array_equal(getattr(cm, name), getattr(expected, name)), name
+
+
+# -- scene keys ---------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def square_obj(tmp_path) -> Path:
+    """A 3 x 3 quad grid (16 vertices) in a folder of its own, beside where the scene file goes."""
+    points, faces = quad_grid_with_cells(np.ones((3, 3)))
+    (tmp_path / "meshes").mkdir()
+    path = tmp_path / "meshes" / "square.obj"
+    write_obj(path, mesh_from_faces(points, faces))
+    return path
+
+
+def mesh_cloth(**changes):
+    return {"cloth": {"mesh": "meshes/square.obj", **MATERIAL, **changes}}
+
+
+def test_mesh_scene_loads_relative_to_the_scene_file(tmp_path, square_obj, monkeypatch):
+    scene_file = write(tmp_path / "scene.json", json.dumps(mesh_cloth(pinned_vertices=[0, 3], mass="uniform",
+                                                                      transform={"translate": [0, 1, 0]})))
+    monkeypatch.chdir(square_obj.parent)  # not the scene's folder
+    scene = load_scene(scene_file)
+    c = scene.cloth
+    assert c.mesh == str(square_obj) and c.pinned_indices == (0, 3) and c.num_points == 16
+    assert c.enable_structural and c.enable_shearing and c.enable_bending
+    assert np.allclose(c.geometry.points, read_mesh(square_obj).points + [0, 1, 0])
+    again = parse_scene(json.loads(json.dumps(scene.to_dict())), source=scene.source)
+    assert again == scene
+    assert scene.with_cloth(ks=10.0).cloth.ks == 10.0
+    cm = build_cloth_mesh(scene)
+    assert cm.pinned.nonzero()[0].tolist() == [0, 3]
+    assert cm.mass.sum() == pytest.approx(150.0 * 0.09, rel=1e-12)
+
+
+def test_mesh_scene_transform_scales_rotates_then_translates(tmp_path, square_obj):
+    data = mesh_cloth(transform={"scale": 2, "rotate": [90, 0, 0], "translate": [1, 0, 0]})
+    scene = parse_scene(data, source="t.json", base_dir=tmp_path)
+    p = read_mesh(square_obj).points
+    # Scale 2, then a quarter turn about x ((y, z) -> (-z, y)), then the translation.
+    expected = np.stack([2 * p[:, 0] + 1, -2 * p[:, 2], 2 * p[:, 1]], axis=1)
+    assert np.allclose(scene.cloth.geometry.points, expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"foo": 1}, "unknown key 'cloth.foo' (expected one of: damping, density, enable_bending"),
+    ({"ks": "stiff"}, "'cloth.ks' expected a finite number >= 0"),
+    ({"enable_bending": 1}, "'cloth.enable_bending' expected true or false, got 1"),
+    ({"mass": "lumped"}, "'cloth.mass' expected \"area\" or \"uniform\", got \"lumped\""),
+    ({"pinned_vertices": [0, 16]}, "'cloth.pinned_vertices[1]' = 16 is out of range: the mesh has 16 vertices (0 to 15)"),
+    ({"pinned_vertices": [-1]}, "'cloth.pinned_vertices[0]' = -1 is out of range"),
+    ({"pinned_vertices": [[0, 0]]}, "'cloth.pinned_vertices[0]' expected a vertex index (an integer >= 0)"),
+    ({"pinned_vertices": 3}, "'cloth.pinned_vertices' expected a list of vertex indices (0-based), got 3"),
+    ({"pinned": [[0, 0]]}, "a cloth given by 'cloth.mesh' takes 'pinned_vertices'"),
+    ({"num_width_points": 4}, "'cloth.num_width_points' is a key of the CS184 grid"),
+    ({"mesh": "meshes/none.obj"}, "'cloth.mesh' = \"meshes/none.obj\": no such file"),
+    ({"mesh": 3}, "'cloth.mesh' expected the path of an OBJ or USD file"),
+    ({"mesh": "meshes/square.stl"}, "is not an OBJ or USD file"),
+    ({"prim": "/World/Cloth"}, "an OBJ file has no prims"),
+    ({"prim": "World"}, "'cloth.prim' expected the path of a prim"),
+    ({"transform": {"scale": -1}}, "'cloth.transform.scale' expected a number > 0"),
+    ({"transform": {"shear": 1}}, "unknown key 'cloth.transform.shear'"),
+    ({"density": 1e-12}, "the smallest vertex mass ('cloth.density' x the vertex's share"),
+])
+def test_mesh_scene_key_errors(tmp_path, square_obj, changes, message):
+    data = mesh_cloth(**changes)
+    with pytest.raises(SceneError) as e:
+        parse_scene(data, source="scene.json", base_dir=tmp_path)
+    assert str(e.value).startswith("scene.json: ") and message in str(e.value)
+
+
+def test_mesh_scene_needs_the_material(tmp_path, square_obj):
+    for key in MATERIAL:
+        data = mesh_cloth()
+        data["cloth"].pop(key)
+        with pytest.raises(SceneError, match=f"^scene.json: missing key 'cloth.{key}' "):
+            parse_scene(data, source="scene.json", base_dir=tmp_path)
+
+
+def test_mesh_scene_names_the_mesh_file_and_face(tmp_path):
+    write(tmp_path / "flat.obj", "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n")
+    with pytest.raises(MeshError) as e:
+        parse_scene({"cloth": {"mesh": "flat.obj", **MATERIAL}}, source="scene.json", base_dir=tmp_path)
+    assert str(e.value) == (f"scene.json: 'cloth.mesh': {tmp_path / 'flat.obj'}: face 0 (line 4) has zero area: "
+                            "its vertices are collinear; remove it or move its vertices apart")
+
+
+def test_reading_an_obj_scene_loads_no_usd():
+    code = ("import sys, tempfile, os\n"
+            "from warpcloth import parse_scene\n"
+            "from warpcloth.mesh_model import build_cloth_mesh\n"
+            "d = tempfile.mkdtemp(); p = os.path.join(d, 't.obj')\n"
+            "open(p, 'w').write('v 0 0 0\\nv 1 0 0\\nv 0 1 0\\nf 1 2 3\\n')\n"
+            "s = parse_scene({'cloth': {'mesh': p, 'ks': 1, 'density': 1, 'damping': 0, 'thickness': 0}})\n"
+            "build_cloth_mesh(s)\n"
+            "print('pxr' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

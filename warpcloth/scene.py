@@ -5,6 +5,9 @@ files): top-level objects ``cloth`` (required), ``sphere`` and ``plane`` (option
 own: ``simulation``, whose defaults reproduce CS184, and ``meshes``, triangle-mesh colliders read from OBJ or USD
 files (paths relative to the scene file). Units are the scene's own: lengths in scene units (metres by convention),
 density in kg per square unit, ``ks`` in N per unit length, damping in percent per step.
+
+Beyond CS184's rectangle, the cloth may be any polygon mesh: ``"cloth": {"mesh": "tablecloth.obj", ...}`` with
+CS184's material keys and ``pinned_vertices`` (:class:`MeshCloth`).
 """
 
 from __future__ import annotations
@@ -15,12 +18,13 @@ import math
 import numbers
 import os
 import reprlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 __all__ = [
     "Cloth",
     "Keyframe",
+    "MeshCloth",
     "MeshCollider",
     "Plane",
     "Pose",
@@ -111,6 +115,51 @@ class Pose:
         return {"translate": list(self.translate), "rotate": list(self.rotate), "scale": list(self.scale)}
 
 
+MASS_MODES = ("area", "uniform")  # a mesh cloth's masses: each vertex's share of its faces' area, or all equal
+
+
+@dataclass(frozen=True)
+class MeshCloth:
+    """A cloth given as a polygon mesh (the ``"mesh"`` form of the scene's cloth); the material keys are CS184's.
+
+    Springs, masses and pins are built from it by :func:`warpcloth.mesh_model.build_cloth_mesh`; its rest shape is
+    the file's points (a USD stage's at its earliest time, the prim's transform applied), then ``transform``.
+    """
+
+    mesh: str  # absolute path of the OBJ file or USD stage
+    thickness: float  # scene units; self-collision radius is 2 * thickness
+    damping: float  # percent of the velocity removed per step, in [0, 100]
+    density: float  # kg per square unit of the mesh's area
+    ks: float  # spring constant, N per unit length; bending springs use 0.2 * ks
+    enable_structural: bool = True
+    enable_shearing: bool = True
+    enable_bending: bool = True
+    mass: str = "area"  # one of MASS_MODES
+    pinned_vertices: tuple[int, ...] = ()  # 0-based vertex indices
+    prim: str | None = None  # the UsdGeom.Mesh to read from a stage that holds several
+    transform: Pose = field(default_factory=Pose)
+    # The mesh as read, checked and transformed: rest points (N, 3), faces, UVs (a warpcloth.mesh_io.PolygonMesh).
+    geometry: Any = field(default=None, compare=False, repr=False)
+
+    @property
+    def num_points(self) -> int:
+        return self.geometry.num_points
+
+    @property
+    def pinned_indices(self) -> tuple[int, ...]:
+        """The pinned vertices (as :attr:`Cloth.pinned_indices` for the grid)."""
+        return self.pinned_vertices
+
+    def to_dict(self) -> dict[str, Any]:
+        # Field by field, not asdict: that would deep-copy the geometry's arrays.
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("geometry", "transform", "prim")}
+        out["pinned_vertices"] = list(self.pinned_vertices)
+        if self.prim is not None:
+            out["prim"] = self.prim
+        out["transform"] = self.transform.to_dict()
+        return out
+
+
 @dataclass(frozen=True)
 class Keyframe:
     """The pose of a moving mesh collider at one frame (frame 0 is the initial state)."""
@@ -173,7 +222,7 @@ class SimulationSettings:
 
 @dataclass(frozen=True)
 class Scene:
-    cloth: Cloth
+    cloth: Cloth | MeshCloth
     sphere: Sphere | None = None
     plane: Plane | None = None
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
@@ -195,8 +244,11 @@ class Scene:
 
     def to_dict(self) -> dict[str, Any]:
         """The scene as a JSON-ready dictionary in the CS184 format (plus our ``simulation`` object)."""
-        out: dict[str, Any] = {"cloth": asdict(self.cloth)}
-        out["cloth"]["pinned"] = [list(p) for p in self.cloth.pinned]
+        if isinstance(self.cloth, MeshCloth):
+            out: dict[str, Any] = {"cloth": self.cloth.to_dict()}  # the mesh by absolute path, as the colliders'
+        else:
+            out = {"cloth": asdict(self.cloth)}
+            out["cloth"]["pinned"] = [list(p) for p in self.cloth.pinned]
         if self.sphere is not None:
             out["sphere"] = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.sphere).items()}
         if self.plane is not None:
@@ -373,8 +425,9 @@ def parse_scene(data: Any, source: str = "<scene>", base_dir: str | os.PathLike 
     """Validates a scene dictionary (the parsed JSON) and builds a :class:`Scene`.
 
     ``base_dir``: the folder that relative mesh paths are relative to; by default the folder of ``source`` where
-    that is a file, else the current folder. A mesh file must exist (its contents are read and checked when a
-    simulation is built from the scene).
+    that is a file, else the current folder. A mesh file must exist (a collider's contents are read and checked
+    when a simulation is built from the scene; a mesh cloth's here, by :func:`warpcloth.mesh_io.check_cloth_mesh`,
+    since its vertex count decides which pins are valid).
 
     Numbers may be Python or NumPy numbers, lists may be lists, tuples or NumPy arrays (so a scene's own values,
     ``scene.cloth.pinned`` included, are accepted back). Every non-zero number, and the mass per point, the grid
@@ -396,9 +449,12 @@ def parse_scene(data: Any, source: str = "<scene>", base_dir: str | os.PathLike 
         raise SceneError(f"{source}: missing top-level key 'cloth'")
 
     cloth_data = _section(data, "cloth", source)
-    values = _fields(cloth_data, "cloth", _CLOTH_KEYS, source, extra_allowed={"pinned"})
-    pinned = _pins(cloth_data.get("pinned", []), values["num_width_points"], values["num_height_points"], source)
-    cloth = Cloth(**values, pinned=pinned)
+    if "mesh" in cloth_data:
+        cloth = _mesh_cloth(cloth_data, source, _base_dir(source, base_dir))
+    else:
+        values = _fields(cloth_data, "cloth", _CLOTH_KEYS, source, extra_allowed={"pinned"})
+        pinned = _pins(cloth_data.get("pinned", []), values["num_width_points"], values["num_height_points"], source)
+        cloth = Cloth(**values, pinned=pinned)
 
     sphere = None
     if "sphere" in data:
@@ -413,7 +469,10 @@ def parse_scene(data: Any, source: str = "<scene>", base_dir: str | os.PathLike 
     if "simulation" in data:
         sim = _section(data, "simulation", source)
         settings = SimulationSettings(**_fields(sim, "simulation", _SIMULATION_KEYS, source, all_optional=True))
-    _check_derived(cloth, settings, source)
+    if isinstance(cloth, MeshCloth):
+        _check_mesh_derived(cloth, settings, source)
+    else:
+        _check_derived(cloth, settings, source)
     meshes = _mesh_colliders(data["meshes"], source, _base_dir(source, base_dir)) if "meshes" in data else ()
     return Scene(cloth=cloth, sphere=sphere, plane=plane, simulation=settings, source=source, meshes=meshes)
 
@@ -449,6 +508,84 @@ def _mesh_collider(entry: Any, where: str, source: str, base_dir: str) -> MeshCo
         transform = _pose(entry["transform"], f"{where}.transform", source)
     keyframes = _keyframes(entry.get("keyframes", []), f"{where}.keyframes", source)
     return MeshCollider(mesh=path, friction=values["friction"], transform=transform, keyframes=keyframes)
+
+
+# The mesh form of the cloth: the grid's material keys, its shape keys replaced by the mesh.
+_MESH_CLOTH_KEYS = {"mesh": "mesh_path", "thickness": "nonnegative", "damping": "percent", "density": "positive",
+                    "ks": "nonnegative"}
+_MESH_CLOTH_OPTIONAL = {"enable_structural": "bool", "enable_shearing": "bool", "enable_bending": "bool",
+                        "mass": "mass_mode", "prim": "prim"}
+_GRID_ONLY_KEYS = ("width", "height", "num_width_points", "num_height_points", "orientation", "pinned")
+
+
+def _mesh_cloth(section: dict, source: str, base_dir: str) -> MeshCloth:
+    from .mesh_io import check_cloth_mesh
+
+    for key in _GRID_ONLY_KEYS:
+        if key in section:
+            instead = "'pinned_vertices' (vertex indices)" if key == "pinned" else "nothing: the mesh gives the shape"
+            raise SceneError(f"{source}: 'cloth.{key}' is a key of the CS184 grid; a cloth given by 'cloth.mesh' "
+                             f"takes {instead}")
+    extra = {"pinned_vertices", "transform"}
+    values = _fields(section, "cloth", _MESH_CLOTH_KEYS, source, extra_allowed=extra | set(_MESH_CLOTH_OPTIONAL))
+    values.update(_fields(section, "cloth", _MESH_CLOTH_OPTIONAL, source, extra_allowed=extra | set(_MESH_CLOTH_KEYS),
+                          all_optional=True))
+    path = _mesh_file(values.pop("mesh"), "cloth.mesh", source, base_dir)
+    transform = _pose(section["transform"], "cloth.transform", source) if "transform" in section else Pose()
+    geometry = _load_mesh(path, values.get("prim"), transform, "cloth.mesh", source, check_cloth_mesh)
+    pinned = _vertex_indices(section.get("pinned_vertices", []), "cloth.pinned_vertices", geometry.num_points, source)
+    return MeshCloth(mesh=path, **values, pinned_vertices=pinned, transform=transform, geometry=geometry)
+
+
+def _load_mesh(path: str, prim: str | None, pose: Pose, where: str, source: str, check):
+    """The mesh at ``path`` read, moved by ``pose`` and checked; a refusal names the scene, the key and the mesh."""
+    from .mesh_io import load_mesh, transform_matrix
+
+    matrix = None if pose == Pose() else transform_matrix(pose.scale, pose.rotate, pose.translate)
+    try:
+        return load_mesh(path, prim, matrix, check)
+    except SceneError as e:
+        raise type(e)(f"{source}: '{where}': {e}") from None
+
+
+def _vertex_indices(value: Any, where: str, count: int, source: str) -> tuple[int, ...]:
+    value = _plain(value)
+    if not isinstance(value, list):
+        raise SceneError(f"{source}: '{where}' expected a list of vertex indices (0-based), got {_shown(value)}")
+    out = []
+    for k, entry in enumerate(value):
+        try:
+            i = _PIN_COORDINATE(_plain(entry))
+        except _Refused:
+            raise SceneError(f"{source}: '{where}[{k}]' expected a vertex index (an integer >= 0), got "
+                             f"{_shown(entry)}") from None
+        if not 0 <= i < count:
+            raise SceneError(f"{source}: '{where}[{k}]' = {i} is out of range: the mesh has {count} vertices "
+                             f"(0 to {count - 1})")
+        out.append(i)
+    return tuple(out)
+
+
+def _check_mesh_derived(cloth: MeshCloth, settings: SimulationSettings, source: str) -> None:
+    """Refuses a mesh cloth whose vertex count, masses, edge lengths or substep float32 arithmetic cannot hold."""
+    import numpy as np
+
+    from .mesh_io import edge_faces
+    from .mesh_model import vertex_masses
+
+    mesh = cloth.geometry
+    if mesh.num_points > MAX_MASSES:
+        raise SceneError(f"{source}: 'cloth.mesh' has {mesh.num_points} vertices, more than the {MAX_MASSES} "
+                         "masses a scene may hold")
+    masses = vertex_masses(mesh, cloth.density, cloth.mass)
+    for value, which in ((masses.min(), "smallest"), (masses.max(), "largest")):
+        _check_derived_magnitude(source, f"the {which} vertex mass ('cloth.density' x the vertex's share of the "
+                                 f"mesh's area, 'cloth.mass' = {cloth.mass!r}),", float(value), "kg")
+    a, b = np.divmod(edge_faces(mesh)[0], mesh.num_points)
+    shortest = float(np.linalg.norm(mesh.points[a] - mesh.points[b], axis=1).min())
+    _check_derived_magnitude(source, "the shortest edge of 'cloth.mesh'", shortest, "units")
+    _check_derived_magnitude(source, "the substep, 1 / ('simulation.frames_per_sec' x 'simulation.simulation_steps'),",
+                             settings.dt, "s")
 
 
 def _mesh_file(name: str, where: str, source: str, base_dir: str) -> str:
@@ -572,6 +709,8 @@ _EXPECTED = {
     "seed": "expected an integer >= 0, below 2**63",
     "bool": "expected true or false",
     "orientation": "expected 0 (horizontal) or 1 (vertical)",
+    "mass_mode": "expected \"area\" or \"uniform\"",
+    "prim": "expected the path of a prim, such as \"/World/Cloth\"",
     "vec3": f"expected a list of 3 finite numbers, each 0 or of magnitude {_MAGNITUDES}",
     "damping_mode": "expected \"per_step\" or \"per_second\"",
     "mesh_path": "expected the path of an OBJ or USD file, relative to the scene file's folder",
@@ -672,6 +811,18 @@ def _boolean(value: Any) -> bool:
     return value
 
 
+def _mass_mode(value: Any) -> str:
+    if not isinstance(value, str) or value not in MASS_MODES:
+        raise _Refused()
+    return value
+
+
+def _prim(value: Any) -> str:
+    if not isinstance(value, str) or not value.startswith("/") or "\x00" in value:
+        raise _Refused()
+    return value
+
+
 def _vec3(value: Any) -> tuple[float, float, float]:
     if not isinstance(value, list) or len(value) != 3:
         raise _Refused()
@@ -707,6 +858,8 @@ _CONVERT = {
     "seed": _integer(0, MAX_SEED),
     "orientation": _integer(HORIZONTAL, VERTICAL, cap=False),
     "bool": _boolean,
+    "mass_mode": _mass_mode,
+    "prim": _prim,
     "vec3": _vec3,
     "scale": _scale,
     "mesh_path": _mesh_path,
