@@ -89,10 +89,11 @@ class HashGridStage:
 
     The grid wraps around every ``cells`` cells, so it must span the cloth: with too few, distant parts of a large
     cloth share cells, and every query reads their masses too (docs/gpu.md). Its cells along each axis:
-    :func:`hash_grid_cells`, or ``cells_cap`` in place of the rule's cap.
+    :func:`hash_grid_cells`, or ``cells_cap`` in place of the rule's cap; ``span``: the cloth's extent, scene units
+    (default: its width or height, the larger).
     """
 
-    def __init__(self, model, cells_cap: int | None = None):
+    def __init__(self, model, cells_cap: int | None = None, span: float | None = None):
         scene, dtype, dev = model.scene, model.dtype, model.device
         self.model = model
         self.n = model.num_points
@@ -100,10 +101,12 @@ class HashGridStage:
         reach = 2.0 * scene.cloth.thickness
         self.cell_width = 2.0 * reach  # a query of radius `reach` spans at most 2 x 2 x 2 cells
         cloth = scene.cloth
-        self.cells = hash_grid_cells(max(cloth.width, cloth.height) / self.cell_width, self.dim, cells_cap)
+        span = max(cloth.width, cloth.height) if span is None else span
+        self.cells = hash_grid_cells(span / self.cell_width, self.dim, cells_cap)
         self.grid = wp.HashGrid(self.cells, self.cells, self.cells, device=dev)
         self.grid.reserve(self.dim)
         self._collide = self_collision_kernel(dtype)
+        self._model_inputs = ()  # what a kernel in place of the grid's reads after the substeps (a mesh's stage)
         self._to32 = to_float32_kernel(dtype)
         self._points32 = wp.empty(self.dim, dtype=wp.vec3, device=dev) if dtype != wp.float32 else None
         self._thickness = dtype(scene.cloth.thickness)
@@ -117,8 +120,8 @@ class HashGridStage:
             points = self._points32
         self.grid.build(points, self.cell_width)
         wp.launch(self._collide, self.dim, device=dev,
-                  inputs=[self.n, self.grid.id, self.model.pinned, self._thickness, self._inv_substeps, points, src.x,
-                          src.v],
+                  inputs=[self.n, self.grid.id, self.model.pinned, self._thickness, self._inv_substeps,
+                          *self._model_inputs, points, src.x, src.v],
                   outputs=[dst.x, dst.v])
 
 

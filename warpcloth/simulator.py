@@ -10,6 +10,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import warp as wp
 
+from .cloth_mesh import ClothMesh
 from .options import SolverOptions
 from .scene import MAX_MASSES, Scene, SceneError, parse_scene
 from .solver import Solver
@@ -49,6 +50,8 @@ class Simulator:
             below float32's resolution at the cloth's coordinates (default True). False runs it anyway, for studies
             of that very error (the accuracy sweep).
         grid_passes: deprecated, ``options=SolverOptions(grid_passes=...)``.
+        mesh: simulate this mesh cloth (:class:`~warpcloth.cloth_mesh.ClothMesh`) in place of the scene's grid
+            (see :class:`~warpcloth.solver.Solver`); positions are then the mesh's vertices.
         substeps_per_chunk: how many substeps of a frame run between two returns to Python (where a Ctrl-C is
             raised as ``KeyboardInterrupt``). ``None`` (default): as many as make about ``CPU_CHUNK_WORK`` (or
             ``CUDA_CHUNK_WORK``) mass-substeps, and the whole frame for a small cloth. Any value gives bitwise the
@@ -74,6 +77,7 @@ class Simulator:
         check_precision: bool = True,
         grid_passes: bool | None = None,
         substeps_per_chunk: int | None = None,
+        mesh: ClothMesh | None = None,
     ):
         wp.init()
         if not isinstance(scene, Scene):
@@ -82,19 +86,21 @@ class Simulator:
         asked_chunk = _checked_chunk(substeps_per_chunk)
         variants = _checked_variants(scene, variants)
         self.copies = _count_variants(variants)
-        if (self.copies or 1) * scene.cloth.num_points > MAX_MASSES:
-            raise SceneError(f"{scene.source}: {self.copies} variants of {scene.cloth.num_points} masses are "
-                             f"{self.copies * scene.cloth.num_points} masses, more than the {MAX_MASSES} one "
+        points = scene.cloth.num_points if mesh is None else mesh.num_points
+        if (self.copies or 1) * points > MAX_MASSES:
+            raise SceneError(f"{scene.source}: {self.copies} variants of {points} masses are "
+                             f"{self.copies * points} masses, more than the {MAX_MASSES} one "
                              "simulation may hold")
         if grid_passes is not None:
             warnings.warn("Simulator(grid_passes=...) is deprecated: pass options=SolverOptions(grid_passes=...)",
                           DeprecationWarning, stacklevel=2)
             options = SolverOptions(**{**(options or SolverOptions()).__dict__, "grid_passes": grid_passes})
-        if wp.get_device(device).is_cpu:
+        if wp.get_device(device).is_cpu and mesh is None:  # a mesh's hash grid wraps: no cells to count
             _check_self_collision_cells(scene)
-        self.solver = Solver(scene, device=device, precision=precision, copies=self.copies or 1, options=options)
+        self.solver = Solver(scene, device=device, precision=precision, copies=self.copies or 1, options=options,
+                             mesh=mesh)
         if check_precision:
-            _check_precision(scene, precision, self.solver.grid.rest_positions)
+            _check_precision(scene, precision, self.solver.cloth.rest_positions)
         self.device = self.solver.device
         self.material = self.solver.material(**_material_values(scene, variants))
         # Every step writes back into the one state, so the launches (and a captured frame) keep their arguments.
@@ -102,7 +108,7 @@ class Simulator:
         self.frame = 0  # frames completed
         self.steps = 0  # substeps completed
         self._use_graph = True if graph is None else graph
-        self._chunk = _chunk_size(scene.simulation.simulation_steps, (self.copies or 1) * scene.cloth.num_points,
+        self._chunk = _chunk_size(scene.simulation.simulation_steps, (self.copies or 1) * points,
                                   self.device.is_cuda, asked_chunk)
         self._graphs = {}  # substeps -> a captured graph of that many substeps, captured on the first frame
         self._diverged = None  # (frame, substep) at which a rollout found the state non-finite

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .cloth_mesh import ClothMesh
 from .grid_passes import GridPasses
 from .kernels.accumulate import apply_mean_kernel
 from .kernels.collide import colliders_struct, plane_kernel, sphere_kernel
@@ -29,6 +30,8 @@ from .kernels.integrate import rest_lengths_type, spring_force_kernel, verlet_up
 from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot import provot_scatter_kernel
 from .kernels.stencil import vector_type
+from .mesh_passes import DeviceAdjacency, MeshAdjacency, MeshPasses, mass_weights, mesh_adjacency, upload_adjacency
+from .mesh_self_collision import make_mesh_self_collision_stage
 from .model import ClothGrid, build_grid, surface_offset
 from .options import SolverOptions
 from .scene import Scene
@@ -61,7 +64,8 @@ class Material:
     Attributes:
         ks: N per unit length (bending springs use 0.2 * ks).
         damping: fraction of the displacement removed per step (the scene's percent / 100).
-        mass: kg per point.
+        mass: kg per point (of a mesh cloth: the mean vertex mass; ``DeviceModel.mass_weight`` gives each vertex
+            its share).
         sphere_friction, plane_friction: in [0, 1].
     """
 
@@ -88,10 +92,15 @@ class DeviceModel:
         gravity: vec3, scene units per s^2.
         colliders: the collider geometry (kernels/collide.py ``colliders_struct``; zeros for a collider the scene
             lacks).
+        mesh: the cloth as a mesh (:class:`~warpcloth.cloth_mesh.ClothMesh`) where the solver steps one, else None
+            (``grid`` is then None).
+        adjacency: the mesh's per-vertex springs (:class:`~warpcloth.mesh_passes.MeshAdjacency`, NumPy), and
+            ``adjacency_arrays`` the same on the device (ranges, other ends, rest lengths in ``dtype``).
+        mass_weight: (N,) dtype each vertex's mass over the mean (``Material.mass``), or None where all are equal.
     """
 
     scene: Scene
-    grid: ClothGrid
+    grid: ClothGrid | None
     device: wp.context.Device
     dtype: type
     vec3: type
@@ -101,10 +110,19 @@ class DeviceModel:
     has_pins: bool
     gravity: object
     colliders: object
+    mesh: ClothMesh | None = None
+    adjacency: MeshAdjacency | None = None
+    adjacency_arrays: DeviceAdjacency | None = None
+    mass_weight: wp.array | None = None
+
+    @property
+    def cloth(self) -> ClothGrid | ClothMesh:
+        """The cloth's model: its mesh where the solver steps one, else its grid."""
+        return self.mesh if self.mesh is not None else self.grid
 
     @property
     def num_points(self) -> int:
-        return self.grid.num_points
+        return self.cloth.num_points
 
 
 @dataclass(frozen=True)
@@ -115,8 +133,8 @@ class Pass:
     run: Run
 
 
-def _device_model(scene: Scene, device, dtype, copies: int) -> DeviceModel:
-    grid = build_grid(scene)
+def _device_model(scene: Scene, device, dtype, copies: int, mesh: ClothMesh | None = None) -> DeviceModel:
+    grid = build_grid(scene) if mesh is None else None
     vec3 = vector_type(dtype)
     colliders = colliders_struct(dtype)()
     zero = vec3(0.0, 0.0, 0.0)
@@ -127,6 +145,16 @@ def _device_model(scene: Scene, device, dtype, copies: int) -> DeviceModel:
         (vec3(*scene.sphere.origin), dtype(scene.sphere.radius)) if scene.sphere is not None else (zero, dtype(0.0)))
     colliders.friction_ramp = dtype(scene.simulation.friction_ramp)
     with wp.ScopedDevice(device):
+        if mesh is not None:
+            c = scene.cloth
+            adjacency = mesh_adjacency(mesh, c.enable_structural, c.enable_shearing, c.enable_bending)
+            _, weights = mass_weights(mesh.mass)
+            return DeviceModel(scene=scene, grid=None, device=device, dtype=dtype, vec3=vec3, copies=copies,
+                               rest_length=None, pinned=wp.array(mesh.pinned.astype(np.int32), dtype=wp.int32),
+                               has_pins=bool(mesh.pinned.any()), gravity=vec3(*scene.simulation.gravity),
+                               colliders=colliders, mesh=mesh, adjacency=adjacency,
+                               adjacency_arrays=upload_adjacency(adjacency, dtype),
+                               mass_weight=None if weights is None else wp.array(weights, dtype=dtype))
         return DeviceModel(scene=scene, grid=grid, device=device, dtype=dtype, vec3=vec3, copies=copies,
                            rest_length=wp.array(grid.rest_length, dtype=dtype),
                            pinned=wp.array(grid.pinned.astype(np.int32), dtype=wp.int32),
@@ -148,11 +176,14 @@ class Solver:
             pairs).
         options: how the step is laid out and compiled (:class:`~warpcloth.options.SolverOptions`).
         grid_passes: deprecated, ``options=SolverOptions(grid_passes=...)``.
+        mesh: step this mesh cloth (:class:`~warpcloth.cloth_mesh.ClothMesh`: vertices, springs, masses, pins) in
+            place of the scene's grid, in gather passes over each vertex's springs (warpcloth/mesh_passes.py); the
+            scene still gives the material, the enabled spring kinds, the colliders and the settings.
     """
 
     def __init__(self, scene: Scene, device: str = "cpu", precision: str = "float32", copies: int = 1,
                  differentiable: bool = False, *, options: SolverOptions | None = None,
-                 grid_passes: bool | None = None):
+                 grid_passes: bool | None = None, mesh: ClothMesh | None = None):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         if copies < 1:
@@ -174,12 +205,15 @@ class Solver:
         if gather and differentiable and options.grid_passes:
             raise ValueError("SolverOptions(grid_passes=True) is a forward-only layout; the differentiable solver "
                              "runs its gather kernels stage by stage")
-        self.model = _device_model(scene, self.device, self.dtype, copies)
-        self.grid: ClothGrid = self.model.grid
-        self.num_points = self.grid.num_points
+        self.model = _device_model(scene, self.device, self.dtype, copies, mesh)
+        self.grid: ClothGrid | None = self.model.grid  # None for a mesh cloth
+        self.cloth: ClothGrid | ClothMesh = self.model.cloth
+        self.num_points = self.cloth.num_points
         self.dt = scene.simulation.dt
         self.self_collision = None  # the self-collision stage object, where the scene has one
-        if differentiable:
+        if mesh is not None:
+            self.passes = self._mesh_passes()
+        elif differentiable:
             self.passes = self._differentiable_passes()
         elif gather:
             self.passes = self._gather_passes()
@@ -209,13 +243,15 @@ class Solver:
     ) -> Material:
         """Per-copy material arrays; values left out are the scene's.
 
-        ``damping`` is the fraction removed per substep (see ``SimulationSettings.step_damping`` for the scene's).
+        ``damping`` is the fraction removed per substep (see ``SimulationSettings.step_damping`` for the scene's);
+        ``mass`` of a mesh cloth is its mean vertex mass (by default the mesh's own), each vertex's mass its share of
+        the mesh's times this.
         """
         c = self.scene.cloth
         defaults = {
             "ks": c.ks,
             "damping": self.scene.simulation.step_damping(c.damping),
-            "mass": c.mass_per_point,
+            "mass": c.mass_per_point if self.model.mesh is None else mass_weights(self.model.mesh.mass)[0],
             "sphere_friction": self.scene.sphere.friction if self.scene.sphere else 0.0,
             "plane_friction": self.scene.plane.friction if self.scene.plane else 0.0,
         }
@@ -229,7 +265,7 @@ class Solver:
         return Material(**arrays)
 
     def initial_state(self, requires_grad: bool = False) -> State:
-        x0 = np.tile(self.grid.rest_positions, (self.copies, 1))
+        x0 = np.tile(self.cloth.rest_positions, (self.copies, 1))
         return State(
             x=wp.array(x0, dtype=self.vec3, device=self.device, requires_grad=requires_grad),
             v=wp.zeros(len(x0), dtype=self.vec3, device=self.device, requires_grad=requires_grad),
@@ -337,6 +373,23 @@ class Solver:
             self.self_collision = make_self_collision_stage(self.model, self.options, differentiable=True)
             passes.append(Pass(("self_collision",), self.self_collision))
         return [*passes, *self._collider_passes(PlainLaunch, True), Pass(("provot",), grid.run_provot)]
+
+    def _mesh_passes(self) -> list[Pass]:
+        """The passes over a mesh cloth (warpcloth/mesh_passes.py), laid out as the grid's gather passes: forward,
+        one stage where no self-collision comes between, else a pass a stage; differentiable, a launch a stage."""
+        s = self.scene
+        colliders = tuple(k for k in ("plane", "sphere") if getattr(s, k) is not None)
+        if not self.differentiable and not s.self_collision_active:
+            mesh = MeshPasses(self.model, collide=True)
+            return [Pass(("verlet", *colliders, "provot"), mesh.run_fused)]
+        mesh = MeshPasses(self.model, collide=False, differentiable=self.differentiable)
+        passes = [Pass(("verlet",), mesh.run_verlet)]
+        if s.self_collision_active:
+            self.self_collision = make_mesh_self_collision_stage(self.model, self.options,
+                                                                 differentiable=self.differentiable)
+            passes.append(Pass(("self_collision",), self.self_collision))
+        launcher = PlainLaunch if self.differentiable else CachedLaunch
+        return [*passes, *self._collider_passes(launcher, True), Pass(("provot",), mesh.run_provot)]
 
     # --- stepping ---------------------------------------------------------------------------------------------
 

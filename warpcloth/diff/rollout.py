@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from ..cloth_mesh import ClothMesh
 from ..kernels.diff_loss import squared_distance_kernel
 from ..scene import Scene
 from ..solver import Solver, State
@@ -78,6 +79,8 @@ class Rollout:
             backpropagation: segments of ``truncate`` substeps that send no adjoint to the segment before). The
             gradient is then an approximation, but a bounded one where the exact derivative of a long rollout
             grows without bound (repeated contact with the plane, see warpcloth/diff/check.py).
+        mesh: differentiate this mesh cloth (:class:`~warpcloth.cloth_mesh.ClothMesh`) in place of the scene's grid
+            (see :class:`~warpcloth.solver.Solver`).
 
     Raises:
         PrecisionError: float32 cannot represent the scene's motion at its substep count.
@@ -92,6 +95,7 @@ class Rollout:
         checkpoint: int | str | None = "auto",
         memory_budget: int = DEFAULT_MEMORY_BUDGET,
         truncate: int | None = None,
+        mesh: ClothMesh | None = None,
     ):
         wp.init()
         if truncate is not None and truncate < 1:
@@ -100,8 +104,8 @@ class Rollout:
         if not (checkpoint in (None, "auto", "sqrt") or (isinstance(checkpoint, int) and checkpoint >= 0)):
             raise ValueError(f"checkpoint must be 'auto', 'sqrt', None or a number of substeps, got {checkpoint!r}")
         self.scene = scene
-        self.solver = Solver(scene, device=device, precision=precision, copies=copies, differentiable=True)
-        check_precision(scene, precision, self.solver.grid.rest_positions)
+        self.solver = Solver(scene, device=device, precision=precision, copies=copies, differentiable=True, mesh=mesh)
+        check_precision(scene, precision, self.solver.cloth.rest_positions)
         self.device = self.solver.device
         self.copies = copies
         self.checkpoint = checkpoint

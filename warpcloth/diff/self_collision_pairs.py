@@ -54,6 +54,7 @@ class PairStage:
         self._points32 = wp.empty(self._dim, dtype=wp.vec3, device=self._device) if self._to32 else None
         self._most_found = wp.zeros(1, dtype=wp.int32, device=self._device)
         self._lists: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # dst.x -> _Pairs
+        self._model_inputs = ()  # what a listing kernel in place of the grid's reads after the reach (a mesh's)
         self.set_max_pairs(max_pairs)
 
     def set_max_pairs(self, max_pairs: int) -> None:
@@ -105,7 +106,7 @@ class PairStage:
             points = self._points32
         self._grid.build(points, self._cell)
         wp.launch(self._list_pairs, self._dim, device=dev, record_tape=False,
-                  inputs=[self._n, self._grid.id, self._model.pinned, self._reach, points, src.x],
+                  inputs=[self._n, self._grid.id, self._model.pinned, self._reach, *self._model_inputs, points, src.x],
                   outputs=[lists.pairs, lists.found, self._most_found])
         wp.launch(self._push, self._dim, device=dev,
                   inputs=[self._thickness, self._inv_substeps, lists.pairs, lists.found, src.x, src.v],

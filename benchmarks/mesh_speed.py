@@ -1,0 +1,94 @@
+"""The mesh cloth's step against the grid's, at the same number of masses, in one run.
+
+Run from the repository root: ``python -m benchmarks.mesh_speed [--frames 30] [--cuda-points 1024]``.
+
+Each case is a grid scene stepped twice: by the grid path (the stencil's passes) and by the mesh path on
+``cloth_mesh_from_grid(build_grid(scene))`` (the same springs, masses and pins as a general mesh: a gather over each
+vertex's springs, kernels/mesh_step.py), both through :class:`warpcloth.Simulator` replaying captured frames
+(float32). The ratio is mesh over grid; the targets are at most 1.5 on the CPU at 50 x 50 and at most 2 on CUDA at
+1024 x 1024.
+
+- CPU: the five shipped scenes at 50 x 50, with their self-collision and without it. Times are CPU time of the
+  simulating thread (``time.thread_time``: Warp's CPU kernels run in the calling thread), so that other processes
+  on a shared machine do not count; each frame is timed on its own and the median reported.
+- CUDA (where present): the flat cloth of benchmarks/gpu_speed.py (the plane scene, ks scaled to keep the substep
+  stable, benchmarks/common.py) at ``--cuda-points`` squared, without and with self-collision; wall time of
+  whole frames after a warm-up frame, synchronised.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+
+import numpy as np
+import warp as wp
+
+from warpcloth import Simulator
+from warpcloth.cloth_mesh import cloth_mesh_from_grid
+from warpcloth.model import build_grid
+
+from .common import cpu_name, gpu_name, grid_scene, shipped_scene
+from .cpu_speed import frame_ms
+from .gpu_speed import time_simulator
+
+SCENES = ("pinned2", "pinned4", "plane", "selfCollision", "sphere")
+CPU_TARGET, CUDA_TARGET = 1.5, 2.0
+
+
+def cpu_frame_ms(sim: Simulator, frames: int) -> float:
+    """Median thread CPU time of a frame after a warm-up frame, ms per substep (benchmarks/cpu_speed.py)."""
+    sim.advance_frame()
+    ms = float(np.median(frame_ms(sim, frames)))
+    if not np.isfinite(sim.state.x.numpy()).all():
+        raise RuntimeError(f"{sim.scene.source}: the benchmark state diverged")
+    return ms
+
+
+def pair(scene, device: str, timer) -> tuple[float, float]:
+    """(grid, mesh) ms per substep of ``scene`` on ``device``."""
+    grid = timer(Simulator(scene, device=device, graph=True))
+    mesh = timer(Simulator(scene, device=device, graph=True, mesh=cloth_mesh_from_grid(build_grid(scene))))
+    return grid, mesh
+
+
+def print_row(label: str, grid: float, mesh: float, target: float) -> None:
+    ratio = mesh / grid
+    verdict = "within" if ratio <= target else "beyond"
+    print(f"| {label} | {grid:.4f} | {mesh:.4f} | {ratio:.2f} ({verdict} {target}) |")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=30, help="timed frames per CPU case (default 30)")
+    parser.add_argument("--cuda-points", type=int, default=1024, help="CUDA cloth points along each side")
+    args = parser.parse_args(argv)
+    wp.init()
+    print(f"CPU: {cpu_name()} ({platform.machine()}), warp {wp.__version__}, float32, graph replay")
+    print("\n| CPU, 50 x 50 | grid (ms/substep) | mesh (ms/substep) | mesh / grid |\n| --- | --- | --- | --- |")
+
+    def timer(sim: Simulator) -> float:
+        return cpu_frame_ms(sim, args.frames)
+
+    for self_collision in (False, True):
+        for name in SCENES:
+            scene = shipped_scene(name).with_simulation(self_collision=self_collision)
+            label = f"{name}, {'with' if self_collision else 'no'} self-collision"
+            print_row(label, *pair(scene, "cpu", timer), CPU_TARGET)
+    if wp.get_cuda_device_count() == 0:
+        print("\nno CUDA device: CUDA rows skipped")
+        return 0
+    device = "cuda:0"
+    n = args.cuda_points
+    print(f"\nGPU: {gpu_name()}, float32, CUDA graphs")
+    print(f"\n| CUDA, {n} x {n} | grid (ms/substep) | mesh (ms/substep) | mesh / grid |\n| --- | --- | --- | --- |")
+    frames = max(2, min(60, int(3e7 / (n * n * 30))))
+    for self_collision in (False, True):
+        scene = grid_scene(shipped_scene("plane"), n, self_collision)
+        grid, mesh = pair(scene, device, lambda sim: 1e3 * time_simulator(sim, frames))
+        print_row(f"flat cloth, {'with' if self_collision else 'no'} self-collision", grid, mesh, CUDA_TARGET)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

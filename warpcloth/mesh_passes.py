@@ -1,0 +1,172 @@
+"""The passes of a step over a mesh cloth (kernels/mesh_step.py): its adjacency on the device, and their launches.
+
+The grid's passes (warpcloth/grid_passes.py) find a mass's springs by the stencil; a mesh's vertex finds them in
+its adjacency (:class:`MeshAdjacency`), built once from the :class:`~warpcloth.cloth_mesh.ClothMesh`'s spring
+list. The step is the grid's: a Verlet pass and a Provot pass, with the colliders in the Verlet pass where no
+self-collision comes between, and then both run as one stage (:meth:`MeshPasses.run_fused`) in which the Provot pass
+corrects v in place; with self-collision each stage writes a whole state; in the differentiable solver each stage
+is its own launch writing new arrays, for the tape.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .cloth_mesh import ClothMesh
+from .kernels.launch import CachedLaunch, PlainLaunch
+from .kernels.mesh_step import mesh_provot_kernel, mesh_verlet_kernel
+
+__all__ = ["DeviceAdjacency", "MeshAdjacency", "MeshPasses", "mass_weights", "mesh_adjacency", "upload_adjacency"]
+
+# Entry classes of a vertex's adjacency, in the order a range holds them (kernels/mesh_step.py).
+PULLING, BENDING, PASSIVE = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class MeshAdjacency:
+    """Each vertex's incident springs (CSR), as NumPy arrays; every spring appears once from each end.
+
+    Attributes:
+        ranges: (N, 4) int32 ``(begin, bending, passive, end)``: vertex i's entries are ``begin..end``; of them
+            ``begin..bending`` pull with ks, ``bending..passive`` with the bending scale times ks, ``passive..end``
+            are of a disabled kind (Provot alone constrains them).
+        other: (E,) int32 the spring's other end (E = twice the springs).
+        spring: (E,) int64 the spring's index in the mesh's list.
+        sign: (E,) int8 +1 where the vertex is the spring's first end (``spring_a``), -1 where it is its second.
+        rest: (E,) float64 the spring's rest length, scene units.
+    """
+
+    ranges: np.ndarray
+    other: np.ndarray
+    spring: np.ndarray
+    sign: np.ndarray
+    rest: np.ndarray
+
+    @property
+    def max_degree(self) -> int:
+        """The most entries any vertex has (the unrolled loops' length in the differentiable kernels)."""
+        counts = self.ranges[:, 3] - self.ranges[:, 0]
+        return int(counts.max()) if counts.size else 0
+
+
+def mesh_adjacency(mesh: ClothMesh, structural: bool, shearing: bool, bending: bool) -> MeshAdjacency:
+    """The per-vertex adjacency of ``mesh`` for the enabled spring kinds (the others are ``passive``).
+
+    Within a vertex's class the entries keep the spring list's order (first ends before second ends of one spring
+    never meet: a spring joins two vertices), so the adjacency, and with it every sum, is fixed by the mesh.
+    """
+    n, m = mesh.num_points, mesh.num_springs
+    a = np.asarray(mesh.spring_a, dtype=np.int64)
+    b = np.asarray(mesh.spring_b, dtype=np.int64)
+    kind = np.asarray(mesh.spring_kind, dtype=np.int64)
+    pulls = np.array([structural, shearing, bending])[kind]
+    spring_class = np.where(~pulls, PASSIVE, np.where(kind == 2, BENDING, PULLING))
+    vertex = np.concatenate([a, b])
+    other = np.concatenate([b, a])
+    spring = np.concatenate([np.arange(m), np.arange(m)])
+    sign = np.concatenate([np.ones(m, np.int8), -np.ones(m, np.int8)])
+    entry_class = np.concatenate([spring_class, spring_class])
+    order = np.lexsort((spring, entry_class, vertex))
+    vertex, other, spring, sign, entry_class = (v[order] for v in (vertex, other, spring, sign, entry_class))
+    # Where each (vertex, class) starts: ranges[i, c] = entries before class c of vertex i.
+    counts = np.zeros((n, 3), dtype=np.int64)
+    np.add.at(counts, (vertex, entry_class), 1)
+    starts = np.concatenate([[0], np.cumsum(counts.sum(axis=1))])[:-1]
+    ranges = np.stack([starts, starts + counts[:, 0], starts + counts[:, 0] + counts[:, 1],
+                       starts + counts.sum(axis=1)], axis=1)
+    if len(other) >= 2**31:
+        raise ValueError(f"a mesh of {m} springs has more adjacency entries than int32 indices reach")
+    rest = np.asarray(mesh.rest_length, dtype=np.float64)[spring]
+    return MeshAdjacency(ranges=ranges.astype(np.int32), other=other.astype(np.int32), spring=spring,
+                         sign=sign, rest=rest)
+
+
+@dataclass(frozen=True)
+class DeviceAdjacency:
+    """A :class:`MeshAdjacency` on the device, what the kernels read.
+
+    Attributes:
+        ranges: (N,) vec4i; other: (E,) int32; rest: (E,) of the solver's float type, scene units.
+    """
+
+    ranges: wp.array
+    other: wp.array
+    rest: wp.array
+
+
+def upload_adjacency(adjacency: MeshAdjacency, dtype) -> DeviceAdjacency:
+    """The adjacency's arrays on the current device (``wp.ScopedDevice``), rest lengths as ``dtype``."""
+    return DeviceAdjacency(ranges=wp.array(adjacency.ranges, dtype=wp.vec4i),
+                           other=wp.array(adjacency.other, dtype=wp.int32),
+                           rest=wp.array(adjacency.rest, dtype=dtype))
+
+
+def mass_weights(mass: np.ndarray) -> tuple[float, np.ndarray | None]:
+    """``(mean, weights)``: the vertices' mean mass (kg) and each one's mass over it, or ``None`` when all are
+    equal, so that a uniform mesh's vertex mass is the mean itself, bit for bit (the grid's mass per point)."""
+    mass = np.asarray(mass, dtype=np.float64)
+    if np.all(mass == mass[0]):
+        return float(mass[0]), None
+    mean = float(mass.mean())
+    return mean, mass / mean
+
+
+class MeshPasses:
+    """The Verlet pass and the Provot pass over a mesh cloth, or both as one fused stage.
+
+    Args:
+        model: the solver's :class:`~warpcloth.solver.DeviceModel` of a mesh cloth (its ``adjacency`` uploaded).
+        collide: resolve the plane and the sphere in the Verlet pass (where no self-collision comes between), and
+            run both passes as one stage (:meth:`run_fused`).
+        differentiable: the kernels the tape can differentiate (unrolled loops, an adjoint), else the forward ones.
+    """
+
+    def __init__(self, model, *, collide: bool, differentiable: bool = False):
+        s, dtype, dev = model.scene, model.dtype, model.device
+        adj = model.adjacency
+        self.model = model
+        self.fused = collide
+        self.n = model.num_points
+        dim = model.copies * self.n
+        unroll = adj.max_degree if differentiable else 0
+        batched = model.copies > 1
+        # The tape records only plain launches; the forward step replays recorded ones (kernels/launch.py).
+        launch = PlainLaunch if differentiable else CachedLaunch
+        self._verlet = launch(
+            mesh_verlet_kernel(dtype, has_pins=model.has_pins, uniform_mass=model.mass_weight is None,
+                               plane=collide and s.plane is not None, sphere=collide and s.sphere is not None,
+                               batched=batched, unroll=unroll), dim, dev)
+        # The Provot pass keeps the sphere's inside empty (kernels/collide.py sphere_hold_func), as the grid's does.
+        holds = {"has_pins": model.has_pins, "sphere": s.sphere is not None, "batched": batched}
+        self._provot = launch(mesh_provot_kernel(dtype, unroll=unroll, **holds), dim, dev)
+        self._provot_in_place = launch(mesh_provot_kernel(dtype, v_in_place=True, **holds), dim, dev)
+        self._dt = dtype(s.simulation.dt)
+        # A uniform mesh's kernels read no weights; they still take an array argument.
+        self._weights = model.mass_weight if model.mass_weight is not None else wp.empty(1, dtype=dtype, device=dev)
+        if self.fused:
+            self._new_x = wp.empty(dim, dtype=model.vec3, device=dev)
+
+    def _verlet_arguments(self, mat) -> tuple:
+        m, a = self.model, self.model.adjacency_arrays
+        return (self.n, a.ranges, a.other, a.rest, self._weights, m.pinned, m.gravity, self._dt, m.colliders, mat.ks,
+                mat.damping, mat.mass, mat.plane_friction, mat.sphere_friction)
+
+    def _provot_arguments(self) -> tuple:
+        m, a = self.model, self.model.adjacency_arrays
+        return self.n, a.ranges, a.other, a.rest, m.pinned, m.colliders
+
+    def run_verlet(self, mat, last, src, dst) -> None:
+        self._verlet(*self._verlet_arguments(mat), src.x, src.v, dst.x, dst.v)
+
+    def run_provot(self, mat, last, src, dst) -> None:
+        self._provot(*self._provot_arguments(), src.x, src.v, dst.x, dst.v)
+
+    def run_fused(self, mat, last, src, dst) -> None:
+        """Both passes: the Verlet pass writes its positions to a buffer of its own and v to ``dst``, which the
+        Provot pass then corrects in place. ``dst`` may be ``src``: each thread reads the v it writes, and the Provot
+        pass reads only the new positions."""
+        self._verlet(*self._verlet_arguments(mat), src.x, src.v, self._new_x, dst.v)
+        self._provot_in_place(*self._provot_arguments(), self._new_x, dst.v, dst.x, dst.v)
