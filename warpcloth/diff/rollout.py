@@ -29,6 +29,7 @@ from ..scene import Scene
 from ..solver import Solver, State
 from ..stability import DivergenceError, check_precision
 from .loss import Target
+from .segment_graph import SegmentGraphs
 
 __all__ = ["MATERIAL_FIELDS", "Evaluation", "Rollout"]
 
@@ -81,6 +82,9 @@ class Rollout:
             grows without bound (repeated contact with the plane, see warpcloth/diff/check.py).
         mesh: differentiate this mesh cloth (:class:`~warpcloth.cloth_mesh.ClothMesh`) in place of the scene's grid
             (see :class:`~warpcloth.solver.Solver`).
+        graph: on CUDA, replay each segment's taped forward and backward (and the checkpoint and forward-only
+            passes) as CUDA graphs from its third evaluation on (warpcloth/diff/segment_graph.py); ``None``: on
+            CUDA wherever the scene has no self-collision, whose pair lists are checked on the host.
 
     Raises:
         PrecisionError: float32 cannot represent the scene's motion at its substep count.
@@ -96,6 +100,7 @@ class Rollout:
         memory_budget: int = DEFAULT_MEMORY_BUDGET,
         truncate: int | None = None,
         mesh: ClothMesh | None = None,
+        graph: bool | None = None,
     ):
         wp.init()
         if truncate is not None and truncate < 1:
@@ -124,6 +129,10 @@ class Rollout:
         self._adjoint = self.solver.new_state()  # adjoint of a segment's start, sent to the segment before it
         self._state = self.solver.new_state()  # the forward pass steps this one in place
         self._target_cache: tuple[Target | None, dict[int, wp.array]] = (None, {})
+        if graph and self.pairs is not None:
+            raise ValueError(f"{scene.source}: graph=True: the self-collision's pair lists are checked on the host "
+                             "between substeps, which a CUDA graph cannot do; use graph=None or False")
+        self.graphs = SegmentGraphs(self.device, self.pairs is None if graph is None else graph)
 
     # --- memory -----------------------------------------------------------------------------------------------
 
@@ -228,12 +237,16 @@ class Rollout:
             while len(self._checkpoints) < len(starts):
                 self._checkpoints.append(solver.new_state())
             state = self._state
-            self._copy(state, self._initial)
-            for k, start in enumerate(starts):
-                self._copy(self._checkpoints[k], state)
-                if k + 1 < len(starts):
-                    for _ in range(seg):
-                        solver.step(self.material, state, state)
+
+            def checkpoints() -> None:
+                self._copy(state, self._initial)
+                for k in range(len(starts)):
+                    self._copy(self._checkpoints[k], state)
+                    if k + 1 < len(starts):
+                        for _ in range(seg):
+                            solver.step(self.material, state, state)
+
+            self.graphs.run(("checkpoints", total, seg), checkpoints)
             self._check(state, starts[-1])
             out.forward_s = time.perf_counter() - t
 
@@ -242,38 +255,51 @@ class Rollout:
             start, stop = starts[k], min(total, starts[k] + seg)
             length = stop - start
             chain = self._chain
+            source = self._initial if k == 0 or len(starts) == 1 else self._state if truncated else self._checkpoints[k]
+
+            def taped_forward(k=k, start=start, length=length, source=source) -> None:
+                if self.graphs.enabled:  # a replay clears what the last one left (tape.reset() runs outside it)
+                    tape.zero()
+                self._copy(chain[0], source)
+                self._segment_loss.zero_()
+                with tape:
+                    for i in range(length):
+                        solver.step(self.material, chain[i], chain[i + 1], self._scratch[i])
+                        frame_target = loss_at.get(start + i + 1)
+                        if frame_target is not None:
+                            wp.launch(self._loss_kernel, len(chain[i + 1].x), device=self.device,
+                                      inputs=[weight, frame_target, chain[i + 1].x], outputs=[self._segment_loss])
+
+            def backward(k=k, length=length) -> None:
+                if k + 1 < len(starts) and not truncated:  # what the later segments send back
+                    chain[length].x.grad.assign(self._adjoint.x)
+                    chain[length].v.grad.assign(self._adjoint.v)
+                tape.backward(grads={self._segment_loss: self._seed})
+                if k > 0 and not truncated:
+                    wp.copy(self._adjoint.x, chain[0].x.grad)
+                    wp.copy(self._adjoint.v, chain[0].v.grad)
+
             t = time.perf_counter()
-            if k == 0 or len(starts) == 1:
-                self._copy(chain[0], self._initial)
+            if self.graphs.enabled:  # forward and backward as one graph: their time is counted as taped
+                self.graphs.run(("segment", total, seg, k), lambda f=taped_forward, b=backward: (f(), b()))
             else:
-                self._copy(chain[0], self._state if truncated else self._checkpoints[k])
-            self._segment_loss.zero_()
-            with tape:
-                for i in range(length):
-                    solver.step(self.material, chain[i], chain[i + 1], self._scratch[i])
-                    frame_target = loss_at.get(start + i + 1)
-                    if frame_target is not None:
-                        wp.launch(self._loss_kernel, len(chain[i + 1].x), device=self.device,
-                                  inputs=[weight, frame_target, chain[i + 1].x], outputs=[self._segment_loss])
-            if self.pairs is not None and self.pairs.overflowed:
-                raise _PairsOverflow()
+                taped_forward()
+                if self.pairs is not None and self.pairs.overflowed:
+                    raise _PairsOverflow()
+                out.taped_s += time.perf_counter() - t
+                t = time.perf_counter()
+                backward()
             if len(starts) == 1 or truncated:
                 self._check(chain[length], stop)
             if truncated:
                 self._copy(self._state, chain[length])
             out.loss += self._segment_loss.numpy()
-            out.taped_s += time.perf_counter() - t
-            t = time.perf_counter()
-            if k + 1 < len(starts) and not truncated:  # what the later segments send back
-                chain[length].x.grad.assign(self._adjoint.x)
-                chain[length].v.grad.assign(self._adjoint.v)
-            tape.backward(grads={self._segment_loss: self._seed})
-            if k > 0 and not truncated:
-                wp.copy(self._adjoint.x, chain[0].x.grad)
-                wp.copy(self._adjoint.v, chain[0].v.grad)
             for name in MATERIAL_FIELDS:
                 out.grad[name] += getattr(self.material, name).grad.numpy()
-            out.backward_s += time.perf_counter() - t
+            if self.graphs.enabled:
+                out.taped_s += time.perf_counter() - t
+            else:
+                out.backward_s += time.perf_counter() - t
             tape.reset()
         if not np.isfinite(out.loss).all():
             raise DivergenceError(f"{self.scene.source}: the loss is not finite", frames)
@@ -283,14 +309,18 @@ class Rollout:
         # No gradient wanted: one pass in place, without the tape.
         t = time.perf_counter()
         state = self._state
-        self._copy(state, self._initial)
-        self._segment_loss.zero_()
-        for step in range(1, out.steps + 1):
-            self.solver.step(self.material, state, state)
-            frame_target = loss_at.get(step)
-            if frame_target is not None:
-                wp.launch(self._loss_kernel, len(state.x), device=self.device,
-                          inputs=[weight, frame_target, state.x], outputs=[self._segment_loss])
+
+        def forward() -> None:
+            self._copy(state, self._initial)
+            self._segment_loss.zero_()
+            for step in range(1, out.steps + 1):
+                self.solver.step(self.material, state, state)
+                frame_target = loss_at.get(step)
+                if frame_target is not None:
+                    wp.launch(self._loss_kernel, len(state.x), device=self.device,
+                              inputs=[weight, frame_target, state.x], outputs=[self._segment_loss])
+
+        self.graphs.run(("forward", out.steps), forward)
         self._check(state, out.steps)
         out.loss = self._segment_loss.numpy().copy()
         out.segment = 0
@@ -310,6 +340,7 @@ class Rollout:
         if cached is not target:
             arrays = {}
             self._target_cache = (target, arrays)
+            self.graphs.clear()  # they read the old target's frames
         if frame not in arrays:
             arrays[frame] = wp.array(target.positions[frame], dtype=self.solver.vec3, device=self.device)
         return arrays[frame]
