@@ -592,10 +592,9 @@ def check_cloth_mesh(mesh: PolygonMesh) -> None:
 
 def _check_areas(mesh: PolygonMesh, where: str) -> None:
     tris, tri_face = fan_triangles(mesh.face_counts, mesh.face_indices)
-    p = mesh.points
-    longest = np.max([np.linalg.norm(p[tris[:, a]] - p[tris[:, b]], axis=1) for a, b in ((0, 1), (1, 2), (2, 0))],
-                     axis=0)
-    flat = np.nonzero(_triangle_areas(p, tris) <= DEGENERATE_AREA * longest**2)[0]
+    a, b, c = (mesh.points[tris[:, k]] for k in range(3))
+    longest2 = np.max([np.einsum("ij,ij->i", e, e) for e in (b - a, c - b, a - c)], axis=0)
+    flat = np.nonzero(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1) <= DEGENERATE_AREA * longest2)[0]
     if len(flat):
         t = int(flat[0])
         k = int(tri_face[t])
@@ -606,27 +605,29 @@ def _check_areas(mesh: PolygonMesh, where: str) -> None:
 
 def _check_duplicates(mesh: PolygonMesh, where: str) -> None:
     """Finds two vertices within the tolerance: cells of twice the tolerance, on each of the 8 grids shifted by
-    half a cell along each axis, hold any two points closer than the tolerance together in at least one of them."""
+    half a cell along each axis, hold any two points closer than the tolerance together in at least one of them.
+    Sorting each grid's cells brings a cell's points together; only cells of two or more are looked into."""
     p = mesh.points
     extent = p.max(axis=0) - p.min(axis=0)
     tol = DUPLICATE_TOLERANCE * float(np.linalg.norm(extent))
     if tol == 0.0:
         raise MeshError(f"{where}: all {mesh.num_points} vertices are at one point")
-    cell = 2.0 * tol
-    base = (p - p.min(axis=0)) / cell
+    base = (p - p.min(axis=0)) / (2.0 * tol)
+    found = []
     for shift in np.ndindex(2, 2, 2):
-        keys = np.floor(base + 0.5 * np.asarray(shift)).astype(np.int64)
-        _, inverse, sizes = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-        for group in np.nonzero(sizes > 1)[0]:
-            members = np.nonzero(inverse.ravel() == group)[0]
-            for x, i in enumerate(members):
-                for j in members[x + 1:]:
-                    d = float(np.linalg.norm(p[i] - p[j]))
-                    if d <= tol:
-                        raise MeshError(f"{where}: {mesh.vertex_name(int(i))} and {mesh.vertex_name(int(j))} are at "
-                                        f"the same position {p[i].tolist()} (distance {d:.3g}, within {tol:.3g}): "
-                                        "a seam left unwelded; merge the vertices by distance so that the faces "
-                                        "on both sides share them")
+        cells = np.floor(base + 0.5 * np.asarray(shift)).astype(np.int64)
+        order = np.lexsort(cells.T[::-1])
+        ordered = cells[order]
+        shared = np.nonzero((ordered[1:] == ordered[:-1]).all(axis=1))[0]
+        for run in np.split(shared, np.nonzero(np.diff(shared) > 1)[0] + 1) if len(shared) else []:
+            members = sorted(order[run[0]:run[-1] + 2].tolist())
+            found += [(i, j) for x, i in enumerate(members) for j in members[x + 1:]
+                      if np.linalg.norm(p[i] - p[j]) <= tol]
+    if found:
+        i, j = min(found)
+        raise MeshError(f"{where}: {mesh.vertex_name(i)} and {mesh.vertex_name(j)} are at the same position "
+                        f"{p[i].tolist()} (distance {np.linalg.norm(p[i] - p[j]):.3g}, within {tol:.3g}): a seam "
+                        "left unwelded; merge the vertices by distance so that the faces on both sides share them")
 
 
 def edge_faces(mesh: PolygonMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -57,7 +57,7 @@ def build_cloth_mesh(scene: Scene) -> ClothMesh:
     c = scene.cloth
     if not isinstance(c, MeshCloth):
         return cloth_mesh_from_grid(build_grid(scene))
-    return cloth_mesh_from_polygons(c.geometry, density=c.density, mass=c.mass, pinned=c.pinned_vertices)
+    return _cloth_mesh(c.geometry, c.density, c.mass, c.pinned_vertices)  # parse_scene checked the mesh and pins
 
 
 def cloth_mesh_from_polygons(
@@ -75,12 +75,16 @@ def cloth_mesh_from_polygons(
         MeshError: the mesh cannot be a cloth. SceneError: ``mass`` or a pinned index is not valid.
     """
     check_cloth_mesh(mesh)
-    pins = np.zeros(mesh.num_points, dtype=bool)
     for i in pinned:
         if not 0 <= int(i) < mesh.num_points:
             raise SceneError(f"{mesh.where()}: pinned vertex {int(i)} is out of range: the mesh has "
                              f"{mesh.num_points} vertices (0 to {mesh.num_points - 1})")
-        pins[int(i)] = True
+    return _cloth_mesh(mesh, density, mass, pinned)
+
+
+def _cloth_mesh(mesh: PolygonMesh, density: float, mass: str, pinned) -> ClothMesh:
+    pins = np.zeros(mesh.num_points, dtype=bool)
+    pins[np.asarray(pinned, dtype=np.int64)] = True
     a, b, kind = mesh_springs(mesh)
     tris, _ = fan_triangles(mesh.face_counts, mesh.face_indices)
     return ClothMesh(
