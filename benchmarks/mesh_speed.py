@@ -10,7 +10,8 @@ vertex's springs, kernels/mesh_step.py), both through :class:`warpcloth.Simulato
 
 - CPU: the five shipped scenes at 50 x 50, with their self-collision and without it. Times are CPU time of the
   simulating thread (``time.thread_time``: Warp's CPU kernels run in the calling thread), so that other processes
-  on a shared machine do not count; each frame is timed on its own and the median reported.
+  on a shared machine do not count; each frame is timed on its own, the grid's and the mesh's in turn, and the
+  medians reported.
 - CUDA (where present): the flat cloth of benchmarks/gpu_speed.py (the plane scene, ks scaled to keep the substep
   stable, benchmarks/common.py) at ``--cuda-points`` squared, without and with self-collision; wall time of
   whole frames after a warm-up frame, synchronised.
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import time
 
 import numpy as np
 import warp as wp
@@ -29,27 +31,47 @@ from warpcloth.cloth_mesh import cloth_mesh_from_grid
 from warpcloth.model import build_grid
 
 from .common import cpu_name, gpu_name, grid_scene, shipped_scene
-from .cpu_speed import frame_ms
 from .gpu_speed import time_simulator
 
 SCENES = ("pinned2", "pinned4", "plane", "selfCollision", "sphere")
 CPU_TARGET, CUDA_TARGET = 1.5, 2.0
 
 
-def cpu_frame_ms(sim: Simulator, frames: int) -> float:
-    """Median thread CPU time of a frame after a warm-up frame, ms per substep (benchmarks/cpu_speed.py)."""
-    sim.advance_frame()
-    ms = float(np.median(frame_ms(sim, frames)))
-    if not np.isfinite(sim.state.x.numpy()).all():
-        raise RuntimeError(f"{sim.scene.source}: the benchmark state diverged")
-    return ms
+def cpu_pair(scene, frames: int) -> tuple[float, float]:
+    """(grid, mesh) ms per substep on the CPU: the median thread CPU time of a frame, the two simulators' frames
+    taken in turn after a warm-up frame each, so that a change in the machine's load meets both alike."""
+    sims = simulators(scene, "cpu")
+    steps = scene.simulation.simulation_steps
+    times = np.empty((frames, 2))
+    for sim in sims:
+        sim.advance_frame()
+    for k in range(frames):
+        for j, sim in enumerate(sims):
+            t0 = time.thread_time()
+            sim.advance_frame()
+            times[k, j] = (time.thread_time() - t0) * 1e3 / steps
+    check_finite(sims)
+    return tuple(float(t) for t in np.median(times, axis=0))
 
 
-def pair(scene, device: str, timer) -> tuple[float, float]:
-    """(grid, mesh) ms per substep of ``scene`` on ``device``."""
-    grid = timer(Simulator(scene, device=device, graph=True))
-    mesh = timer(Simulator(scene, device=device, graph=True, mesh=cloth_mesh_from_grid(build_grid(scene))))
-    return grid, mesh
+def cuda_pair(scene, frames: int) -> tuple[float, float]:
+    """(grid, mesh) ms per substep on CUDA: wall time of whole frames (benchmarks/gpu_speed.py)."""
+    sims = simulators(scene, "cuda:0")
+    times = [1e3 * time_simulator(sim, frames) for sim in sims]
+    check_finite(sims)
+    return times[0], times[1]
+
+
+def simulators(scene, device: str) -> list[Simulator]:
+    """The grid's simulator of ``scene`` and the mesh's, of the same grid as a mesh."""
+    return [Simulator(scene, device=device, graph=True),
+            Simulator(scene, device=device, graph=True, mesh=cloth_mesh_from_grid(build_grid(scene)))]
+
+
+def check_finite(sims) -> None:
+    for sim in sims:
+        if not np.isfinite(sim.state.x.numpy()).all():
+            raise RuntimeError(f"{sim.scene.source}: the benchmark state diverged")
 
 
 def print_row(label: str, grid: float, mesh: float, target: float) -> None:
@@ -66,26 +88,21 @@ def main(argv=None) -> int:
     wp.init()
     print(f"CPU: {cpu_name()} ({platform.machine()}), warp {wp.__version__}, float32, graph replay")
     print("\n| CPU, 50 x 50 | grid (ms/substep) | mesh (ms/substep) | mesh / grid |\n| --- | --- | --- | --- |")
-
-    def timer(sim: Simulator) -> float:
-        return cpu_frame_ms(sim, args.frames)
-
     for self_collision in (False, True):
         for name in SCENES:
             scene = shipped_scene(name).with_simulation(self_collision=self_collision)
             label = f"{name}, {'with' if self_collision else 'no'} self-collision"
-            print_row(label, *pair(scene, "cpu", timer), CPU_TARGET)
+            print_row(label, *cpu_pair(scene, args.frames), CPU_TARGET)
     if wp.get_cuda_device_count() == 0:
         print("\nno CUDA device: CUDA rows skipped")
         return 0
-    device = "cuda:0"
     n = args.cuda_points
     print(f"\nGPU: {gpu_name()}, float32, CUDA graphs")
     print(f"\n| CUDA, {n} x {n} | grid (ms/substep) | mesh (ms/substep) | mesh / grid |\n| --- | --- | --- | --- |")
     frames = max(2, min(60, int(3e7 / (n * n * 30))))
     for self_collision in (False, True):
         scene = grid_scene(shipped_scene("plane"), n, self_collision)
-        grid, mesh = pair(scene, device, lambda sim: 1e3 * time_simulator(sim, frames))
+        grid, mesh = cuda_pair(scene, frames)
         print_row(f"flat cloth, {'with' if self_collision else 'no'} self-collision", grid, mesh, CUDA_TARGET)
     return 0
 

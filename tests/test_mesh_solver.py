@@ -25,6 +25,7 @@ from warpcloth.diff.rollout import Rollout
 from warpcloth.mesh_passes import mesh_adjacency
 from warpcloth.mesh_self_collision import excluded_pairs
 from warpcloth.model import build_grid
+from warpcloth.options import SolverOptions
 from warpcloth.scene import Scene
 from warpcloth.simulator import Simulator
 from warpcloth.solver import Solver
@@ -183,6 +184,32 @@ def test_adjacency_lists_every_spring_from_both_ends():
     in_bending = (position >= (bending - begin)[vertex]) & (position < (passive - begin)[vertex])
     assert (kind[in_bending] == 2).all() and (kind[position >= (passive - begin)[vertex]] == 1).all()
     assert adj.max_degree == int((end - begin).max()) and (end - begin).min() < adj.max_degree
+
+
+def test_mesh_layouts_agree_bit_for_bit(device):
+    # The CPU's forward form (each spring once, one thread a copy), the gather passes (CUDA's) and the
+    # differentiable solver's unrolled kernels make the same sums in the same order: the same states, bit for bit,
+    # on a general mesh with pins, per-vertex masses and two copies of different materials.
+    scene = scene_of("sphere").with_simulation(self_collision=False)
+    mesh = irregular_mesh(scene)
+    pinned = np.zeros(mesh.num_points, dtype=bool)
+    pinned[[0, 5, 77]] = True
+    mesh = dataclasses.replace(mesh, pinned=pinned)
+    x, x_last = perturbed_start(scene)
+    x[pinned] = mesh.rest_positions[pinned]
+    x_last[pinned] = x[pinned]
+    out = []
+    for layout in ({}, {"options": SolverOptions(grid_passes=True)}, {"differentiable": True}):
+        solver = Solver(scene, device=device, precision="float64", copies=2, mesh=mesh, **layout)
+        mat = solver.material(ks=[5000.0, 8000.0], damping=[0.002, 0.01], mass=[0.06, 0.09],
+                              sphere_friction=[0.3, 0.7])
+        state = state_of(solver, np.tile(x, (2, 1)), np.tile(x - x_last, (2, 1)))
+        for _ in range(20):
+            solver.step(mat, state, state)
+        out.append(state.x.numpy())
+    assert np.abs(out[0] - np.tile(x, (2, 1))).max() > 1e-3
+    np.testing.assert_array_equal(out[1], out[0])
+    np.testing.assert_array_equal(out[2], out[0])
 
 
 @pytest.mark.parametrize("differentiable", [False, True], ids=["forward", "differentiable"])

@@ -17,6 +17,7 @@ import warp as wp
 
 from .cloth_mesh import ClothMesh
 from .kernels.launch import CachedLaunch, PlainLaunch
+from .kernels.mesh_springs import spring_verlet_kernel
 from .kernels.mesh_step import mesh_provot_kernel, mesh_verlet_kernel
 
 __all__ = ["DeviceAdjacency", "MeshAdjacency", "MeshPasses", "mass_weights", "mesh_adjacency", "upload_adjacency"]
@@ -29,6 +30,10 @@ PULLING, BENDING, PASSIVE = 0, 1, 2
 class MeshAdjacency:
     """Each vertex's incident springs (CSR), as NumPy arrays; every spring appears once from each end.
 
+    The springs are also listed once each, ordered by class (those that pull with ks, then the bending ones, then
+    the passive ones; within a class in the mesh's order), for the layout that evaluates each spring once and lets
+    each vertex gather the results (kernels/mesh_springs.py).
+
     Attributes:
         ranges: (N, 4) int32 ``(begin, bending, passive, end)``: vertex i's entries are ``begin..end``; of them
             ``begin..bending`` pull with ks, ``bending..passive`` with the bending scale times ks, ``passive..end``
@@ -37,6 +42,10 @@ class MeshAdjacency:
         spring: (E,) int64 the spring's index in the mesh's list.
         sign: (E,) int8 +1 where the vertex is the spring's first end (``spring_a``), -1 where it is its second.
         rest: (E,) float64 the spring's rest length, scene units.
+        entry_spring: (E,) int32 the spring's index ``s`` in the class order where the vertex is its first end, and
+            ``-1 - s`` where it is its second.
+        order: (M,) int64 the mesh's spring at each place of the class order; ``bending_start``, ``passive_start``:
+            where the bending and the passive springs begin in it.
     """
 
     ranges: np.ndarray
@@ -44,6 +53,10 @@ class MeshAdjacency:
     spring: np.ndarray
     sign: np.ndarray
     rest: np.ndarray
+    entry_spring: np.ndarray
+    order: np.ndarray
+    bending_start: int
+    passive_start: int
 
     @property
     def max_degree(self) -> int:
@@ -59,29 +72,35 @@ def mesh_adjacency(mesh: ClothMesh, structural: bool, shearing: bool, bending: b
     never meet: a spring joins two vertices), so the adjacency, and with it every sum, is fixed by the mesh.
     """
     n, m = mesh.num_points, mesh.num_springs
+    if 2 * m >= 2**31:
+        raise ValueError(f"a mesh of {m} springs has more adjacency entries than int32 indices reach")
     a = np.asarray(mesh.spring_a, dtype=np.int64)
     b = np.asarray(mesh.spring_b, dtype=np.int64)
     kind = np.asarray(mesh.spring_kind, dtype=np.int64)
     pulls = np.array([structural, shearing, bending])[kind]
     spring_class = np.where(~pulls, PASSIVE, np.where(kind == 2, BENDING, PULLING))
+    order = np.argsort(spring_class, kind="stable")
+    place = np.empty(m, dtype=np.int64)
+    place[order] = np.arange(m)
     vertex = np.concatenate([a, b])
     other = np.concatenate([b, a])
     spring = np.concatenate([np.arange(m), np.arange(m)])
     sign = np.concatenate([np.ones(m, np.int8), -np.ones(m, np.int8)])
     entry_class = np.concatenate([spring_class, spring_class])
-    order = np.lexsort((spring, entry_class, vertex))
-    vertex, other, spring, sign, entry_class = (v[order] for v in (vertex, other, spring, sign, entry_class))
+    entries = np.lexsort((spring, entry_class, vertex))
+    vertex, other, spring, sign, entry_class = (v[entries] for v in (vertex, other, spring, sign, entry_class))
     # Where each (vertex, class) starts: ranges[i, c] = entries before class c of vertex i.
     counts = np.zeros((n, 3), dtype=np.int64)
     np.add.at(counts, (vertex, entry_class), 1)
     starts = np.concatenate([[0], np.cumsum(counts.sum(axis=1))])[:-1]
     ranges = np.stack([starts, starts + counts[:, 0], starts + counts[:, 0] + counts[:, 1],
                        starts + counts.sum(axis=1)], axis=1)
-    if len(other) >= 2**31:
-        raise ValueError(f"a mesh of {m} springs has more adjacency entries than int32 indices reach")
     rest = np.asarray(mesh.rest_length, dtype=np.float64)[spring]
+    entry_spring = np.where(sign > 0, place[spring], -1 - place[spring])
+    classes = np.bincount(spring_class, minlength=3)
     return MeshAdjacency(ranges=ranges.astype(np.int32), other=other.astype(np.int32), spring=spring,
-                         sign=sign, rest=rest)
+                         sign=sign, rest=rest, entry_spring=entry_spring.astype(np.int32), order=order,
+                         bending_start=int(classes[0]), passive_start=int(classes[0] + classes[1]))
 
 
 @dataclass(frozen=True)
@@ -89,19 +108,30 @@ class DeviceAdjacency:
     """A :class:`MeshAdjacency` on the device, what the kernels read.
 
     Attributes:
-        ranges: (N,) vec4i; other: (E,) int32; rest: (E,) of the solver's float type, scene units.
+        ranges: (N,) vec4i; other: (E,) int32; rest: (E,) of the solver's float type, scene units;
+            entry_spring: (E,) int32.
+        spring_a, spring_b: (M,) int32 the springs' ends in the class order; spring_rest: (M,) their rest lengths.
     """
 
     ranges: wp.array
     other: wp.array
     rest: wp.array
+    entry_spring: wp.array
+    spring_a: wp.array
+    spring_b: wp.array
+    spring_rest: wp.array
 
 
-def upload_adjacency(adjacency: MeshAdjacency, dtype) -> DeviceAdjacency:
-    """The adjacency's arrays on the current device (``wp.ScopedDevice``), rest lengths as ``dtype``."""
+def upload_adjacency(mesh: ClothMesh, adjacency: MeshAdjacency, dtype) -> DeviceAdjacency:
+    """The adjacency's arrays on the current device (``wp.ScopedDevice``), lengths as ``dtype``."""
+    order = adjacency.order
     return DeviceAdjacency(ranges=wp.array(adjacency.ranges, dtype=wp.vec4i),
                            other=wp.array(adjacency.other, dtype=wp.int32),
-                           rest=wp.array(adjacency.rest, dtype=dtype))
+                           rest=wp.array(adjacency.rest, dtype=dtype),
+                           entry_spring=wp.array(adjacency.entry_spring, dtype=wp.int32),
+                           spring_a=wp.array(np.asarray(mesh.spring_a)[order], dtype=wp.int32),
+                           spring_b=wp.array(np.asarray(mesh.spring_b)[order], dtype=wp.int32),
+                           spring_rest=wp.array(np.asarray(mesh.rest_length)[order], dtype=dtype))
 
 
 def mass_weights(mass: np.ndarray) -> tuple[float, np.ndarray | None]:
@@ -122,51 +152,69 @@ class MeshPasses:
         collide: resolve the plane and the sphere in the Verlet pass (where no self-collision comes between), and
             run both passes as one stage (:meth:`run_fused`).
         differentiable: the kernels the tape can differentiate (unrolled loops, an adjoint), else the forward ones.
+        each_spring_once: the CPU's forward form: the Verlet pass evaluates each spring once and lets the vertices
+            gather the forces (kernels/mesh_springs.py), and one thread walks each copy in both passes, instead of
+            a thread a vertex evaluating its springs (kernels/mesh_step.py; CUDA's). The two agree bit for bit.
     """
 
-    def __init__(self, model, *, collide: bool, differentiable: bool = False):
+    def __init__(self, model, *, collide: bool, differentiable: bool = False, each_spring_once: bool = False):
         s, dtype, dev = model.scene, model.dtype, model.device
         adj = model.adjacency
         self.model = model
         self.fused = collide
+        self.each_spring_once = each_spring_once and not differentiable
         self.n = model.num_points
         dim = model.copies * self.n
-        unroll = adj.max_degree if differentiable else 0
         batched = model.copies > 1
         # The tape records only plain launches; the forward step replays recorded ones (kernels/launch.py).
         launch = PlainLaunch if differentiable else CachedLaunch
-        self._verlet = launch(
-            mesh_verlet_kernel(dtype, has_pins=model.has_pins, uniform_mass=model.mass_weight is None,
-                               plane=collide and s.plane is not None, sphere=collide and s.sphere is not None,
-                               batched=batched, unroll=unroll), dim, dev)
+        verlet = {"has_pins": model.has_pins, "uniform_mass": model.mass_weight is None, "batched": batched,
+                  "plane": collide and s.plane is not None, "sphere": collide and s.sphere is not None}
         # The Provot pass keeps the sphere's inside empty (kernels/collide.py sphere_hold_func), as the grid's does.
         holds = {"has_pins": model.has_pins, "sphere": s.sphere is not None, "batched": batched}
-        self._provot = launch(mesh_provot_kernel(dtype, unroll=unroll, **holds), dim, dev)
-        self._provot_in_place = launch(mesh_provot_kernel(dtype, v_in_place=True, **holds), dim, dev)
+        unroll = adj.max_degree if differentiable else 0
+        if self.each_spring_once:  # one thread a copy (kernels/mesh_springs.py)
+            self.pulling = adj.passive_start
+            del verlet["batched"]
+            self._verlet = launch(spring_verlet_kernel(dtype, **verlet), model.copies, dev)
+            self._force = wp.empty(max(1, model.copies * self.pulling), dtype=model.vec3, device=dev)  # scratch
+        else:
+            self._verlet = launch(mesh_verlet_kernel(dtype, unroll=unroll, **verlet), dim, dev)
+        # On the CPU one thread walks each copy's vertices (kernels/mesh_step.py ``walk``).
+        walk, threads = (True, model.copies) if self.each_spring_once else (False, dim)
+        self._provot = launch(mesh_provot_kernel(dtype, unroll=unroll, walk=walk, **holds), threads, dev)
+        self._provot_in_place = launch(mesh_provot_kernel(dtype, v_in_place=True, walk=walk, **holds), threads, dev)
         self._dt = dtype(s.simulation.dt)
         # A uniform mesh's kernels read no weights; they still take an array argument.
         self._weights = model.mass_weight if model.mass_weight is not None else wp.empty(1, dtype=dtype, device=dev)
         if self.fused:
             self._new_x = wp.empty(dim, dtype=model.vec3, device=dev)
 
-    def _verlet_arguments(self, mat) -> tuple:
+    def _verlet_pass(self, mat, x_in, v_in, x_out, v_out) -> None:
         m, a = self.model, self.model.adjacency_arrays
-        return (self.n, a.ranges, a.other, a.rest, self._weights, m.pinned, m.gravity, self._dt, m.colliders, mat.ks,
-                mat.damping, mat.mass, mat.plane_friction, mat.sphere_friction)
+        step = (m.pinned, m.gravity, self._dt, m.colliders)
+        friction = (mat.plane_friction, mat.sphere_friction)
+        if self.each_spring_once:
+            self._verlet(self.n, self.pulling, m.adjacency.bending_start, a.spring_a, a.spring_b, a.spring_rest,
+                         a.ranges, a.entry_spring, self._weights, *step, mat.ks, mat.damping, mat.mass, *friction,
+                         x_in, v_in, self._force, x_out, v_out)
+        else:
+            self._verlet(self.n, a.ranges, a.other, a.rest, self._weights, *step, mat.ks, mat.damping, mat.mass,
+                         *friction, x_in, v_in, x_out, v_out)
 
-    def _provot_arguments(self) -> tuple:
+    def _provot_pass(self, launch, x_in, v_in, x_out, v_out) -> None:
         m, a = self.model, self.model.adjacency_arrays
-        return self.n, a.ranges, a.other, a.rest, m.pinned, m.colliders
+        launch(self.n, a.ranges, a.other, a.rest, m.pinned, m.colliders, x_in, v_in, x_out, v_out)
 
     def run_verlet(self, mat, last, src, dst) -> None:
-        self._verlet(*self._verlet_arguments(mat), src.x, src.v, dst.x, dst.v)
+        self._verlet_pass(mat, src.x, src.v, dst.x, dst.v)
 
     def run_provot(self, mat, last, src, dst) -> None:
-        self._provot(*self._provot_arguments(), src.x, src.v, dst.x, dst.v)
+        self._provot_pass(self._provot, src.x, src.v, dst.x, dst.v)
 
     def run_fused(self, mat, last, src, dst) -> None:
         """Both passes: the Verlet pass writes its positions to a buffer of its own and v to ``dst``, which the
         Provot pass then corrects in place. ``dst`` may be ``src``: each thread reads the v it writes, and the Provot
         pass reads only the new positions."""
-        self._verlet(*self._verlet_arguments(mat), src.x, src.v, self._new_x, dst.v)
-        self._provot_in_place(*self._provot_arguments(), self._new_x, dst.v, dst.x, dst.v)
+        self._verlet_pass(mat, src.x, src.v, self._new_x, dst.v)
+        self._provot_pass(self._provot_in_place, self._new_x, dst.v, dst.x, dst.v)

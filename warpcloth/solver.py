@@ -153,7 +153,7 @@ def _device_model(scene: Scene, device, dtype, copies: int, mesh: ClothMesh | No
                                rest_length=None, pinned=wp.array(mesh.pinned.astype(np.int32), dtype=wp.int32),
                                has_pins=bool(mesh.pinned.any()), gravity=vec3(*scene.simulation.gravity),
                                colliders=colliders, mesh=mesh, adjacency=adjacency,
-                               adjacency_arrays=upload_adjacency(adjacency, dtype),
+                               adjacency_arrays=upload_adjacency(mesh, adjacency, dtype),
                                mass_weight=None if weights is None else wp.array(weights, dtype=dtype))
         return DeviceModel(scene=scene, grid=grid, device=device, dtype=dtype, vec3=vec3, copies=copies,
                            rest_length=wp.array(grid.rest_length, dtype=dtype),
@@ -379,10 +379,12 @@ class Solver:
         one stage where no self-collision comes between, else a pass a stage; differentiable, a launch a stage."""
         s = self.scene
         colliders = tuple(k for k in ("plane", "sphere") if getattr(s, k) is not None)
+        # Each spring once where the grid would scatter (the CPU by default), else each vertex evaluating its own.
+        once = not (self.device.is_cuda if self.options.grid_passes is None else self.options.grid_passes)
         if not self.differentiable and not s.self_collision_active:
-            mesh = MeshPasses(self.model, collide=True)
+            mesh = MeshPasses(self.model, collide=True, each_spring_once=once)
             return [Pass(("verlet", *colliders, "provot"), mesh.run_fused)]
-        mesh = MeshPasses(self.model, collide=False, differentiable=self.differentiable)
+        mesh = MeshPasses(self.model, collide=False, differentiable=self.differentiable, each_spring_once=once)
         passes = [Pass(("verlet",), mesh.run_verlet)]
         if s.self_collision_active:
             self.self_collision = make_mesh_self_collision_stage(self.model, self.options,
