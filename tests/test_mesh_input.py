@@ -385,6 +385,14 @@ def test_mixed_faces_and_a_polygon_by_hand():
     assert spring_set(a, b, kind) == expected
 
 
+def test_cloth_mesh_pins_and_their_range():
+    points, faces = irregular_triangles(seed=1, n=3)
+    cm = cloth_mesh_from_polygons(mesh_from_faces(points, faces), density=1.0, pinned=[8, 0, 8])
+    assert cm.pinned.nonzero()[0].tolist() == [0, 8]
+    with pytest.raises(SceneError, match="pinned vertex 9 is out of range: the mesh has 9 vertices"):
+        cloth_mesh_from_polygons(mesh_from_faces(points, faces), density=1.0, pinned=[9])
+
+
 def test_springs_order_and_rest_lengths():
     points, faces = irregular_triangles(seed=2)
     mesh = mesh_from_faces(points, faces)
@@ -576,3 +584,97 @@ def test_reading_an_obj_scene_loads_no_usd():
             "print('pxr' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# -- a USD stage as the scene -------------------------------------------------------------------------------------
+
+STAGE = """#usda 1.0
+(
+    upAxis = "{up}"
+    metersPerUnit = {units}
+)
+def Xform "World"
+{{
+    def Mesh "Cloth"
+    {{
+        double3 xformOp:translate = (0, 1, 0)
+        uniform token[] xformOpOrder = ["xformOp:translate"]
+        point3f[] points = [(0, 0, 0), (1, 0, 0), (2, 0, 0), (0, 0, 1), (1, 0, 1), (2, 0, 1)]
+        int[] faceVertexCounts = [4, 4]
+        int[] faceVertexIndices = [0, 3, 4, 1, 1, 4, 5, 2]
+        custom bool warpcloth:cloth = true
+        {cloth}
+    }}
+    def Sphere "Ball"
+    {{
+        double radius = 0.5
+        double3 xformOp:translate = (1, 0.2, 0.5)
+        float3 xformOp:scale = (2, 2, 2)
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:scale"]
+        custom bool warpcloth:collider = true
+        custom double warpcloth:friction = 0.4
+    }}
+    {extra}
+}}
+"""
+CLOTH_ATTRIBUTES = """custom double warpcloth:ks = 5000
+        custom double warpcloth:density = 150
+        custom double warpcloth:damping = 0.2
+        custom double warpcloth:thickness = 0.01
+        custom int[] warpcloth:pinned_vertices = [0, 2]
+        custom bool warpcloth:enable_bending = false
+        custom string warpcloth:mass = "uniform"
+        custom int warpcloth:simulation_steps = 20"""
+
+
+def stage_file(tmp_path, up="Y", units=1.0, cloth=CLOTH_ATTRIBUTES, extra=""):
+    return write(tmp_path / "stage.usda", STAGE.format(up=up, units=units, cloth=cloth, extra=extra))
+
+
+def test_usd_stage_as_a_scene(tmp_path):
+    path = stage_file(tmp_path)
+    scene = load_scene(path)
+    c = scene.cloth
+    assert (c.mesh, c.prim) == (str(path), "/World/Cloth")
+    assert (c.ks, c.density, c.damping, c.thickness, c.mass) == (5000, 150, 0.2, 0.01, "uniform")
+    assert c.pinned_vertices == (0, 2) and not c.enable_bending and c.enable_shearing
+    assert np.allclose(c.geometry.points[:, 1], 1.0)  # the prim's transform applied
+    assert scene.simulation.simulation_steps == 20 and scene.simulation.gravity == (0.0, -9.8, 0.0)
+    assert scene.sphere.origin == (1.0, 0.2, 0.5) and scene.sphere.radius == 1.0 and scene.sphere.friction == 0.4
+    assert build_cloth_mesh(scene).num_points == 6
+    z_up_cm = load_scene(stage_file(tmp_path, up="Z", units=0.01))
+    assert z_up_cm.simulation.gravity == pytest.approx((0.0, 0.0, -980.0))
+
+
+@pytest.mark.parametrize("cloth, message", [
+    (CLOTH_ATTRIBUTES.replace("custom double warpcloth:ks = 5000", ""),
+     "missing attribute 'warpcloth:ks' of /World/Cloth (expected a finite number >= 0"),
+    (CLOTH_ATTRIBUTES.replace("warpcloth:ks = 5000", "warpcloth:ks = -1"),
+     "'warpcloth:ks' of /World/Cloth expected a finite number >= 0"),
+    (CLOTH_ATTRIBUTES + "\n        custom double warpcloth:stiffness = 1",
+     "/World/Cloth: unknown attribute 'warpcloth:stiffness' (expected one of:"),
+    (CLOTH_ATTRIBUTES.replace("[0, 2]", "[0, 6]"),
+     "'warpcloth:pinned_vertices[1]' of /World/Cloth = 6 is out of range: the mesh has 6 vertices"),
+    (CLOTH_ATTRIBUTES.replace('"uniform"', '"x"'),
+     "'warpcloth:mass' of /World/Cloth expected \"area\" or \"uniform\", got \"x\""),
+])
+def test_usd_stage_refusals_name_prim_and_attribute(tmp_path, cloth, message):
+    path = stage_file(tmp_path, cloth=cloth)
+    with pytest.raises(SceneError) as e:
+        load_scene(path)
+    assert str(e.value).startswith(f"{path}: ") and message in str(e.value)
+
+
+def test_usd_stage_marks(tmp_path):
+    path = write(tmp_path / "none.usda", '#usda 1.0\ndef Mesh "M"\n{\n    custom int warpcloth:cloth = 1\n}\n')
+    with pytest.raises(SceneError, match="/M: 'warpcloth:cloth' must be a bool"):
+        load_scene(path)
+    path = write(tmp_path / "none.usda", '#usda 1.0\ndef Xform "M"\n{\n}\n')
+    with pytest.raises(SceneError, match="no prim is marked as the cloth; give the cloth's Mesh the attribute"):
+        load_scene(path)
+    path = write(tmp_path / "cube.usda", '#usda 1.0\ndef Cube "C"\n{\n    custom bool warpcloth:cloth = true\n}\n')
+    with pytest.raises(SceneError, match="/C is marked as the cloth .* but is a Cube, not a Mesh"):
+        load_scene(path)
+    cube = 'def Cube "Box"\n    {\n        custom bool warpcloth:collider = true\n    }'
+    with pytest.raises(SceneError, match="/World/Box is marked as a collider .* but is a Cube; a collider is a Mesh"):
+        load_scene(stage_file(tmp_path, extra=cube))

@@ -278,7 +278,9 @@ def load_scene(scene: str | os.PathLike) -> Scene:
     holds a file named ``sphere``, ``load_scene("sphere")`` reads that file. A shipped scene's ``source`` (used in
     messages) is its name.
 
-    The file must be UTF-8 (a byte-order mark is allowed) JSON with each key once in each object.
+    The file must be UTF-8 (a byte-order mark is allowed) JSON with each key once in each object; or a USD stage
+    (``.usda``, ``.usd``, ``.usdc``, ``.usdz``) whose prims carry warpcloth's attributes
+    (:func:`warpcloth.usd_scene.read_usd_scene`).
 
     Raises:
         SceneError: the file cannot be read, is empty, not UTF-8, not JSON, nested too deeply, repeats a key, or
@@ -287,6 +289,10 @@ def load_scene(scene: str | os.PathLike) -> Scene:
         TypeError: ``scene`` is not a path or a name.
     """
     path = _scene_path(scene)
+    if os.path.splitext(path)[1].lower() in _STAGE_SUFFIXES and os.path.isfile(path):
+        from .usd_scene import read_usd_scene
+
+        return read_usd_scene(path)
     if not os.path.isfile(path) and path in shipped_scenes():
         from importlib.resources import files
 
@@ -305,6 +311,9 @@ def load_scene(scene: str | os.PathLike) -> Scene:
 
         return parse_scene(data, source=path, base_dir=str(files("warpcloth.scenes")))
     return parse_scene(data, source=path)
+
+
+_STAGE_SUFFIXES = (".usda", ".usd", ".usdc", ".usdz")  # a scene given as a USD stage (warpcloth/usd_scene.py)
 
 
 def _scene_path(scene: Any) -> str:
