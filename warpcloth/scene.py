@@ -41,6 +41,7 @@ HORIZONTAL = 0
 VERTICAL = 1
 REFERENCE_DT = 1.0 / 90.0 / 30.0  # CS184's default substep (s): the reference of the "per_second" damping mode
 DAMPING_MODES = ("per_step", "per_second")
+PROVOT_MODES = ("mean", "sequential")
 
 # Ranges every scene value, and the quantities derived from them, must keep. The solver runs in float32 by default:
 # a magnitude within [1e-12, 1e12] keeps a product or quotient of two or three scene numbers (mass per point, ks /
@@ -202,6 +203,10 @@ class SimulationSettings:
     # another material). "per_second": cloth.damping is that percent at CS184's default substep (1/2700 s) and the
     # per-step factor is rescaled so the displacement decays by the same amount per second at any substep count.
     damping_mode: str = "per_step"
+    # "mean": every Provot correction of a substep from one snapshot, each mass moved by the mean of its own (order
+    # independent: parallel, the same on every device). "sequential": CS184's pass, spring by spring in CS184's
+    # order and in place, each correction seeing the earlier ones (CS184's numbers; one thread per cloth copy).
+    provot: str = "mean"
     # The depth (scene units) over which the sphere's and plane's friction ramps in with penetration: 0, CS184's,
     # applies all of it on the step a mass enters (a jump a gradient cannot see); a small depth such as the
     # cloth's thickness makes contact continuous for fits (kernels/collide.py friction_at_func, docs/gradients.md).
@@ -426,6 +431,7 @@ _SIMULATION_KEYS = {
     "seed": "seed",
     "self_collision": "bool",
     "damping_mode": "damping_mode",
+    "provot": "provot_mode",
     "friction_ramp": "nonnegative",
 }
 
@@ -725,6 +731,7 @@ _EXPECTED = {
     "mesh_path": "expected the path of an OBJ or USD file, relative to the scene file's folder",
     "scale": f"expected a number > 0 or a list of 3 numbers > 0, each from {_MAGNITUDES}",
     "frame": f"expected an integer >= 0, at most {MAX_KEYFRAME}",
+    "provot_mode": "expected \"mean\" or \"sequential\"",
 }
 
 
@@ -851,10 +858,13 @@ def _mesh_path(value: Any) -> str:
     return value
 
 
-def _damping_mode(value: Any) -> str:
-    if not isinstance(value, str) or value not in DAMPING_MODES:
-        raise _Refused()
-    return value
+def _choice(choices: tuple[str, ...]) -> Any:
+    def convert(value: Any) -> str:
+        if not isinstance(value, str) or value not in choices:
+            raise _Refused()
+        return value
+
+    return convert
 
 
 _CONVERT = {
@@ -873,7 +883,8 @@ _CONVERT = {
     "scale": _scale,
     "mesh_path": _mesh_path,
     "frame": _integer(0, MAX_KEYFRAME),
-    "damping_mode": _damping_mode,
+    "damping_mode": _choice(DAMPING_MODES),
+    "provot_mode": _choice(PROVOT_MODES),
 }
 
 # How a message shows a value: short whatever its size or depth.

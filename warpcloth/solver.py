@@ -36,6 +36,7 @@ from .model import ClothGrid, build_grid, surface_offset
 from .options import SolverOptions
 from .scene import Scene
 from .self_collision import make_self_collision_stage
+from .sequential import SequentialProvot, SequentialSelfCollision
 
 __all__ = ["PRECISIONS", "DeviceModel", "Material", "Pass", "Solver", "State"]
 
@@ -305,6 +306,8 @@ class Solver:
             integrate(n, m.pinned, mat.damping, mat.mass, m.gravity, dt_step, force, src.x, src.v, dst.x, dst.v)
 
         passes = [Pass(("verlet",), run_verlet)]
+        if s.simulation.provot == "sequential":
+            return passes + self._sequential_passes()
         colliders = [k for k in ("plane", "sphere") if getattr(s, k) is not None]
         if s.self_collision_active:
             # The colliders come right after the self-collision in CS184's step: its pass resolves them too.
@@ -356,7 +359,10 @@ class Solver:
         s, o = self.scene, self.options
         colliders = tuple(k for k in ("plane", "sphere") if getattr(s, k) is not None)
         cuda = self.device.is_cuda  # the CPU runs the row-major exact form: tiles and fast math are CUDA's
-        layout = dict(tile_rows=o.tile_rows if cuda else 0, fast_math=o.fast_math and cuda)
+        layout = {"tile_rows": o.tile_rows if cuda else 0, "fast_math": o.fast_math and cuda}
+        if s.simulation.provot == "sequential":
+            grid = GridPasses(self.model, collide=False, **layout)
+            return [Pass(("verlet",), grid.run_verlet), *self._sequential_passes()]
         if not s.self_collision_active:
             grid = GridPasses(self.model, collide=True, **layout)
             return [Pass(("verlet", *colliders, "provot"), grid.run_fused)]
@@ -369,10 +375,26 @@ class Solver:
         """One plain launch per stage, each writing new arrays (the tape records only plain launches)."""
         grid = GridPasses(self.model, collide=False)
         passes = [Pass(("verlet",), grid.run_verlet)]
+        if self.scene.simulation.provot == "sequential":
+            return passes + self._sequential_passes(differentiable=True)
         if self.scene.self_collision_active:
             self.self_collision = make_self_collision_stage(self.model, self.options, differentiable=True)
             passes.append(Pass(("self_collision",), self.self_collision))
         return [*passes, *self._collider_passes(PlainLaunch, True), Pass(("provot",), grid.run_provot)]
+
+    def _sequential_passes(self, differentiable: bool = False) -> list[Pass]:
+        """The stages after Verlet in CS184's own form (``"provot": "sequential"``): its self-collision and Provot,
+        each mass by mass or spring by spring in place (warpcloth/sequential.py), with the colliders between: on
+        the tape as passes of their own, forward resolved in Provot's walk."""
+        passes = []
+        if self.scene.self_collision_active:
+            self.self_collision = SequentialSelfCollision(self.model, differentiable=differentiable)
+            passes.append(Pass(("self_collision",), self.self_collision))
+        if differentiable:
+            return [*passes, *self._collider_passes(PlainLaunch, True),
+                    Pass(("provot",), SequentialProvot(self.model, differentiable=True))]
+        colliders = tuple(k for k in ("plane", "sphere") if getattr(self.scene, k) is not None)
+        return [*passes, Pass((*colliders, "provot"), SequentialProvot(self.model, colliders=True))]
 
     def _mesh_passes(self) -> list[Pass]:
         """The passes over a mesh cloth (warpcloth/mesh_passes.py), laid out as the grid's gather passes: forward,

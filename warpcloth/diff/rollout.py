@@ -26,10 +26,12 @@ import warp as wp
 from ..cloth_mesh import ClothMesh
 from ..kernels.diff_loss import squared_distance_kernel
 from ..scene import Scene
+from ..sequential import record_bytes
 from ..solver import Solver, State
 from ..stability import DivergenceError, check_precision
 from .loss import Target
 from .segment_graph import SegmentGraphs
+from .self_collision_pairs import PairStage
 
 __all__ = ["MATERIAL_FIELDS", "Evaluation", "Rollout"]
 
@@ -115,7 +117,8 @@ class Rollout:
         self.copies = copies
         self.checkpoint = checkpoint
         self.memory_budget = memory_budget
-        self.pairs = self.solver.self_collision  # the PairStage, where the scene has self-collision
+        # The PairStage, where the scene has self-collision (CS184's sequential stage lists no pairs).
+        self.pairs = self.solver.self_collision if isinstance(self.solver.self_collision, PairStage) else None
         self.material = self.solver.material(requires_grad=True)
         self._initial = self.solver.initial_state()
         self._loss_kernel = squared_distance_kernel(self.solver.dtype)
@@ -137,10 +140,11 @@ class Rollout:
     # --- memory -----------------------------------------------------------------------------------------------
 
     def bytes_per_step(self) -> int:
-        """Device bytes one taped substep holds: every stage's output (x, v and their gradients) and pair lists."""
+        """Device bytes one taped substep holds: every stage's output (x, v and their gradients), pair lists and the
+        sequential stages' records."""
         dim = self.copies * self.solver.num_points
         state = 2 * dim * 3 * np.dtype(np.float32 if self.solver.precision == "float32" else np.float64).itemsize
-        total = len(self.solver.passes) * 2 * state
+        total = len(self.solver.passes) * 2 * state + record_bytes(self.solver.model)
         if self.pairs is not None:
             total += dim * (self.pairs.max_pairs + 1) * 4
         return total
