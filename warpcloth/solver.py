@@ -385,14 +385,15 @@ class Solver:
     def _sequential_passes(self, differentiable: bool = False) -> list[Pass]:
         """The stages after Verlet in CS184's own form (``"provot": "sequential"``): its self-collision and Provot,
         each mass by mass or spring by spring in place (warpcloth/sequential.py), with the colliders between: on
-        the tape as passes of their own, forward resolved in Provot's walk."""
+        the tape (and where mesh colliders come after them) as passes of their own, else resolved in Provot's
+        walk."""
         passes = []
         if self.scene.self_collision_active:
             self.self_collision = SequentialSelfCollision(self.model, differentiable=differentiable)
             passes.append(Pass(("self_collision",), self.self_collision))
-        if differentiable:
+        if differentiable or self.scene.meshes:
             return [*passes, *self._collider_passes(PlainLaunch, True),
-                    Pass(("provot",), SequentialProvot(self.model, differentiable=True))]
+                    Pass(("provot",), SequentialProvot(self.model, differentiable=differentiable))]
         colliders = tuple(k for k in ("plane", "sphere") if getattr(self.scene, k) is not None)
         return [*passes, Pass((*colliders, "provot"), SequentialProvot(self.model, colliders=True))]
 
