@@ -51,8 +51,8 @@ DUPLICATE_TOLERANCE = 1e-7
 # has no normal and no area to give its vertices mass: a zero-area triangle up to float64 rounding.
 DEGENERATE_AREA = 1e-10
 
-# Statements of the OBJ format (Wavefront's specification, and the common ``vc``-less extensions) that a mesh file
-# may hold besides v, vt, vn and f; a line starting with anything else means the file is not OBJ.
+# Statements of the OBJ format (Wavefront's specification) that a mesh file may hold besides v, vt, vn and f; a
+# line starting with anything else means the file is not OBJ.
 _OBJ_OTHER = frozenset({
     "vp", "l", "p", "o", "g", "s", "mg", "usemtl", "mtllib", "cstype", "deg", "bmat", "step", "curv", "curv2",
     "surf", "parm", "trim", "hole", "scrv", "sp", "end", "con", "bevel", "c_interp", "d_interp", "lod",
