@@ -54,12 +54,13 @@ def cpu_pair(scene, frames: int) -> tuple[float, float]:
     return tuple(float(t) for t in np.median(times, axis=0))
 
 
-def cuda_pair(scene, frames: int) -> tuple[float, float]:
-    """(grid, mesh) ms per substep on CUDA: wall time of whole frames (benchmarks/gpu_speed.py)."""
+def cuda_pair(scene, frames: int) -> tuple[float, float, float]:
+    """(grid, mesh) ms per substep on CUDA: wall time of whole frames (benchmarks/gpu_speed.py); and how far apart
+    the two ended, scene units (float32: the grid's fast-math springs round otherwise)."""
     sims = simulators(scene, "cuda:0")
     times = [1e3 * time_simulator(sim, frames) for sim in sims]
     check_finite(sims)
-    return times[0], times[1]
+    return times[0], times[1], float(np.abs(sims[0].positions - sims[1].positions).max())
 
 
 def simulators(scene, device: str) -> list[Simulator]:
@@ -84,15 +85,17 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=30, help="timed frames per CPU case (default 30)")
     parser.add_argument("--cuda-points", type=int, default=1024, help="CUDA cloth points along each side")
+    parser.add_argument("--skip-cpu", action="store_true", help="time CUDA alone")
     args = parser.parse_args(argv)
     wp.init()
-    print(f"CPU: {cpu_name()} ({platform.machine()}), warp {wp.__version__}, float32, graph replay")
-    print("\n| CPU, 50 x 50 | grid (ms/substep) | mesh (ms/substep) | mesh / grid |\n| --- | --- | --- | --- |")
-    for self_collision in (False, True):
-        for name in SCENES:
-            scene = shipped_scene(name).with_simulation(self_collision=self_collision)
-            label = f"{name}, {'with' if self_collision else 'no'} self-collision"
-            print_row(label, *cpu_pair(scene, args.frames), CPU_TARGET)
+    if not args.skip_cpu:
+        print(f"CPU: {cpu_name()} ({platform.machine()}), warp {wp.__version__}, float32, graph replay")
+        print("\n| CPU, 50 x 50 | grid (ms/substep) | mesh (ms/substep) | mesh / grid |\n| --- | --- | --- | --- |")
+        for self_collision in (False, True):
+            for name in SCENES:
+                scene = shipped_scene(name).with_simulation(self_collision=self_collision)
+                label = f"{name}, {'with' if self_collision else 'no'} self-collision"
+                print_row(label, *cpu_pair(scene, args.frames), CPU_TARGET)
     if wp.get_cuda_device_count() == 0:
         print("\nno CUDA device: CUDA rows skipped")
         return 0
@@ -100,10 +103,14 @@ def main(argv=None) -> int:
     print(f"\nGPU: {gpu_name()}, float32, CUDA graphs")
     print(f"\n| CUDA, {n} x {n} | grid (ms/substep) | mesh (ms/substep) | mesh / grid |\n| --- | --- | --- | --- |")
     frames = max(2, min(60, int(3e7 / (n * n * 30))))
+    apart = []
     for self_collision in (False, True):
         scene = grid_scene(shipped_scene("plane"), n, self_collision)
-        grid, mesh = cuda_pair(scene, frames)
-        print_row(f"flat cloth, {'with' if self_collision else 'no'} self-collision", grid, mesh, CUDA_TARGET)
+        grid, mesh, distance = cuda_pair(scene, frames)
+        label = f"flat cloth, {'with' if self_collision else 'no'} self-collision"
+        print_row(label, grid, mesh, CUDA_TARGET)
+        apart.append(f"{label}: {distance:.2e}")
+    print(f"\ngrid and mesh apart after {frames + 1} frames (scene units): " + "; ".join(apart))
     return 0
 
 

@@ -20,7 +20,7 @@ import functools
 import warp as wp
 
 from .self_collision import add_push_func, apply_pushes_func
-from .stencil import vector_type
+from .stencil import box_funcs, vector_type
 
 
 @wp.func
@@ -37,10 +37,38 @@ def is_excluded(excluded_start: wp.array(dtype=wp.int32), excluded: wp.array(dty
 
 
 @functools.cache
+def queried_pushes_func(dtype):
+    """``queried_pushes(grid, at, radius, n, tid, p, x_in, reach, excluded_start, excluded) -> (total, count)``: the
+    pushes on vertex ``tid`` (at ``p``) of the vertices of its copy that a hash grid query of ``radius`` about
+    ``at`` returns, but the excluded ones, summed in the query's order (kernels/self_collision.py
+    ``grid_pushes_func``, whose query this is)."""
+    vec3 = vector_type(dtype)
+    add_push = add_push_func(dtype)
+
+    @wp.func
+    def queried_pushes(grid: wp.uint64, at: wp.vec3, radius: dtype, n: int, tid: int, p: vec3,
+                       x_in: wp.array(dtype=vec3), reach: dtype, excluded_start: wp.array(dtype=wp.int32),
+                       excluded: wp.array(dtype=wp.int32)):
+        copy = tid // n
+        i = tid - copy * n
+        total = vec3(dtype(0.0))
+        count = int(0)
+        query = wp.hash_grid_query(grid, at, float(radius) * float(1.001) + float(1.0e-7))
+        j = int(0)
+        while wp.hash_grid_query_next(query, j):
+            if j != tid and j // n == copy:
+                if not is_excluded(excluded_start, excluded, i, j - copy * n):
+                    total, count = add_push(total, count, p, x_in[j], reach)
+        return total, count
+
+    return queried_pushes
+
+
+@functools.cache
 def mesh_self_collision_kernel(dtype):
     """Kernel: kernels/self_collision.py ``self_collision_kernel`` over a hash grid, leaving out excluded pairs."""
     vec3 = vector_type(dtype)
-    add_push = add_push_func(dtype)
+    queried_pushes = queried_pushes_func(dtype)
     apply_pushes = apply_pushes_func(dtype)
 
     @wp.kernel(module="unique", enable_backward=False)
@@ -62,20 +90,13 @@ def mesh_self_collision_kernel(dtype):
         v_out: wp.array(dtype=vec3),
     ):
         tid = wp.tid()
-        copy = tid // n
-        i = tid - copy * n
         p = x_in[tid]
         reach = dtype(2.0) * thickness
         total = vec3(dtype(0.0))
         count = int(0)
-        if pinned[i] == 0:
-            # The grid's query (kernels/self_collision.py grid_pushes_func), so the pairs come in its order.
-            query = wp.hash_grid_query(grid, x_query[tid], float(reach) * float(1.001) + float(1.0e-7))
-            j = int(0)
-            while wp.hash_grid_query_next(query, j):
-                if j != tid and j // n == copy:
-                    if not is_excluded(excluded_start, excluded, i, j - copy * n):
-                        total, count = add_push(total, count, p, x_in[j], reach)
+        if pinned[tid - (tid // n) * n] == 0:
+            total, count = queried_pushes(grid, x_query[tid], reach, n, tid, p, x_in, reach, excluded_start,
+                                          excluded)
         x, v = apply_pushes(p, v_in[tid], total, count, inv_substeps)
         x_out[tid] = x
         v_out[tid] = v
@@ -85,7 +106,10 @@ def mesh_self_collision_kernel(dtype):
 
 @functools.cache
 def mesh_candidate_pairs_kernel(dtype, max_pairs: int):
-    """Kernel: kernels/diff_self_collision.py ``candidate_pairs_kernel``, leaving out excluded pairs (off the tape)."""
+    """Kernel: kernels/diff_self_collision.py ``candidate_pairs_kernel``, leaving out excluded pairs: per free vertex
+    the other vertices of its copy within ``radius`` of it, in the hash grid's query order, the first ``max_pairs``
+    listed and all counted. The differentiable solver's candidate pairs (off the tape, within reach) and the CPU
+    stage's list (within reach + skin, at the build's positions)."""
     vec3 = vector_type(dtype)
 
     @wp.kernel(module="unique", enable_backward=False)
@@ -124,3 +148,158 @@ def mesh_candidate_pairs_kernel(dtype, max_pairs: int):
         wp.atomic_max(most_found, 0, count)
 
     return mesh_candidate_pairs
+
+
+# --- the CPU forward stage: a Verlet list with a skin -------------------------------------------------------------
+
+
+@functools.cache
+def spread_func(dtype):
+    """``spread(a, b, h) -> s``: for the vectors d_i = a[i] + h b[i], the sum of the two largest distances from the
+    centre c of their box, a bound on how far any two of them differ (|d_i - d_j| <= |d_i - c| + |d_j - c|)."""
+    vec3 = vector_type(dtype)
+    lower, upper = box_funcs(dtype)
+
+    @wp.func
+    def spread(a: wp.array(dtype=vec3), b: wp.array(dtype=vec3), h: dtype):
+        lo = vec3(dtype(wp.inf))
+        hi = vec3(dtype(-wp.inf))
+        i = int(0)
+        while i < a.shape[0]:
+            d = a[i] + h * b[i]
+            lo = lower(lo, d)
+            hi = upper(hi, d)
+            i += 1
+        c = dtype(0.5) * (lo + hi)
+        first = dtype(0.0)  # the largest squared distance from c, and the second largest
+        second = dtype(0.0)
+        i = int(0)
+        while i < a.shape[0]:
+            e = a[i] + h * b[i] - c
+            q = wp.dot(e, e)
+            if q > second:
+                if q > first:
+                    second = first
+                    first = q
+                else:
+                    second = q
+            i += 1
+        return wp.sqrt(first) + wp.sqrt(second)
+
+    return spread
+
+
+@functools.cache
+def stale_list_kernel(dtype):
+    """One-thread kernel: ``stale_out[0] = 1`` if the list may miss a pair within reach, else 0.
+
+    A pair not listed was at least ``reach + skin`` apart at the build's positions; it can have come within reach
+    only if the two masses' displacements from those positions differ by ``skin`` or more, which
+    :func:`spread_func` bounds. Its centre is that of the displacements' box, so that a cloth that falls or slides
+    as a whole keeps its list (kernels/self_collision.py ``stale_list_kernel`` is the grid's form of the same bound,
+    with fast masses exempted). A NaN displacement is skipped by the box and fails every comparison: a diverged
+    state keeps its list.
+    """
+    vec3 = vector_type(dtype)
+    spread = spread_func(dtype)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def mesh_stale_list(
+        # Model:
+        skin: dtype,
+        # State in:
+        x_built: wp.array(dtype=vec3),
+        x_in: wp.array(dtype=vec3),
+        # Out:
+        stale_out: wp.array(dtype=wp.int32),
+    ):
+        stale_out[0] = wp.where(spread(x_in, x_built, dtype(-1.0)) < skin, 0, 1)
+
+    return mesh_stale_list
+
+
+@functools.cache
+def lead_kernel(dtype):
+    """One-thread kernel: the positions a build lists the pairs at, ``x_built = x + h v`` (and their float32 copy,
+    which the hash grid takes), h steps on at each mass's present displacement per step v: as many as keep the
+    displacements' spread (:func:`spread_func`) within ``limit`` (a share of the skin), at most ``lead``, so that
+    the list is valid when built and stays valid as long as the masses keep their motion."""
+    vec3 = vector_type(dtype)
+    spread = spread_func(dtype)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def mesh_lead(
+        # Model:
+        lead: dtype,
+        limit: dtype,
+        # State in:
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        # Out:
+        x_built: wp.array(dtype=vec3),
+        x_query: wp.array(dtype=wp.vec3),
+    ):
+        h = lead
+        moving = spread(v_in, v_in, dtype(0.0))  # the displacements' spread over one step
+        if moving * lead > limit:
+            h = limit / moving
+        i = int(0)
+        while i < x_in.shape[0]:
+            p = x_in[i] + h * v_in[i]
+            x_built[i] = p
+            x_query[i] = wp.vec3(p)
+            i += 1
+
+    return mesh_lead
+
+
+@functools.cache
+def listed_pushes_kernel(dtype, capacity: int):
+    """Kernel: every free vertex moved by the mean push of its listed neighbours within reach; a vertex with more
+    neighbours than the list holds finds them again in the build's hash grid (around its build position, within
+    reach + skin: where every vertex now within reach was then)."""
+    vec3 = vector_type(dtype)
+    add_push = add_push_func(dtype)
+    queried_pushes = queried_pushes_func(dtype)
+    apply_pushes = apply_pushes_func(dtype)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def mesh_listed_pushes(
+        # Model:
+        n: int,
+        grid: wp.uint64,
+        thickness: dtype,
+        radius: dtype,
+        inv_substeps: dtype,
+        excluded_start: wp.array(dtype=wp.int32),
+        excluded: wp.array(dtype=wp.int32),
+        # The list (pinned vertices list none):
+        neighbours: wp.array2d(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        x_query: wp.array(dtype=wp.vec3),  # the build's float32 positions, which the grid holds
+        # State in:
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        # Out:
+        x_out: wp.array(dtype=vec3),
+        v_out: wp.array(dtype=vec3),
+    ):
+        tid = wp.tid()
+        p = x_in[tid]
+        reach = dtype(2.0) * thickness
+        total = vec3(dtype(0.0))
+        pushes = int(0)
+        listed = count[tid]
+        if listed <= capacity:
+            k = int(0)
+            while k < listed:
+                total, pushes = add_push(total, pushes, p, x_in[neighbours[tid, k]], reach)
+                k += 1
+        else:
+            total, pushes = queried_pushes(grid, x_query[tid], radius, n, tid, p, x_in, reach, excluded_start,
+                                           excluded)
+        x, v = apply_pushes(p, v_in[tid], total, pushes, inv_substeps)
+        x_out[tid] = x
+        v_out[tid] = v
+
+    return mesh_listed_pushes

@@ -308,6 +308,30 @@ def numpy_pushes(scene: Scene, mesh: ClothMesh, x: np.ndarray) -> np.ndarray:
     return out
 
 
+def test_cpu_neighbour_list_is_kept_while_the_cloth_falls_as_a_whole():
+    # The CPU's list is rebuilt only when two vertices may have moved a skin apart: a cloth falling flat keeps the
+    # list of its first step, and a crumpled one rebuilds it as it unfolds; the pushes over it are those of a hash
+    # grid queried every step (the differentiable solver's pairs).
+    scene = scene_of("pinned4")
+    mesh = mesh_of(scene)
+    builds = {}
+    for start in ("flat", "crumpled"):
+        x, x_last = perturbed_start(scene) if start == "crumpled" else (mesh.rest_positions, mesh.rest_positions)
+        out = []
+        for differentiable in (False, True):
+            solver = Solver(scene, precision="float64", differentiable=differentiable, mesh=mesh)
+            mat = solver.material()
+            state = state_of(solver, x, x - x_last)
+            for _ in range(60):
+                solver.step(mat, state, state)
+            out.append(state.x.numpy())
+            if not differentiable:
+                builds[start] = solver.self_collision.builds
+        assert np.abs(out[0] - x).max() > 1e-4
+        np.testing.assert_allclose(out[0], out[1], rtol=0.0, atol=TOLERANCE)
+    assert builds["flat"] == 1 and builds["crumpled"] > 1
+
+
 def test_excluded_pairs_are_the_springs_within_reach():
     reach = 0.02
     _, mesh = two_sheets(reach)
