@@ -182,9 +182,12 @@ class MeshCollider:
     friction: float  # in [0, 1], as for the plane
     transform: Pose = field(default_factory=Pose)
     keyframes: tuple[Keyframe, ...] = ()
+    prim: str | None = None  # the UsdGeom.Mesh of a stage that holds several
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"mesh": self.mesh, "friction": self.friction, "transform": self.transform.to_dict()}
+        if self.prim is not None:
+            out["prim"] = self.prim
         if self.keyframes:
             out["keyframes"] = [{"frame": k.frame, **k.pose.to_dict()} for k in self.keyframes]
         return out
@@ -492,7 +495,7 @@ def parse_scene(data: Any, source: str = "<scene>", base_dir: str | os.PathLike 
     return Scene(cloth=cloth, sphere=sphere, plane=plane, simulation=settings, source=source, meshes=meshes)
 
 
-MESH_FORMATS = (".obj", ".usda", ".usd", ".usdc")
+MESH_FORMATS = (".obj", ".usda", ".usd", ".usdc", ".usdz")
 MAX_KEYFRAME = 10_000_000  # a keyframe's frame: the collider's frames are precomputed up to the last one
 _MESH_KEYS = {"mesh": "mesh_path", "friction": "fraction"}
 _POSE_KEYS = {"translate": "vec3", "rotate": "vec3", "scale": "scale"}
@@ -516,13 +519,19 @@ def _mesh_collider(entry: Any, where: str, source: str, base_dir: str) -> MeshCo
     if not isinstance(entry, dict):
         raise SceneError(f"{source}: '{where}' must be a JSON object such as {{\"mesh\": \"table.obj\", "
                          f"\"friction\": 0.3}}, got {_kind_of(entry)}")
-    values = _fields(entry, where, _MESH_KEYS, source, extra_allowed={"transform", "keyframes"})
+    values = _fields(entry, where, _MESH_KEYS, source, extra_allowed={"transform", "keyframes", "prim"})
     path = _mesh_file(values["mesh"], f"{where}.mesh", source, base_dir)
+    prim = None
+    if "prim" in entry:
+        prim = _field(entry["prim"], f"{where}.prim", "prim", source)
+        if os.path.splitext(path)[1].lower() == ".obj":
+            raise SceneError(f"{source}: '{where}.prim' names a prim, but {_shown(values['mesh'])} is an OBJ file, "
+                             "which has none")
     transform = Pose()
     if "transform" in entry:
         transform = _pose(entry["transform"], f"{where}.transform", source)
     keyframes = _keyframes(entry.get("keyframes", []), f"{where}.keyframes", source)
-    return MeshCollider(mesh=path, friction=values["friction"], transform=transform, keyframes=keyframes)
+    return MeshCollider(mesh=path, friction=values["friction"], transform=transform, keyframes=keyframes, prim=prim)
 
 
 # The mesh form of the cloth: the grid's material keys, its shape keys replaced by the mesh.

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import warp as wp
@@ -30,6 +30,7 @@ from .kernels.integrate import rest_lengths_type, spring_force_kernel, verlet_up
 from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot import provot_scatter_kernel
 from .kernels.stencil import vector_type
+from .mesh_colliders import MeshColliders
 from .mesh_passes import DeviceAdjacency, MeshAdjacency, MeshPasses, mass_weights, mesh_adjacency, upload_adjacency
 from .mesh_self_collision import make_mesh_self_collision_stage
 from .model import ClothGrid, build_grid, surface_offset
@@ -98,6 +99,7 @@ class DeviceModel:
         adjacency: the mesh's per-vertex springs (:class:`~warpcloth.mesh_passes.MeshAdjacency`, NumPy), and
             ``adjacency_arrays`` the same on the device (ranges, other ends, rest lengths in ``dtype``).
         mass_weight: (N,) dtype each vertex's mass over the mean (``Material.mass``), or None where all are equal.
+        mesh_colliders: the scene's mesh colliders on the device (warpcloth/mesh_colliders.py), or None.
     """
 
     scene: Scene
@@ -115,6 +117,7 @@ class DeviceModel:
     adjacency: MeshAdjacency | None = None
     adjacency_arrays: DeviceAdjacency | None = None
     mass_weight: wp.array | None = None
+    mesh_colliders: MeshColliders | None = None
 
     @property
     def cloth(self) -> ClothGrid | ClothMesh:
@@ -163,6 +166,16 @@ def _device_model(scene: Scene, device, dtype, copies: int, mesh: ClothMesh | No
                            colliders=colliders)
 
 
+def _with_mesh_colliders(model: DeviceModel) -> DeviceModel:
+    """The model with the scene's mesh colliders on its device (warpcloth/mesh_colliders.py), where it has some."""
+    if not model.scene.meshes:
+        return model
+    meshes = MeshColliders(model.scene, device=model.device, dtype=model.dtype, vec3=model.vec3, copies=model.copies,
+                           num_points=model.num_points, pinned=model.pinned, has_pins=model.has_pins,
+                           rest_positions=model.cloth.rest_positions)
+    return replace(model, mesh_colliders=meshes)
+
+
 class Solver:
     """Builds the launches of one step for a scene and runs them on given states.
 
@@ -206,7 +219,7 @@ class Solver:
         if gather and differentiable and options.grid_passes:
             raise ValueError("SolverOptions(grid_passes=True) is a forward-only layout; the differentiable solver "
                              "runs its gather kernels stage by stage")
-        self.model = _device_model(scene, self.device, self.dtype, copies, mesh)
+        self.model = _with_mesh_colliders(_device_model(scene, self.device, self.dtype, copies, mesh))
         self.grid: ClothGrid | None = self.model.grid  # None for a mesh cloth
         self.cloth: ClothGrid | ClothMesh = self.model.cloth
         self.num_points = self.cloth.num_points
@@ -220,6 +233,7 @@ class Solver:
             self.passes = self._gather_passes()
         else:
             self.passes = self._scatter_passes()
+        self.passes = self._with_mesh_collider_passes(self.passes)
         self._scratch = self.new_intermediates()
 
     # --- set-up -----------------------------------------------------------------------------------------------
@@ -329,6 +343,24 @@ class Solver:
         passes.append(Pass(("provot",), run_provot))
         return passes
 
+    def _with_mesh_collider_passes(self, passes: list[Pass]) -> list[Pass]:
+        """A layout's passes with the mesh colliders': each mesh's contact right before Provot (after the plane and
+        the sphere, wherever the layout resolves those), and after Provot each mesh's contact again along the whole
+        step, without friction, so that no mass Provot moved across a mesh stays there (kernels/collide_mesh.py).
+        No layout fuses Verlet and Provot where the scene has meshes."""
+        meshes = self.model.mesh_colliders
+        if meshes is None:
+            return passes
+        if self.differentiable and any(c.moving for c in meshes.colliders):
+            raise ValueError(f"{self.scene.source}: a moving mesh collider takes its pose from the count of substeps "
+                             "run, which a taped rollout replays out of order; gradients (loss_and_grad, fit) take "
+                             "static mesh colliders only")
+        provot = next(k for k, p in enumerate(passes) if "provot" in p.stages)
+        launcher = PlainLaunch if self.differentiable else CachedLaunch
+        contacts = [Pass(("mesh",), run) for run in meshes.contact_runs(launcher)]
+        holds = [Pass(("mesh_hold",), run) for run in meshes.hold_runs(launcher)]
+        return [*passes[:provot], *contacts, *passes[provot:], *holds]
+
     def _collider_passes(self, launcher, batched: bool) -> list[Pass]:
         """The plane, then the sphere (CS184's order), each its own launch, for the colliders the scene has."""
         m, s, dev = self.model, self.scene, self.device
@@ -365,6 +397,8 @@ class Solver:
             return [Pass(("verlet",), grid.run_verlet), *self._sequential_passes()]
         if not s.self_collision_active:
             grid = GridPasses(self.model, collide=True, **layout)
+            if s.meshes:  # their contact comes between the two passes (_with_mesh_collider_passes)
+                return [Pass(("verlet", *colliders), grid.run_verlet), Pass(("provot",), grid.run_provot)]
             return [Pass(("verlet", *colliders, "provot"), grid.run_fused)]
         grid = GridPasses(self.model, collide=False, **layout)
         self.self_collision = make_self_collision_stage(self.model, self.options, collide=False)
@@ -406,6 +440,8 @@ class Solver:
         once = not (self.device.is_cuda if self.options.grid_passes is None else self.options.grid_passes)
         if not self.differentiable and not s.self_collision_active:
             mesh = MeshPasses(self.model, collide=True, each_spring_once=once)
+            if s.meshes:  # their contact comes between the two passes (_with_mesh_collider_passes)
+                return [Pass(("verlet", *colliders), mesh.run_verlet), Pass(("provot",), mesh.run_provot)]
             return [Pass(("verlet", *colliders, "provot"), mesh.run_fused)]
         mesh = MeshPasses(self.model, collide=False, differentiable=self.differentiable, each_spring_once=once)
         passes = [Pass(("verlet",), mesh.run_verlet)]

@@ -4,7 +4,9 @@ Stage layout: up axis Y, metersPerUnit 1, timeCodesPerSecond = framesPerSecond =
 code k = frame k (the state after k * simulation_steps substeps; frame 0 is the initial state). ``/World/Cloth`` is
 a ``UsdGeom.Mesh`` whose topology, UVs (``primvars:st``) and display colour are written once and whose ``points``,
 ``normals`` and ``extent`` are sampled per frame, in the scene's point order ``y * nw + x`` and scene units with no
-transform. ``/World/Sphere`` and ``/World/Plane`` (a finite quad) stand for the colliders. The scene itself is kept
+transform. ``/World/Sphere`` and ``/World/Plane`` (a finite quad) stand for the colliders, and
+``/World/MeshColliders/Mesh<k>`` for the scene's mesh colliders (points sampled per frame where one moves). The scene
+itself is kept
 in the stage's customData (``warpcloth:scene``, JSON) so that a stage can be traced back to what produced it.
 """
 
@@ -25,6 +27,7 @@ from .scene import Scene, SceneError, parse_scene
 __all__ = ["UsdTrajectory", "read_trajectory", "write_usd"]
 
 CLOTH_PATH = "/World/Cloth"
+MESH_COLLIDERS_PATH = "/World/MeshColliders"
 SCENE_KEY = "warpcloth:scene"
 CLOTH_COLOR = (0.75, 0.32, 0.28)
 FLOAT32_MAX = float(np.finfo(np.float32).max)  # points are stored as float32 (point3f[])
@@ -105,12 +108,36 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
             plane.CreateFaceVertexIndicesAttr(Vt.IntArray([0, 1, 2, 3]))
             plane.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*quad.min(0).tolist()), Gf.Vec3f(*quad.max(0).tolist())]))
             plane.CreateDoubleSidedAttr(True)
+        if scene.meshes:
+            from .mesh_colliders import collider_geometry
+
+            for k, collider in enumerate(scene.meshes):
+                _write_mesh_collider(stage, f"{MESH_COLLIDERS_PATH}/Mesh{k}", collider_geometry(collider), len(traj))
 
         data = {SCENE_KEY: json.dumps(scene.to_dict()), "warpcloth:source": scene.source}
         for key, value in (metadata or {}).items():
             data[f"warpcloth:{key}"] = value if isinstance(value, (str, int, float, bool)) else json.dumps(value)
         stage.GetRootLayer().customLayerData = data
         _export(stage.GetRootLayer(), tmp, layer_format, path)
+
+
+def _write_mesh_collider(stage, path: str, geometry, frames: int) -> None:
+    """A mesh collider as a ``UsdGeom.Mesh`` of its triangles: its points once, or at every frame up to the last one
+    it moves in (USD holds the last sample after it, as the simulation held the collider)."""
+    from pxr import Gf, Usd, UsdGeom, Vt
+
+    mesh = UsdGeom.Mesh.Define(stage, path)
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(geometry.triangles)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(geometry.triangles.ravel().tolist()))
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    mesh.CreateDoubleSidedAttr(not geometry.closed)
+    points_attr, extent_attr = mesh.CreatePointsAttr(), mesh.CreateExtentAttr()
+    times = range(min(frames, geometry.last_frame + 1)) if geometry.moving else [Usd.TimeCode.Default()]
+    for time in times:
+        p32 = geometry.points_at(0 if isinstance(time, Usd.TimeCode) else time).astype(np.float32)
+        points_attr.Set(Vt.Vec3fArray.FromNumpy(p32), time)
+        extent_attr.Set(Vt.Vec3fArray([Gf.Vec3f(*p32.min(axis=0).tolist()), Gf.Vec3f(*p32.max(axis=0).tolist())]),
+                        time)
 
 
 def _export(layer, tmp: str, layer_format: str, path: str) -> None:
