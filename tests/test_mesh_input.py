@@ -678,3 +678,25 @@ def test_usd_stage_marks(tmp_path):
     cube = 'def Cube "Box"\n    {\n        custom bool warpcloth:collider = true\n    }'
     with pytest.raises(SceneError, match="/World/Box is marked as a collider .* but is a Cube; a collider is a Mesh"):
         load_scene(stage_file(tmp_path, extra=cube))
+
+
+TABLE = """def Mesh "Table"
+    {{
+        point3f[] points = [(-1, 0, -1), (3, 0, -1), (3, 0, 2), (-1, 0, 2)]
+        int[] faceVertexCounts = [4]
+        int[] faceVertexIndices = [0, 3, 2, 1]
+        custom bool warpcloth:collider = true
+        {table}
+    }}"""
+
+
+def test_usd_stage_mesh_colliders(tmp_path):
+    scene = load_scene(stage_file(tmp_path, extra=TABLE.format(table="custom double warpcloth:friction = 0.3")))
+    assert [(m.prim, m.friction) for m in scene.meshes] == [("/World/Table", 0.3)]
+    for table, message in (("", "missing attribute 'warpcloth:friction' of /World/Table"),
+                           ("custom double warpcloth:friction = 2",
+                            "'warpcloth:friction' of /World/Table expected a finite number in [0, 1]"),
+                           ("custom bool warpcloth:cloth = true", "2 prims are marked as the cloth")):
+        with pytest.raises(SceneError) as e:
+            load_scene(stage_file(tmp_path, extra=TABLE.format(table=table)))
+        assert message in str(e.value)
