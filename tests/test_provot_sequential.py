@@ -19,7 +19,7 @@ from cases import small
 import warpcloth
 from warpcloth.cs184 import CS184Reference
 from warpcloth.diff import Objective, finite_difference_check, loss_and_grad, scene_with
-from warpcloth.model import build_grid
+from warpcloth.model import build_grid, grid_springs
 from warpcloth.scene import SceneError, parse_scene
 from warpcloth.solver import Solver, State
 
@@ -235,15 +235,18 @@ def test_gather_layout_matches_scatter_layout():
 
 
 def provot_corrections(scene, frames):
-    """Springs over 110% at the Provot stage's input, summed over the substeps of ``frames`` frames."""
+    """Springs over 110% at the Provot stage's input, summed over the substeps of ``frames`` frames (counted over
+    the grid's six directions)."""
     solver = Solver(scene, precision="float64")
+    grid = build_grid(scene)
+    springs = grid_springs(grid.nw, grid.nh)
     mat, state, between = solver.material(), solver.initial_state(), solver.new_intermediates()
-    a, b, _, rest = build_grid(scene).spring_list()
     total = 0
     for _ in range(frames * scene.simulation.simulation_steps):
         solver.step(mat, state, state, between)
         x = between[-1].x.numpy()
-        total += int((np.linalg.norm(x[a] - x[b], axis=1) > 1.1 * rest).sum())
+        for d, (i, j) in enumerate(springs):
+            total += int((np.linalg.norm(x[j] - x[i], axis=1) > 1.1 * grid.rest_length[d, i]).sum())
     return total
 
 

@@ -2,12 +2,12 @@
 
 :class:`SequentialSelfCollision` and :class:`SequentialProvot` are the stages' ``run(material, last, src, dst)`` in
 every solver (kernels/self_collision_sequential.py and kernels/provot_sequential.py hold the kernels and derive
-their adjoints). Forward, each is one launch over the cloth copies, replayed from a recorded command
-(kernels/launch.py). Under a ``wp.Tape`` (a differentiable solver's rollout) the launch goes off the tape and
-writes a record of what its adjoint needs, and the tape gets a function that runs the hand-written adjoint from
-that record in its backward pass: a generated adjoint of an in-place walk would be wrong. Each output state gets its
-own record, kept as long as the output array lives (as the self-collision pairs are kept,
-warpcloth/diff/self_collision_pairs.py), so a rollout that reuses its taped buffers reuses the records too.
+their adjoints). Forward, each is one launch over the cloth copies. Under a ``wp.Tape`` (a differentiable
+solver's rollout) the launch goes off the tape and writes a record of what its adjoint needs, and the tape gets a
+function that runs the hand-written adjoint from that record in its backward pass: a generated adjoint of an
+in-place walk would be wrong. Each output state gets its own record, kept as long as the output array lives (as the
+self-collision pairs are kept, warpcloth/diff/self_collision_pairs.py), so a rollout that reuses its taped buffers
+reuses the records too.
 
 ``src`` and ``dst`` must be different states: the solver's chain of passes always gives different ones.
 """
@@ -20,7 +20,7 @@ import numpy as np
 import warp as wp
 
 from .kernels.integrate import rest_lengths_type
-from .kernels.launch import CachedLaunch
+from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot_sequential import DIRECTIONS, provot_sequential_adjoint_kernel, provot_sequential_kernel
 from .kernels.self_collision_sequential import (
     self_collision_sequential_adjoint_kernel,
@@ -53,7 +53,9 @@ class _TapedStage:
         self._model = model
         self._device = model.device
         self._copies = model.copies
-        self._forward = CachedLaunch(forward, model.copies, model.device)
+        # Replayed from a recorded command on the CPU, where packing a launch's arguments costs about as much as a
+        # small kernel; CUDA's passes launch plainly (kernels/launch.py).
+        self._forward = (CachedLaunch if model.device.is_cpu else PlainLaunch)(forward, model.copies, model.device)
         self._differentiable = differentiable
         if differentiable:
             self._recording = recording
