@@ -11,6 +11,11 @@ Each list holds at most ``max_pairs`` entries; ``found`` keeps the full count, s
 rebuild with longer lists. The push loop has the static bound ``max_pairs`` (unrolled): its accumulators then need
 no loop-carried adjoint (the module's ``max_unroll`` is raised to ``max_pairs`` so that long lists are unrolled
 too).
+
+The hand-written adjoint of a substep (kernels/grid_adjoint.py) uses the same lists, filled on the CPU by
+``listed_pairs_kernel`` from the neighbour list kept over steps (kernels/neighbour_list.py; a hash grid built every
+step costs several times the CPU's whole forward step), and pushes with ``push_collide_kernel``, which resolves the
+colliders after the pushes in the same pass and is never differentiated by Warp.
 """
 
 
@@ -18,8 +23,10 @@ import functools
 
 import warp as wp
 
+from .collide import colliders_func, colliders_struct
+from .neighbour_list import row_range, stencil_pair
 from .self_collision import add_push_func, apply_pushes_func
-from .stencil import vector_type
+from .stencil import pinned_func, vector_type
 
 
 @functools.cache
@@ -97,3 +104,156 @@ def pair_push_kernel(dtype, max_pairs: int):
         v_out[tid] = v
 
     return pair_push
+
+
+@functools.cache
+def listed_pairs_kernel(dtype, *, has_pins: bool = True):
+    """Kernel listing, per free mass, the other masses of its copy within ``radius`` (coincident ones included, as
+    ``candidate_pairs``), from a neighbour list that holds every such pair (kernels/neighbour_list.py: its pairs at
+    their lower mass, the grid neighbours (x + 1, y), (x, y + 1) left to the stencil, a mass with more pairs than the
+    list holds found in the build's cells). One thread a mass; ``found`` must be zero at the launch, and each pair
+    goes into both masses' lists, in the order found (``push_collide_kernel`` sorts them). CPU only: the lists
+    grow with plain increments, in the order of the threads."""
+    vec3 = vector_type(dtype)
+    is_pinned = pinned_func(has_pins)
+
+    @wp.func
+    def add(pairs: wp.array2d(dtype=wp.int32), found: wp.array(dtype=wp.int32), i: int, j: int):
+        k = found[i]
+        if k < pairs.shape[1]:
+            pairs[i, k] = j
+        found[i] = k + 1
+
+    @wp.func
+    def consider(pairs: wp.array2d(dtype=wp.int32), found: wp.array(dtype=wp.int32), pinned: wp.array(dtype=wp.int32),
+                 n: int, i: int, j: int, p: vec3, q: vec3, radius: dtype):
+        if wp.length(p - q) < radius:
+            first = (i // n) * n
+            if is_pinned(pinned, i - first) == 0:
+                add(pairs, found, i, j)
+            if is_pinned(pinned, j - first) == 0:
+                add(pairs, found, j, i)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def listed_pairs(
+        # Model:
+        nw: int,
+        nh: int,
+        pinned: wp.array(dtype=wp.int32),
+        radius: dtype,
+        # Neighbour list and the cells of its build:
+        neighbours: wp.array2d(dtype=int),
+        neighbour_count: wp.array(dtype=int),
+        gx: int,
+        cell_rows: int,
+        cell: wp.array(dtype=wp.vec4i),
+        cell_start: wp.array(dtype=int),
+        cell_sorted: wp.array(dtype=int),
+        # State in:
+        x_in: wp.array(dtype=vec3),
+        # Out:
+        pairs: wp.array2d(dtype=wp.int32),
+        found: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        n = nw * nh
+        local = i - (i // n) * n
+        px = local % nw
+        p = x_in[i]
+        if px + 1 < nw:
+            consider(pairs, found, pinned, n, i, i + 1, p, x_in[i + 1], radius)
+        if local // nw + 1 < nh:
+            consider(pairs, found, pinned, n, i, i + nw, p, x_in[i + nw], radius)
+        count = neighbour_count[i]
+        if count <= neighbours.shape[1]:
+            for k in range(count):
+                j = neighbours[i, k]
+                consider(pairs, found, pinned, n, i, j, p, x_in[j], radius)
+        else:  # more than the list holds: every mass after i in its 27 cells but the stencil pairs, as the listed pass
+            c3 = cell[i]
+            for r in range(9):
+                span = row_range(cell_start, c3, r // 3 - 1, r % 3 - 1, gx, cell_rows)
+                for m in range(span[0], span[1]):
+                    j = cell_sorted[m]
+                    if j > i and not stencil_pair(i, j, nw):
+                        consider(pairs, found, pinned, n, i, j, p, x_in[j], radius)
+
+    return listed_pairs
+
+
+@functools.cache
+def listed_pushes_func(dtype):
+    """``listed_pushes(pairs, found, tid, p, x_in, reach) -> (total, count)``: the pushes on mass ``tid`` (at p) of
+    the masses its list holds, summed in the list's order, and their number (``add_push_func``)."""
+    vec3 = vector_type(dtype)
+    add_push = add_push_func(dtype)
+
+    @wp.func
+    def listed_pushes(pairs: wp.array2d(dtype=wp.int32), found: wp.array(dtype=wp.int32), tid: int, p: vec3,
+                      x_in: wp.array(dtype=vec3), reach: dtype):
+        total = vec3(dtype(0.0))
+        count = int(0)
+        for k in range(wp.min(found[tid], pairs.shape[1])):
+            total, count = add_push(total, count, p, x_in[pairs[tid, k]], reach)
+        return total, count
+
+    return listed_pushes
+
+
+@functools.cache
+def push_collide_kernel(dtype, *, self_collision: bool, plane: bool, sphere: bool, has_pins: bool):
+    """Kernel: each free mass moved by the mean push of its listed pairs (``self_collision``), then the plane and the
+    sphere where the scene has them (kernels/collide.py ``colliders_func``, CS184's order after the
+    self-collision); with ``self_collision`` it first sorts each mass's list by index, so that the pushes are
+    summed in an order that does not depend on how the pairs were found, and keeps the most pairs a mass had."""
+    vec3 = vector_type(dtype)
+    is_pinned = pinned_func(has_pins)
+    listed_pushes = listed_pushes_func(dtype)
+    apply_pushes = apply_pushes_func(dtype)
+    resolve = colliders_func(dtype, plane=plane, sphere=sphere)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def push_collide(
+        # Model:
+        n: int,
+        pinned: wp.array(dtype=wp.int32),
+        thickness: dtype,
+        inv_substeps: dtype,
+        colliders: colliders_struct(dtype),
+        plane_friction: wp.array(dtype=dtype),
+        sphere_friction: wp.array(dtype=dtype),
+        # Pairs (sorted here):
+        pairs: wp.array2d(dtype=wp.int32),
+        found: wp.array(dtype=wp.int32),
+        most_found: wp.array(dtype=wp.int32),
+        # State in:
+        x_last: wp.array(dtype=vec3),
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        # Out:
+        x_out: wp.array(dtype=vec3),
+        v_out: wp.array(dtype=vec3),
+    ):
+        tid = wp.tid()
+        copy = tid // n
+        x = x_in[tid]
+        v = v_in[tid]
+        if is_pinned(pinned, tid - copy * n) == 0:
+            if wp.static(self_collision):
+                listed = wp.min(found[tid], pairs.shape[1])
+                wp.atomic_max(most_found, 0, found[tid])
+                for k in range(1, listed):  # insertion sort: most lists hold no pair, a few one or two
+                    j = pairs[tid, k]
+                    m = k
+                    while m > 0 and pairs[tid, m - 1] > j:
+                        pairs[tid, m] = pairs[tid, m - 1]
+                        m -= 1
+                    pairs[tid, m] = j
+                total, count = listed_pushes(pairs, found, tid, x, x_in, dtype(2.0) * thickness)
+                x, v = apply_pushes(x, v, total, count, inv_substeps)
+            if wp.static(plane or sphere):
+                x, v = resolve(x, v, x_last[tid], copy, colliders, plane_friction, sphere_friction)
+        x_out[tid] = x
+        v_out[tid] = v
+
+    return push_collide

@@ -224,12 +224,31 @@ def provot_mean_func(dtype, *, uniform_rest: bool, has_pins: bool, split: bool =
 
         return provot_mean_split
 
+    sums = provot_sums_func(dtype, uniform_rest=uniform_rest, has_pins=has_pins, interior=interior, direct=direct)
+
+    @wp.func
+    def provot_mean(xs: wp.array(dtype=vec3), c: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
+                    rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32)):
+        total, weights = sums(xs, c, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+        # The mean with kernels/provot.py's continuous divisor: zero where no spring is over its limit.
+        return total / wp.max(weights, dtype(1.0))
+
+    return provot_mean
+
+
+@functools.cache
+def provot_sums_func(dtype, *, uniform_rest: bool, has_pins: bool, interior: bool = False, direct: bool = False):
+    """``provot_sums(xs, c, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned) -> (total, weights)``: the
+    summed corrections of a free mass's springs and their summed weights in the mean (kernels/provot.py), which
+    :func:`provot_mean_func` divides (arguments as for it); the hand-written adjoint (kernels/grid_adjoint.py)
+    needs both."""
+    vec3 = vector_type(dtype)
     has_neighbour = neighbour_test_func(interior)
     correction_at = spring_correction_at_func(dtype, position_func(dtype, direct=direct), uniform_rest=uniform_rest,
                                               has_pins=has_pins)
 
     @wp.func
-    def provot_mean(xs: wp.array(dtype=vec3), c: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
+    def provot_sums(xs: wp.array(dtype=vec3), c: int, xi: vec3, px: int, py: int, nw: int, nh: int, i: int,
                     rest_length: wp.array2d(dtype=dtype), rest_uniform: vec6(dtype), pinned: wp.array(dtype=wp.int32)):
         total = vec3(dtype(0.0))
         weights = dtype(0.0)
@@ -242,10 +261,9 @@ def provot_mean_func(dtype, *, uniform_rest: bool, has_pins: bool, split: bool =
                     delta, n = correction_at(xs, c, xi, nw, i, d, s, dx, dy, rest_length, rest_uniform, pinned)
                     total += delta
                     weights += n
-        # The mean with kernels/provot.py's continuous divisor: zero where no spring is over its limit.
-        return total / wp.max(weights, dtype(1.0))
+        return total, weights
 
-    return provot_mean
+    return provot_sums
 
 
 # (dx, dy) of the six directions, for a loop over them at run time.

@@ -32,6 +32,7 @@ from ..stability import DivergenceError, check_precision
 from .loss import Target
 from .segment_graph import SegmentGraphs
 from .self_collision_pairs import PairStage
+from .substep_adjoint import SubstepAdjoint
 
 __all__ = ["MATERIAL_FIELDS", "Evaluation", "Rollout"]
 
@@ -86,7 +87,12 @@ class Rollout:
             (see :class:`~warpcloth.solver.Solver`).
         graph: on CUDA, replay each segment's taped forward and backward (and the checkpoint and forward-only
             passes) as CUDA graphs from its third evaluation on (warpcloth/diff/segment_graph.py); ``None``: on
-            CUDA wherever the scene has no self-collision, whose pair lists are checked on the host.
+            CUDA wherever the scene has no self-collision, whose pair lists are checked on the host. With the
+            hand-written adjoint, graphs on every device unless ``graph`` is False.
+        adjoint: how the gradient is computed: ``"hand"``, the forward solver's kernels forward and hand-written
+            adjoints backward (warpcloth/diff/substep_adjoint.py: a grid cloth with Provot's mean); ``"tape"``,
+            the differentiable solver on ``wp.Tape`` with Warp's generated adjoints; ``"auto"`` (default): the
+            former where it covers the scene.
 
     Raises:
         PrecisionError: float32 cannot represent the scene's motion at its substep count.
@@ -103,8 +109,11 @@ class Rollout:
         truncate: int | None = None,
         mesh: ClothMesh | None = None,
         graph: bool | None = None,
+        adjoint: str = "auto",
     ):
         wp.init()
+        if adjoint not in ("auto", "hand", "tape"):
+            raise ValueError(f"adjoint must be 'auto', 'hand' or 'tape', got {adjoint!r}")
         if truncate is not None and truncate < 1:
             raise ValueError(f"truncate must be >= 1 substeps or None, got {truncate}")
         self.truncate = truncate
@@ -119,6 +128,10 @@ class Rollout:
         self.memory_budget = memory_budget
         # The PairStage, where the scene has self-collision (CS184's sequential stage lists no pairs).
         self.pairs = self.solver.self_collision if isinstance(self.solver.self_collision, PairStage) else None
+        self._hand = None  # the hand-written adjoint's passes, where they run
+        if adjoint == "hand" or (adjoint == "auto" and SubstepAdjoint.covers(self.solver)):
+            self._hand = SubstepAdjoint(self.solver, graph=graph is not False)
+            self.pairs = self._hand.pairs
         self.material = self.solver.material(requires_grad=True)
         self._initial = self.solver.initial_state()
         self._loss_kernel = squared_distance_kernel(self.solver.dtype)
@@ -132,16 +145,19 @@ class Rollout:
         self._adjoint = self.solver.new_state()  # adjoint of a segment's start, sent to the segment before it
         self._state = self.solver.new_state()  # the forward pass steps this one in place
         self._target_cache: tuple[Target | None, dict[int, wp.array]] = (None, {})
-        if graph and self.pairs is not None:
+        if graph and self.pairs is not None and self._hand is None:
             raise ValueError(f"{scene.source}: graph=True: the self-collision's pair lists are checked on the host "
                              "between substeps, which a CUDA graph cannot do; use graph=None or False")
-        self.graphs = SegmentGraphs(self.device, self.pairs is None if graph is None else graph)
+        # The hand-written passes replay graphs of their own.
+        self.graphs = SegmentGraphs(self.device, self._hand is None and (self.pairs is None if graph is None else graph))
 
     # --- memory -----------------------------------------------------------------------------------------------
 
     def bytes_per_step(self) -> int:
         """Device bytes one taped substep holds: every stage's output (x, v and their gradients), pair lists and the
         sequential stages' records."""
+        if self._hand is not None:
+            return self._hand.bytes_per_step()
         dim = self.copies * self.solver.num_points
         state = 2 * dim * 3 * np.dtype(np.float32 if self.solver.precision == "float32" else np.float64).itemsize
         total = len(self.solver.passes) * 2 * state + record_bytes(self.solver.model)
@@ -213,8 +229,7 @@ class Rollout:
         self._copy(self._state, self._initial)
         out[0] = self._state.x.numpy()
         for f in range(1, frames + 1):
-            for _ in range(steps):
-                self.solver.step(self.material, self._state, self._state)
+            self._advance(self._state, steps)
             out[f] = self._state.x.numpy()
         return out
 
@@ -247,18 +262,17 @@ class Rollout:
                 for k in range(len(starts)):
                     self._copy(self._checkpoints[k], state)
                     if k + 1 < len(starts):
-                        for _ in range(seg):
-                            solver.step(self.material, state, state)
+                        self._advance(state, seg)
 
             self.graphs.run(("checkpoints", total, seg), checkpoints)
             self._check(state, starts[-1])
             out.forward_s = time.perf_counter() - t
 
+        chain = self._chain if self._hand is None else self._hand.chain
         # Truncated segments send no adjoint back, so they run in order, each from the end of the one before.
         for k in range(len(starts)) if truncated else reversed(range(len(starts))):
             start, stop = starts[k], min(total, starts[k] + seg)
             length = stop - start
-            chain = self._chain
             source = self._initial if k == 0 or len(starts) == 1 else self._state if truncated else self._checkpoints[k]
 
             def taped_forward(k=k, start=start, length=length, source=source) -> None:
@@ -284,7 +298,16 @@ class Rollout:
                     wp.copy(self._adjoint.v, chain[0].v.grad)
 
             t = time.perf_counter()
-            if self.graphs.enabled:  # forward and backward as one graph: their time is counted as taped
+            if self._hand is not None:
+                targets = [loss_at.get(start + i + 1) for i in range(length)]
+                self._segment_loss.zero_()
+                self._hand.forward(self.material, source, length, targets, weight, self._segment_loss)
+                if self.pairs is not None and self.pairs.overflowed:
+                    raise _PairsOverflow()
+                out.taped_s += time.perf_counter() - t
+                t = time.perf_counter()
+                self._hand.backward(self.material, length, targets, weight, carry=k + 1 < len(starts) and not truncated)
+            elif self.graphs.enabled:  # forward and backward as one graph: their time is counted as taped
                 self.graphs.run(("segment", total, seg, k), lambda f=taped_forward, b=backward: (f(), b()))
             else:
                 taped_forward()
@@ -317,12 +340,7 @@ class Rollout:
         def forward() -> None:
             self._copy(state, self._initial)
             self._segment_loss.zero_()
-            for step in range(1, out.steps + 1):
-                self.solver.step(self.material, state, state)
-                frame_target = loss_at.get(step)
-                if frame_target is not None:
-                    wp.launch(self._loss_kernel, len(state.x), device=self.device,
-                              inputs=[weight, frame_target, state.x], outputs=[self._segment_loss])
+            self._advance(state, out.steps, loss_at, weight)
 
         self.graphs.run(("forward", out.steps), forward)
         self._check(state, out.steps)
@@ -333,7 +351,24 @@ class Rollout:
 
     # --- helpers ----------------------------------------------------------------------------------------------
 
+    def _advance(self, state: State, count: int, loss_at: dict[int, wp.array] | None = None,
+                 weight: float = 0.0) -> None:
+        """``count`` substeps of ``state`` in place, without the tape; the loss against ``loss_at`` (substeps from
+        this state -> target positions) is added to the segment's."""
+        targets = [loss_at.get(i + 1) if loss_at else None for i in range(count)]
+        if self._hand is not None:
+            self._hand.advance(self.material, state, count, targets, weight, self._segment_loss)
+            return
+        for target in targets:
+            self.solver.step(self.material, state, state)
+            if target is not None:
+                wp.launch(self._loss_kernel, len(state.x), device=self.device, inputs=[weight, target, state.x],
+                          outputs=[self._segment_loss])
+
     def _ensure_chain(self, length: int) -> None:
+        if self._hand is not None:
+            self._hand.ensure(length)
+            return
         while len(self._chain) < length + 1:
             self._chain.append(self.solver.new_state(requires_grad=True))
         while len(self._scratch) < length:
@@ -345,6 +380,8 @@ class Rollout:
             arrays = {}
             self._target_cache = (target, arrays)
             self.graphs.clear()  # they read the old target's frames
+            if self._hand is not None:
+                self._hand.clear_graphs()
         if frame not in arrays:
             arrays[frame] = wp.array(target.positions[frame], dtype=self.solver.vec3, device=self.device)
         return arrays[frame]

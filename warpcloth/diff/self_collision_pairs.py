@@ -15,17 +15,27 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from ..kernels.diff_self_collision import candidate_pairs_kernel, pair_push_kernel
-from ..kernels.self_collision import to_float32_kernel
+from ..kernels.diff_self_collision import candidate_pairs_kernel, listed_pairs_kernel, pair_push_kernel
+from ..kernels.launch import CachedLaunch
+from ..kernels.self_collision import stale_list_kernel, to_float32_kernel
+from ..options import SolverOptions
+from ..self_collision import SKIN, NeighbourList
 
-__all__ = ["PairStage"]
+__all__ = ["ListedPairs", "PairLists", "PairStage"]
 
 DEFAULT_MAX_PAIRS = 8  # neighbours listed per mass; a cloth in contact with itself rarely has more
 
 @dataclass
-class _Pairs:
-    pairs: wp.array  # (copies * N, max_pairs) int32: neighbour indices, the first `found` of each row valid
-    found: wp.array  # (copies * N,) int32: neighbours within reach (may exceed max_pairs)
+class PairLists:
+    """The pairs of one step: for each mass the other masses within reach.
+
+    Attributes:
+        pairs: (copies * N, max_pairs) int32 neighbour indices, the first ``found`` of each row valid.
+        found: (copies * N,) int32 neighbours within reach (may exceed max_pairs: the extra ones are not listed).
+    """
+
+    pairs: wp.array
+    found: wp.array
 
 
 class PairStage:
@@ -53,7 +63,7 @@ class PairStage:
         self._to32 = to_float32_kernel(self._dtype) if self._dtype != wp.float32 else None
         self._points32 = wp.empty(self._dim, dtype=wp.vec3, device=self._device) if self._to32 else None
         self._most_found = wp.zeros(1, dtype=wp.int32, device=self._device)
-        self._lists: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # dst.x -> _Pairs
+        self._lists: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # dst.x -> PairLists
         self._model_inputs = ()  # what a listing kernel in place of the grid's reads after the reach (a mesh's)
         self.set_max_pairs(max_pairs)
 
@@ -68,6 +78,11 @@ class PairStage:
     def most_found(self) -> int:
         """The most neighbours any mass had in one step since :meth:`reset_count` (a device read)."""
         return int(self._most_found.numpy()[0])
+
+    @property
+    def most_found_array(self) -> wp.array:
+        """(1,) int32 on the device: :attr:`most_found`, for kernels that keep it."""
+        return self._most_found
 
     @property
     def overflowed(self) -> bool:
@@ -86,28 +101,91 @@ class PairStage:
         self.reset_count()
         return self.max_pairs
 
-    def _lists_for(self, dst) -> _Pairs:
+    def _lists_for(self, dst) -> PairLists:
         lists = self._lists.get(dst.x)
         if lists is None:
-            lists = _Pairs(
+            lists = PairLists(
                 pairs=wp.empty((self._dim, self.max_pairs), dtype=wp.int32, device=self._device),
                 found=wp.empty(self._dim, dtype=wp.int32, device=self._device),
             )
             self._lists[dst.x] = lists
         return lists
 
-    def __call__(self, material, last, src, dst) -> None:
+    def list_into(self, x: wp.array, lists: PairLists, v: wp.array | None = None) -> None:
+        """Lists the pairs within reach at positions ``x`` into ``lists`` (of :attr:`max_pairs` entries a mass), off
+        the tape: the neighbour search is not differentiated (``v``, the displacements, is not needed here)."""
         dev = self._device
-        lists = self._lists_for(dst)
-        points = src.x
-        # The neighbour search is not differentiated: none of these launches goes on the tape.
+        points = x
         if self._to32 is not None:  # the hash grid takes float32 points
-            wp.launch(self._to32, self._dim, inputs=[src.x], outputs=[self._points32], device=dev, record_tape=False)
+            wp.launch(self._to32, self._dim, inputs=[x], outputs=[self._points32], device=dev, record_tape=False)
             points = self._points32
         self._grid.build(points, self._cell)
         wp.launch(self._list_pairs, self._dim, device=dev, record_tape=False,
-                  inputs=[self._n, self._grid.id, self._model.pinned, self._reach, *self._model_inputs, points, src.x],
+                  inputs=[self._n, self._grid.id, self._model.pinned, self._reach, *self._model_inputs, points, x],
                   outputs=[lists.pairs, lists.found, self._most_found])
+
+    def __call__(self, material, last, src, dst) -> None:
+        dev = self._device
+        lists = self._lists_for(dst)
+        self.list_into(src.x, lists)
         wp.launch(self._push, self._dim, device=dev,
                   inputs=[self._thickness, self._inv_substeps, lists.pairs, lists.found, src.x, src.v],
                   outputs=[dst.x, dst.v])
+
+
+class ListedPairs:
+    """The pairs within reach of each step, from a neighbour list kept over steps (CPU; for the hand-written adjoint
+    of warpcloth/diff/substep_adjoint.py). :meth:`list_into` lists them as :class:`PairStage` does, with the same
+    counts (:attr:`max_pairs`, :attr:`most_found`, :meth:`grow`).
+
+    The list is the CPU forward stage's (warpcloth/self_collision.py ``NeighbourListStage``: a skin, builds that
+    look ahead), checked each step; but its check exempts no fast masses, so that every pair within reach is in the
+    list, its stencil or, for a mass with more than the list holds, the build's cells. That rebuilds a little more
+    often (docs/gradients.md) and spares a second way of finding pairs.
+
+    Args:
+        model: the solver's :class:`~warpcloth.solver.DeviceModel` (a grid cloth on the CPU).
+        options: the list's capacity and lead (:class:`~warpcloth.options.SolverOptions`).
+    """
+
+    def __init__(self, model, options: SolverOptions, max_pairs: int = DEFAULT_MAX_PAIRS):
+        dtype, dev = model.dtype, model.device
+        reach = 2.0 * model.scene.cloth.thickness
+        skin = SKIN * reach
+        self._model = model
+        # A hair more than reach + skin, as the forward stage's list: rounding never loses a pair the bound promises.
+        self.list = NeighbourList(model, (reach + skin) * (1.0 + 1e-5), options.neighbour_list_capacity, skin,
+                                  options.neighbour_list_lead)
+        self._reach = dtype(reach)
+        self._skin = dtype(skin)
+        masses = self.list.masses
+        self._fast = wp.zeros(1, dtype=wp.int32, device=dev)  # the check's room for exempted masses: none kept
+        self._fast_count = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._is_fast = wp.zeros(masses, dtype=wp.int32, device=dev)
+        self._stale = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._check = CachedLaunch(stale_list_kernel(dtype, 0), 1, dev)
+        self._list_pairs = listed_pairs_kernel(dtype, has_pins=model.has_pins)
+        self._most_found = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.max_pairs = int(max_pairs)
+
+    def set_max_pairs(self, max_pairs: int) -> None:
+        """Lists of ``max_pairs`` entries from now on (their owner allocates them)."""
+        self.max_pairs = int(max_pairs)
+
+    most_found = PairStage.most_found
+    most_found_array = PairStage.most_found_array
+    overflowed = PairStage.overflowed
+    reset_count = PairStage.reset_count
+    grow = PairStage.grow
+
+    def list_into(self, x: wp.array, lists: PairLists, v: wp.array | None = None) -> None:
+        """Lists the pairs within reach at positions ``x`` into ``lists`` (of :attr:`max_pairs` entries a mass);
+        ``v``: the masses' displacements per step, which a rebuild looks ahead along."""
+        nl = self.list
+        self._check(self._skin, nl.x_built, x, nl.centre, self._fast, self._fast_count, self._is_fast, self._stale)
+        wp.capture_if(self._stale, on_true=nl.build, x=x, v=v)
+        lists.found.zero_()
+        wp.launch(self._list_pairs, nl.masses, device=self._model.device,
+                  inputs=[nl.nw, nl.nh, self._model.pinned, self._reach, nl.neighbours, nl.neighbour_count, nl.gx,
+                          nl.cell_rows, nl.cell, nl.cell_start, nl.cell_sorted, x],
+                  outputs=[lists.pairs, lists.found])

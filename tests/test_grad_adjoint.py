@@ -1,0 +1,171 @@
+"""The hand-written adjoint of a substep (kernels/grid_adjoint.py, warpcloth/diff/substep_adjoint.py) against central
+finite differences and against Warp's generated adjoints on the tape, float64, on small grids.
+
+One substep from inputs where its non-smooth stages have work to do (springs past 110% and in the ramp of Provot's
+weights, masses entering the plane or the sphere, with and without the friction ramp, pairs within the
+self-collision's reach), checked to be active: the adjoint of a random linear functional of the end state against
+central differences along a random direction of the start state and the material (steps of 2e-8 and 1e-8,
+extrapolated: Provot's weights ramp in over 0.5% of a spring's limit, 1e-4 of length, where the substep's
+curvature is large), and the
+adjoint's every entry against the tape's through the differentiable solver. Pinned masses are left out of the
+directions and the comparison: their adjoint is passed on without the self-collision's share (it changes no other
+mass and no material derivative, as a pinned mass never moves). Then whole rollouts: the hand-written gradient
+against the tape's over the horizons of tests/test_grad_rollout.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+from cases import small
+
+import warpcloth
+from warpcloth.diff.loss import load_target
+from warpcloth.diff.params import material_values, scene_with
+from warpcloth.diff.rollout import Rollout
+from warpcloth.diff.substep_adjoint import SubstepAdjoint
+from warpcloth.model import build_grid, grid_positions
+from warpcloth.scene import Scene
+from warpcloth.solver import Solver, State
+
+H = 2e-8
+FIELDS = ("ks", "damping", "mass", "sphere_friction", "plane_friction")
+MATERIAL = {"ks": 5000.0, "damping": 0.01, "mass": 0.06, "sphere_friction": 0.3, "plane_friction": 0.4}
+
+
+def substep_case(case: str, rng: np.random.Generator) -> tuple[Scene, np.ndarray, np.ndarray]:
+    """A scene of tests/cases.py ``small`` (pinned at one corner) and a start state ``(x, v)`` for one substep."""
+    name, _, ramp = case.partition(":")
+    scene = small(name, n=10).with_cloth(pinned=[[0, 0]])
+    if ramp:
+        scene = scene.with_simulation(friction_ramp=0.003)
+    c = scene.cloth
+    spacing = c.width / (c.num_width_points - 1)
+    x = grid_positions(scene)
+    v = rng.normal(scale=spacing / 50.0, size=x.shape)
+    if name == "pinned2":  # springs well past 110%, others in the ramp of their weights
+        x = x + rng.normal(scale=spacing / 5.0, size=x.shape)
+    elif name == "plane":  # about half of the masses cross the plane in this substep
+        x[:, 1] = scene.plane.point[1] + rng.uniform(1e-4, 2e-3, len(x))
+        v[:, 1] = -rng.uniform(0.0, 4e-3, len(x))
+    elif name == "sphere":  # the masses over the sphere at its surface, half of them inside
+        o, r = np.asarray(scene.sphere.origin), scene.sphere.radius
+        d = x - o
+        d[:, 1] = np.sqrt(np.maximum(r * r - d[:, 0] ** 2 - d[:, 2] ** 2, 0.0))
+        x = o + d / np.linalg.norm(d, axis=1, keepdims=True) * r * rng.uniform(0.98, 1.01, (len(x), 1))
+    elif name == "selfCollision":  # reach above the spacing: neighbours push each other
+        x = x + rng.normal(scale=spacing / 10.0, size=x.shape)
+    return scene, x, v
+
+
+def hand_substep(hand: SubstepAdjoint, material, x, v, wx=None, wv=None):
+    """One recorded substep from (x, v); with the weights, their functional's adjoint: (x0, v0) and the material."""
+    vec3 = hand.solver.vec3
+    source = State(wp.array(x, dtype=vec3), wp.array(v, dtype=vec3))
+    hand.ensure(1)
+    loss = wp.zeros(1, dtype=wp.float64)
+    hand.forward(material, source, 1, [None], 0.0, loss)
+    end = hand.chain[1]
+    if wx is None:
+        return end.x.numpy(), end.v.numpy()
+    hand.adjoint.x.assign(wp.array(wx, dtype=vec3))
+    hand.adjoint.v.assign(wp.array(wv, dtype=vec3))
+    hand.backward(material, 1, [None], 0.0, carry=True)
+    grads = {f: getattr(material, f).grad.numpy()[0] for f in FIELDS}
+    return hand.adjoint.x.numpy(), hand.adjoint.v.numpy(), grads
+
+
+def was_active(case: str, scene: Scene, hand: SubstepAdjoint, x0: np.ndarray) -> bool:
+    record = hand._records[0]
+    x1, x2 = record.x1.numpy(), record.x2.numpy()
+    name = case.partition(":")[0]
+    if name == "pinned2":
+        a, b, _, rest = build_grid(scene).spring_list()
+        ratio = np.linalg.norm(x2[a] - x2[b], axis=1) / (1.1 * rest)
+        return bool((ratio > 1.0).mean() > 0.05 and ((ratio > 0.995) & (ratio < 1.0)).any())
+    if name == "plane":
+        p, nrm = np.asarray(scene.plane.point), np.asarray(scene.plane.normal)
+        return bool((((x1 - p) @ nrm) * ((x0 - p) @ nrm) < 0).mean() > 0.2)
+    if name == "sphere":
+        return bool((np.linalg.norm(x1 - scene.sphere.origin, axis=1) < scene.sphere.radius).mean() > 0.2)
+    return bool((record.lists.found.numpy() > 0).mean() > 0.5)
+
+
+@pytest.mark.parametrize("gather", [False, True], ids=["scatter", "gather"])  # the CPU's layout, and CUDA's
+@pytest.mark.parametrize("case", ["pinned2", "plane", "plane:ramp", "sphere", "sphere:ramp", "selfCollision"])
+def test_substep_adjoint_matches_finite_differences_and_the_tape(case, gather):
+    rng = np.random.default_rng(11)
+    scene, x, v = substep_case(case, rng)
+    solver = Solver(scene, precision="float64", differentiable=True)
+    hand = SubstepAdjoint(solver, graph=False, gather=gather)
+    free = (build_grid(scene).pinned == 0)[:, None]
+    wx, wv = rng.normal(size=x.shape), rng.normal(size=x.shape)
+    dx, dv = rng.normal(size=x.shape) * free, rng.normal(size=x.shape)
+    dmat = {f: rng.normal() * MATERIAL[f] for f in FIELDS}
+
+    material = solver.material(**MATERIAL, requires_grad=True)
+    adj_x, adj_v, grads = hand_substep(hand, material, x, v, wx, wv)
+    assert was_active(case, scene, hand, x)
+    directional = np.sum(adj_x * dx) + np.sum(adj_v * dv) + sum(grads[f] * dmat[f] for f in FIELDS)
+
+    def functional(h: float) -> float:
+        m = solver.material(**{f: MATERIAL[f] + h * dmat[f] for f in FIELDS})
+        end_x, end_v = hand_substep(hand, m, x + h * dx, v + h * dv)
+        return float(np.sum(wx * end_x) + np.sum(wv * end_v))
+
+    # Central differences at H and H / 2, extrapolated (Richardson).
+    fd_h, fd_h2 = ((functional(h) - functional(-h)) / (2 * h) for h in (H, H / 2))
+    fd = (4.0 * fd_h2 - fd_h) / 3.0
+    assert abs(directional - fd) <= 1e-6 * abs(fd), (directional, fd)
+
+    # Warp's generated adjoint of the differentiable solver's stages, on the tape.
+    taped = solver.material(**MATERIAL, requires_grad=True)
+    start = State(wp.array(x, dtype=solver.vec3, requires_grad=True), wp.array(v, dtype=solver.vec3, requires_grad=True))
+    end = solver.new_state(requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        solver.step(taped, start, end, solver.new_intermediates(requires_grad=True))
+    tape.backward(grads={end.x: wp.array(wx, dtype=solver.vec3), end.v: wp.array(wv, dtype=solver.vec3)})
+    scale = np.abs(start.x.grad.numpy()).max()
+    np.testing.assert_allclose(adj_x * free, start.x.grad.numpy() * free, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(adj_v, start.v.grad.numpy(), rtol=0, atol=1e-10 * np.abs(adj_v).max())
+    for f in FIELDS:
+        assert grads[f] == pytest.approx(getattr(taped, f).grad.numpy()[0], rel=1e-9, abs=1e-12 * abs(grads["ks"])), f
+
+
+ROLLOUTS = {  # scene: frames (tests/test_grad_rollout.py's horizons, over which each scene's stage is active)
+    "pinned2": 10,
+    "pinned4": 10,
+    "sphere": 8,
+    "plane": 8,
+    "selfCollision": 6,
+}
+
+
+@pytest.mark.parametrize("name", list(ROLLOUTS))
+def test_rollout_gradient_is_the_tapes(name, device):
+    frames = ROLLOUTS[name]
+    scene = small(name)
+    changes = {"ks": 4000.0, "damping": 0.3, "density": 180.0}
+    if scene.plane is not None or scene.sphere is not None:
+        changes["friction"] = 0.6
+    other = scene_with(scene, changes)
+    target = load_target(warpcloth.Simulator(other, precision="float64").rollout(frames), scene.cloth.num_points)
+    results = {}
+    for adjoint in ("hand", "tape"):
+        rollout = Rollout(scene, device=device, precision="float64", adjoint=adjoint)
+        results[adjoint] = rollout.evaluate(material_values(scene), target, frames)
+    hand, tape = results["hand"], results["tape"]
+    assert hand.loss[0] == pytest.approx(tape.loss[0], rel=1e-12)
+    scale = max(abs(tape.grad[f][0]) for f in ("damping", "plane_friction", "sphere_friction"))
+    for f in FIELDS:
+        # ks and mass have no effect on a flat landing on the plane: 0 against the tape's rounding.
+        assert hand.grad[f][0] == pytest.approx(tape.grad[f][0], rel=1e-9, abs=1e-12 * scale), f
+
+
+def test_hand_written_adjoint_refuses_what_it_does_not_cover():
+    scene = small("pinned2").with_simulation(provot="sequential")
+    with pytest.raises(ValueError, match="hand-written adjoint covers grid cloths"):
+        Rollout(scene, adjoint="hand")
+    assert Rollout(scene)._hand is None  # "auto" takes the tape
