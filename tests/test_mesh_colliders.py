@@ -297,19 +297,23 @@ def test_usd_time_samples_move_a_collider_as_keyframes_do(tmp_path, device):
     a = Simulator(keyframed, precision="float64", device=device).rollout(30)
     b = Simulator(sampled, precision="float64", device=device).rollout(30)
     assert np.array_equal(a, b)
+    # The captured frames, the BVH's refit recorded in them, replay what the launches do one by one.
+    assert np.array_equal(Simulator(sampled, precision="float64", device=device, graph=False).rollout(30), b)
     assert (a[-1, :, 1] > a[-2, :, 1]).any()  # the box lifts the cloth
 
 
 def test_grid_as_mesh_cloth_meets_a_mesh_collider_as_the_grid(tmp_path, device):
     # The mesh cloth's solver calls the same collider passes: a grid stepped as a mesh onto an icosphere follows the
-    # grid to float64 rounding (the mesh cloth sums a vertex's springs in another order).
+    # grid to float64 rounding (the mesh cloth sums a vertex's springs in another order). On CUDA the two cloth
+    # kernels' contractions into FMAs differ too, and the contact with the facets grows that rounding: 7.3e-11
+    # after 20 frames on an H100 (2026-12-23), far below any wrong contact (1e-6 and more within a substep).
     points, tris = icosphere((0.5, 0.7, 0.5), 0.2)
     scene = with_meshes(cloth_scene(), tmp_path, {"mesh": save(tmp_path, "ball.obj", points, tris), "friction": 0.3})
     grid = Simulator(scene, precision="float64", device=device).rollout(20)
     mesh = Simulator(scene, precision="float64", device=device, mesh=cloth_mesh_from_grid(build_grid(scene)))
     traj = mesh.rollout(20)
     assert (np.linalg.norm(grid - [0.5, 0.7, 0.5], axis=2) < 0.21).any()  # it touched the ball
-    assert np.abs(traj - grid).max() < 1e-12
+    assert np.abs(traj - grid).max() < (1e-12 if device == "cpu" else 1e-9)
 
 
 # --- gradients ---------------------------------------------------------------------------------------------------
