@@ -321,8 +321,9 @@ def test_grid_as_mesh_cloth_meets_a_mesh_collider_as_the_grid(tmp_path, device):
 
 def test_gradient_through_a_mesh_plane_is_the_planes(tmp_path):
     # The tape through the mesh's contact, on the quad that is cases.small's plane (1 cm below a 12 x 12 cloth, which
-    # lands on it at frame 7): the same motion by the same arithmetic, so the plane's gradient exactly, and central
-    # differences agree with it (measured 2e-7 relative). (With wp.config.verify_autograd_array_access the mesh's
+    # lands on it at frame 7): the same motion by the same arithmetic, so the plane's gradient (the plane's from the
+    # hand-written adjoint, warpcloth/diff/substep_adjoint.py: the same derivative summed in another order, 1.9e-14
+    # apart relative), and central differences agree with it (measured 2e-7 relative). (With wp.config.verify_autograd_array_access the mesh's
     # kernels raise no warning; it is left off here, where it would recompile every kernel for half a minute.)
     from cases import small
 
@@ -337,7 +338,7 @@ def test_gradient_through_a_mesh_plane_is_the_planes(tmp_path):
     on_plane = Objective(scene, target, ["damping"], frames=8, precision="float64")(values)[1]["damping"]
     check = finite_difference_check(Objective(meshed, target, ["damping"], frames=8, precision="float64"), values,
                                     rel_steps=(1e-6,))[0]
-    assert check.tape == on_plane and on_plane != 0.0
+    assert check.tape == pytest.approx(on_plane, rel=1e-12) and on_plane != 0.0
     assert check.rel_error < 1e-5
 
 
