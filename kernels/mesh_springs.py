@@ -26,7 +26,7 @@ import warp as wp
 from .collide import colliders_struct
 from .grid_mass import state_access_funcs
 from .integrate import hooke_func
-from .mesh_step import integrate_func, model_reads
+from .mesh_step import CPU_LAYOUT, integrate_func, model_reads, springs_of_func
 from .stencil import BENDING_KS_SCALE, pinned_func, vector_type
 
 # Forward only (the differentiable solver runs kernels/mesh_step.py); the variables a loop changes are declared as
@@ -42,7 +42,8 @@ def spring_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bo
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
     position, write = state_access_funcs(dtype, direct=True)
-    index, scalar, ranges_of = model_reads(dtype, direct=True)
+    index, _, scalar = model_reads(dtype, wp.int32, direct=True)
+    springs_of = springs_of_func(CPU_LAYOUT)
     hooke = hooke_func(dtype)
     integrate = integrate_func(dtype, plane=plane, sphere=sphere)
 
@@ -55,7 +56,8 @@ def spring_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bo
         spring_a: wp.array(dtype=wp.int32),
         spring_b: wp.array(dtype=wp.int32),
         rest: wp.array(dtype=dtype),
-        ranges: wp.array(dtype=wp.vec4i),
+        slice_start: wp.array(dtype=wp.int32),  # CSR (kernels/mesh_step.py)
+        counts: wp.array(dtype=wp.int32),
         entry_spring: wp.array(dtype=wp.int32),
         mass_weight: wp.array(dtype=dtype),
         pinned: wp.array(dtype=wp.int32),
@@ -99,10 +101,10 @@ def spring_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bo
                 m = mass[copy]
                 if wp.static(not uniform_mass):
                     m = m * scalar(mass_weight, i)
-                r = ranges_of(ranges, i)
+                first, _, bending_end, _ = springs_of(slice_start, counts, i)
                 f = gravity * m
-                e = r[0]
-                while e < r[2]:  # the pulling and the bending springs
+                e = first
+                while e < first + bending_end:  # the pulling and the bending springs
                     ref = index(entry_spring, e)
                     if ref >= 0:
                         f += position(force, forces + ref)

@@ -1,11 +1,15 @@
 """The gather kernels of a mesh cloth: a step in two passes over the vertices, each reading its incident springs.
 
-A mesh has no stencil, so each vertex finds its springs in a per-vertex adjacency (CSR): vertex ``i``'s entries are
-``ranges[i] = (begin, bending, passive, end)`` into ``other`` (the spring's other end, a vertex of the same copy)
-and ``rest`` (the spring's rest length), ordered so that ``[begin, bending)`` holds the springs that pull with
-``ks``, ``[bending, passive)`` those that pull with ``BENDING_KS_SCALE * ks``, and ``[passive, end)`` those of a
-kind the scene disables, which only Provot constrains (CS184 constrains every spring). The spring forces read the
-first two ranges, Provot all of them; neither reads a spring kind.
+A mesh has no stencil, so each vertex finds its springs in a per-vertex adjacency: vertex ``i``'s spring ``s``
+(``0 <= s < count``) is entry ``first + s * stride`` of ``offset`` (the spring's other end, ``i + offset``, a
+vertex of the same copy) and ``rest`` (its rest length), with ``first = slice_start[i // stride] + i % stride``:
+CSR where the stride is 1, and where it is the width of a CUDA warp, the springs of a warp's vertices interleaved
+so that its threads read consecutive entries (:class:`MeshLayout`). A vertex's ``counts`` word packs how many of
+its springs pull with ``ks`` (the first ones), where those that pull with ``BENDING_KS_SCALE * ks`` end, and how
+many there are: the rest are of a kind the scene disables, which only Provot constrains (CS184 constrains every
+spring). The spring forces read the pulling ones, Provot all of them; neither reads a spring kind. The passes are
+bound by the bytes they move, so the adjacency is kept small: the counts in one word, the other ends as 16-bit
+offsets where the mesh's vertex order allows (``short_offsets``).
 
 The passes are the grid's (kernels/grid_step.py), with the same arithmetic per spring: ``mesh_verlet_kernel``
 (gravity, springs, Verlet with damping and, where no self-collision comes between, the plane and the sphere), then
@@ -22,15 +26,16 @@ kernels are: thread ``tid`` is vertex ``tid % n`` of copy ``tid // n``; or, with
 passes), one thread a copy walks its vertices in order: the CPU runs a launch's threads one after the other anyway,
 and a thread's start (a call, its index) would otherwise be paid once a vertex.
 
-Two loop forms: forward kernels walk each vertex's range in a loop of run-time length, reading the model's arrays
+Two loop forms: forward kernels walk each vertex's springs in a loop of run-time length, reading the arrays
 through their pointers (kernels/grid_mass.py ``position_func``); the differentiable solver's kernels (``unroll``:
-the most entries a vertex has) unroll a loop of that static length with a test per entry, because Warp's adjoint
+the most springs a vertex has) unroll a loop of that static length with a test per spring, because Warp's adjoint
 of a dynamic loop does not replay sums carried from one iteration to the next, and read through Warp's indexing,
 which has an adjoint.
 """
 
 
 import functools
+from dataclasses import dataclass
 
 import warp as wp
 
@@ -43,44 +48,99 @@ from .stencil import BENDING_KS_SCALE, pinned_func, vector_type
 # Forward kernels declare the variables their loops change as int(0), for Warp.
 # ruff: noqa: UP018, RUF046
 
+COUNT_BITS = 10  # each of a vertex's three counts in its packed ``counts`` word: at most 1023 springs a vertex
+SHORT_OFFSET = 2**15  # 16-bit offsets hold other ends less than this many vertices away
 
-def module_options(unroll: int) -> dict:
-    """The kernels' module options: an adjoint only for the differentiable form (``unroll`` > 0), whose loop Warp
-    must unroll whatever its length."""
-    if unroll:
-        return {"enable_backward": True, "max_unroll": max(16, unroll)}
-    return {"enable_backward": False}
+
+@dataclass(frozen=True)
+class MeshLayout:
+    """How the adjacency lies in memory and how a kernel walks it.
+
+    Attributes:
+        stride: entries between a vertex's consecutive springs: 1 for CSR (each vertex's springs together), or the
+            width of a slice of vertices whose springs are interleaved (spring s of the slice's vertex l at
+            ``slice start + s * stride + l``), so that the threads of a CUDA warp read consecutive entries.
+        unroll: loops of this static length, each spring behind a test (0: a loop of run-time length); the
+            differentiable kernels need it (see the module's docstring).
+        differentiable: the kernels the tape differentiates (an adjoint, Warp's indexing), else forward ones.
+        fast_math: compile with CUDA's approximate float32 square roots and divisions and take the
+            reciprocal-root spring force (kernels/integrate.py ``hooke_func``), as the grid's forward CUDA passes do
+            (``SolverOptions.fast_math``); float64 and the CPU are never affected.
+        short_offsets: the other ends as int16 offsets (every spring joins vertices less than ``SHORT_OFFSET``
+            apart in the mesh's order), else int32.
+    """
+
+    stride: int = 1
+    unroll: int = 0
+    differentiable: bool = False
+    fast_math: bool = False
+    short_offsets: bool = False
+
+    @property
+    def offset_type(self):
+        return wp.int16 if self.short_offsets else wp.int32
+
+    def module_options(self) -> dict:
+        options = {"enable_backward": self.differentiable, "fast_math": self.fast_math}
+        if self.unroll:
+            options["max_unroll"] = max(16, self.unroll)
+        return options
+
+
+CPU_LAYOUT = MeshLayout()
 
 
 @functools.cache
-def model_reads(dtype, *, direct: bool):
-    """``(index, scalar, ranges)``: ``a[i]`` of an int32, a ``dtype`` and a vec4i array, through the array's pointer
-    where ``direct`` (forward kernels), else through Warp's indexing."""
+def model_reads(dtype, offset_type, *, direct: bool):
+    """``(index, offset, scalar)``: ``a[i]`` of an int32, an ``offset_type`` (as an int) and a ``dtype`` array,
+    through the array's pointer where ``direct`` (forward kernels), else through Warp's indexing."""
 
     @wp.func_native("return a.data[i];")
     def index_direct(a: wp.array(dtype=wp.int32), i: int) -> int: ...
 
-    @wp.func_native("return a.data[i];")
-    def scalar_direct(a: wp.array(dtype=dtype), i: int) -> dtype: ...
+    @wp.func_native("return a.data[i];")  # widened to int by C++
+    def offset_direct(a: wp.array(dtype=offset_type), i: int) -> int: ...
 
     @wp.func_native("return a.data[i];")
-    def ranges_direct(a: wp.array(dtype=wp.vec4i), i: int) -> wp.vec4i: ...
+    def scalar_direct(a: wp.array(dtype=dtype), i: int) -> dtype: ...
 
     @wp.func
     def index(a: wp.array(dtype=wp.int32), i: int):
         return a[i]
 
     @wp.func
+    def offset(a: wp.array(dtype=offset_type), i: int):
+        return int(a[i])
+
+    @wp.func
     def scalar(a: wp.array(dtype=dtype), i: int):
         return a[i]
 
-    @wp.func
-    def ranges(a: wp.array(dtype=wp.vec4i), i: int):
-        return a[i]
-
     if direct:
-        return index_direct, scalar_direct, ranges_direct
-    return index, scalar, ranges
+        return index_direct, offset_direct, scalar_direct
+    return index, offset, scalar
+
+
+@functools.cache
+def springs_of_func(layout: MeshLayout):
+    """``springs_of(slice_start, counts, i) -> (first, pulling, bending, total)``: where vertex i's springs begin,
+    how many of them pull with ks, where the bending ones end, and how many there are."""
+    index, _, _ = model_reads(wp.float32, layout.offset_type, direct=not layout.differentiable)
+    stride = layout.stride
+    mask = (1 << COUNT_BITS) - 1
+
+    @wp.func
+    def springs_of(slice_start: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32), i: int):
+        if wp.static(stride > 1):  # unsigned: a division by a power of two is a shift
+            first = index(slice_start, int(wp.uint32(i) // wp.uint32(wp.static(stride)))) + int(
+                wp.uint32(i) % wp.uint32(wp.static(stride)))
+        else:
+            first = index(slice_start, i)
+        c = index(counts, i)
+        return (first, c & wp.static(mask), (c >> wp.static(COUNT_BITS)) & wp.static(mask),
+                c >> wp.static(2 * COUNT_BITS))
+
+    return springs_of
 
 
 @functools.cache
@@ -98,75 +158,86 @@ def vertex_of_thread_func(batched: bool):
 
 
 @functools.cache
-def spring_forces_func(dtype, unroll: int):
-    """``forces(f, xi, xs, base, other, rest, begin, end, k) -> f``: ``f`` plus the Hooke forces on a vertex at
-    ``xi`` of its springs in ``[begin, end)`` (stiffness ``k``), the other ends read from ``xs`` at ``base +
-    other[e]``. ``unroll``: a static loop of that many entries (see the module's docstring), else a loop of
-    run-time length over arrays read through their pointers."""
+def spring_forces_func(dtype, layout: MeshLayout):
+    """``forces(f, xi, xs, c, offset, rest, first, pulling, end, k, k_bending) -> f``: ``f`` plus the Hooke forces
+    on the vertex at ``c`` in ``xs`` (position ``xi``) of its springs ``0 <= s < end`` (entry ``first + s *
+    stride``; stiffness ``k`` below ``pulling``, ``k_bending`` from there), the other ends at ``c + offset[e]``."""
     vec3 = vector_type(dtype)
-    hooke = hooke_func(dtype)
-    direct = unroll == 0
+    direct = not layout.differentiable
+    hooke = hooke_func(dtype, reciprocal_root=layout.fast_math and dtype == wp.float32)
     position = position_func(dtype, direct=direct)
-    index, scalar, _ = model_reads(dtype, direct=direct)
+    _, offset_of, scalar = model_reads(dtype, layout.offset_type, direct=direct)
+    stride, unroll, offsets = layout.stride, layout.unroll, layout.offset_type
 
     @wp.func
-    def forces_loop(f: vec3, xi: vec3, xs: wp.array(dtype=vec3), base: int, other: wp.array(dtype=wp.int32),
-                    rest: wp.array(dtype=dtype), begin: int, end: int, k: dtype):
-        e = begin
-        while e < end:
-            f += hooke(xi, position(xs, base + index(other, e)), scalar(rest, e), k)
-            e += 1
+    def spring_force(xi: vec3, xs: wp.array(dtype=vec3), c: int, offset: wp.array(dtype=offsets),
+                     rest: wp.array(dtype=dtype), e: int, k: dtype):
+        return hooke(xi, position(xs, c + offset_of(offset, e)), scalar(rest, e), k)
+
+    @wp.func
+    def forces_loop(f: vec3, xi: vec3, xs: wp.array(dtype=vec3), c: int, offset: wp.array(dtype=offsets),
+                    rest: wp.array(dtype=dtype), first: int, pulling: int, end: int, k: dtype, k_bending: dtype):
+        s = int(0)
+        while s < end:
+            f += spring_force(xi, xs, c, offset, rest, first + s * wp.static(stride), wp.where(s < pulling, k,
+                                                                                               k_bending))
+            s += 1
         return f
 
     @wp.func
-    def forces_unrolled(f: vec3, xi: vec3, xs: wp.array(dtype=vec3), base: int, other: wp.array(dtype=wp.int32),
-                        rest: wp.array(dtype=dtype), begin: int, end: int, k: dtype):
+    def forces_unrolled(f: vec3, xi: vec3, xs: wp.array(dtype=vec3), c: int, offset: wp.array(dtype=offsets),
+                        rest: wp.array(dtype=dtype), first: int, pulling: int, end: int, k: dtype,
+                        k_bending: dtype):
         for s in range(wp.static(unroll)):
-            e = begin + s
-            if e < end:
-                f += hooke(xi, position(xs, base + index(other, e)), scalar(rest, e), k)
+            if s < end:
+                f += spring_force(xi, xs, c, offset, rest, first + s * wp.static(stride),
+                                  wp.where(s < pulling, k, k_bending))
         return f
 
     return forces_unrolled if unroll else forces_loop
 
 
 @functools.cache
-def provot_mean_func(dtype, *, has_pins: bool, unroll: int):
-    """``provot_mean(xs, base, xi, other, rest, pinned, begin, end) -> delta``: the mean correction of the
-    over-stretched springs in ``[begin, end)`` of a free vertex at ``xi`` (zero if none), each spring's correction
-    the grid's (kernels/grid_mass.py ``spring_correction_func``), their mean taken as the grid takes it;
-    ``unroll`` as for :func:`spring_forces_func`."""
+def provot_mean_func(dtype, layout: MeshLayout, *, has_pins: bool):
+    """``provot_mean(xs, c, i, xi, offset, rest, pinned, first, end) -> delta``: the mean correction of the
+    over-stretched springs ``0 <= s < end`` (entries as for :func:`spring_forces_func`) of the free vertex i of its
+    copy, at ``c`` in ``xs`` (position ``xi``), zero if none; each spring's correction the grid's
+    (kernels/grid_mass.py ``spring_correction_func``), their mean taken as the grid takes it."""
     vec3 = vector_type(dtype)
+    direct = not layout.differentiable
     correction = spring_correction_func(dtype, has_pins=has_pins)
-    direct = unroll == 0
     position = position_func(dtype, direct=direct)
-    index, scalar, _ = model_reads(dtype, direct=direct)
+    _, offset_of, scalar = model_reads(dtype, layout.offset_type, direct=direct)
+    stride, unroll, offsets = layout.stride, layout.unroll, layout.offset_type
 
     @wp.func
-    def provot_loop(xs: wp.array(dtype=vec3), base: int, xi: vec3, other: wp.array(dtype=wp.int32),
-                    rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32), begin: int, end: int):
+    def spring_correction(xs: wp.array(dtype=vec3), c: int, i: int, xi: vec3, offset: wp.array(dtype=offsets),
+                          rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32), e: int):
+        d = offset_of(offset, e)
+        return correction(position(xs, c + d) - xi, dtype(MAX_STRETCH) * scalar(rest, e), pinned, i + d)
+
+    @wp.func
+    def provot_loop(xs: wp.array(dtype=vec3), c: int, i: int, xi: vec3, offset: wp.array(dtype=offsets),
+                    rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32), first: int, end: int):
         total = vec3(dtype(0.0))
         weights = dtype(0.0)
-        e = begin
-        while e < end:
-            j = index(other, e)
-            delta, w = correction(position(xs, base + j) - xi, dtype(MAX_STRETCH) * scalar(rest, e), pinned, j)
+        s = int(0)
+        while s < end:
+            delta, w = spring_correction(xs, c, i, xi, offset, rest, pinned, first + s * wp.static(stride))
             total += delta
             weights += dtype(w)
-            e += 1
+            s += 1
         # The divisor of kernels/grid_mass.py's mean: the corrections' summed weights, at least 1 (zero stays zero).
         return total / wp.max(weights, dtype(1.0))
 
     @wp.func
-    def provot_unrolled(xs: wp.array(dtype=vec3), base: int, xi: vec3, other: wp.array(dtype=wp.int32),
-                        rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32), begin: int, end: int):
+    def provot_unrolled(xs: wp.array(dtype=vec3), c: int, i: int, xi: vec3, offset: wp.array(dtype=offsets),
+                        rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32), first: int, end: int):
         total = vec3(dtype(0.0))
         weights = dtype(0.0)
         for s in range(wp.static(unroll)):
-            e = begin + s
-            if e < end:
-                j = index(other, e)
-                delta, w = correction(position(xs, base + j) - xi, dtype(MAX_STRETCH) * scalar(rest, e), pinned, j)
+            if s < end:
+                delta, w = spring_correction(xs, c, i, xi, offset, rest, pinned, first + s * wp.static(stride))
                 total += delta
                 weights += dtype(w)
         return total / wp.max(weights, dtype(1.0))
@@ -197,28 +268,29 @@ def integrate_func(dtype, *, plane: bool, sphere: bool):
 
 @functools.cache
 def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool, sphere: bool, batched: bool,
-                       unroll: int = 0, walk: bool = False):
+                       layout: MeshLayout = CPU_LAYOUT, walk: bool = False):
     """Kernel: gravity and the springs of every vertex, Verlet, then the plane and the sphere (CS184's order) where
     ``plane``/``sphere`` are set; over ``copies * n`` threads, or ``copies`` with ``walk``. A pinned vertex keeps its
-    position with a zero displacement. ``unroll``: the differentiable form (the most springs a vertex has), else
-    the forward form."""
+    position with a zero displacement. ``layout``: how the adjacency is laid out and walked (:class:`MeshLayout`)."""
     vec3 = vector_type(dtype)
     vertex_of = vertex_of_thread_func(batched)
     is_pinned = pinned_func(has_pins)
-    direct = unroll == 0
-    forces = spring_forces_func(dtype, unroll)
+    direct = not layout.differentiable
+    forces = spring_forces_func(dtype, layout)
+    springs_of = springs_of_func(layout)
     read, write = state_access_funcs(dtype, direct=direct)
-    _, scalar, ranges_of = model_reads(dtype, direct=direct)
+    _, _, scalar = model_reads(dtype, layout.offset_type, direct=direct)
     integrate = integrate_func(dtype, plane=plane, sphere=sphere)
+    offsets = layout.offset_type
 
     @wp.func
-    def verlet_vertex(c: int, i: int, copy: int, ranges: wp.array(dtype=wp.vec4i), other: wp.array(dtype=wp.int32),
-                      rest: wp.array(dtype=dtype), mass_weight: wp.array(dtype=dtype),
-                      pinned: wp.array(dtype=wp.int32), gravity: vec3, dt: dtype, colliders: colliders_struct(dtype),
-                      ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype), mass: wp.array(dtype=dtype),
-                      plane_friction: wp.array(dtype=dtype), sphere_friction: wp.array(dtype=dtype),
-                      x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3),
-                      v_out: wp.array(dtype=vec3)):
+    def verlet_vertex(c: int, i: int, copy: int, slice_start: wp.array(dtype=wp.int32),
+                      counts: wp.array(dtype=wp.int32), offset: wp.array(dtype=offsets), rest: wp.array(dtype=dtype),
+                      mass_weight: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32), gravity: vec3, dt: dtype,
+                      colliders: colliders_struct(dtype), ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype),
+                      mass: wp.array(dtype=dtype), plane_friction: wp.array(dtype=dtype),
+                      sphere_friction: wp.array(dtype=dtype), x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
+                      x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
         x = read(x_in, c)
         v = vec3(dtype(0.0))
         if is_pinned(pinned, i) == 0:
@@ -226,22 +298,22 @@ def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool
             if wp.static(not uniform_mass):
                 m = m * scalar(mass_weight, i)
             k = ks[copy]
-            r = ranges_of(ranges, i)
-            base = c - i
+            first, pulling, bending, _ = springs_of(slice_start, counts, i)
             f = gravity * m
-            f = forces(f, x, x_in, base, other, rest, r[0], r[1], k)
-            f = forces(f, x, x_in, base, other, rest, r[1], r[2], k * dtype(wp.static(BENDING_KS_SCALE)))
+            f = forces(f, x, x_in, c, offset, rest, first, pulling, bending, k,
+                       k * dtype(wp.static(BENDING_KS_SCALE)))
             x, v = integrate(x, read(v_in, c), f, m, dtype(1.0) - damping[copy], dt, copy, colliders,
                              plane_friction, sphere_friction)
         write(x_out, c, x)
         write(v_out, c, v)
 
-    @wp.kernel(module="unique", module_options=module_options(unroll))
+    @wp.kernel(module="unique", module_options=layout.module_options())
     def mesh_verlet(
         # Model:
         n: int,
-        ranges: wp.array(dtype=wp.vec4i),
-        other: wp.array(dtype=wp.int32),
+        slice_start: wp.array(dtype=wp.int32),
+        counts: wp.array(dtype=wp.int32),
+        offset: wp.array(dtype=offsets),
         rest: wp.array(dtype=dtype),
         mass_weight: wp.array(dtype=dtype),
         pinned: wp.array(dtype=wp.int32),
@@ -265,46 +337,48 @@ def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool
             copy = wp.tid()
             i = int(0)
             while i < n:
-                verlet_vertex(copy * n + i, i, copy, ranges, other, rest, mass_weight, pinned, gravity, dt, colliders,
-                              ks, damping, mass, plane_friction, sphere_friction, x_in, v_in, x_out, v_out)
+                verlet_vertex(copy * n + i, i, copy, slice_start, counts, offset, rest, mass_weight, pinned, gravity,
+                              dt, colliders, ks, damping, mass, plane_friction, sphere_friction, x_in, v_in, x_out,
+                              v_out)
                 i += 1
         else:
             tid = wp.tid()
             copy, i = vertex_of(tid, n)
-            verlet_vertex(tid, i, copy, ranges, other, rest, mass_weight, pinned, gravity, dt, colliders, ks,
-                          damping, mass, plane_friction, sphere_friction, x_in, v_in, x_out, v_out)
+            verlet_vertex(tid, i, copy, slice_start, counts, offset, rest, mass_weight, pinned, gravity, dt,
+                          colliders, ks, damping, mass, plane_friction, sphere_friction, x_in, v_in, x_out, v_out)
 
     return mesh_verlet
 
 
 @functools.cache
 def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_in_place: bool = False,
-                       unroll: int = 0, walk: bool = False):
+                       layout: MeshLayout = CPU_LAYOUT, walk: bool = False):
     """Kernel: Provot's constraint on every spring, each free vertex moved by the mean correction, then, with
     ``sphere``, onto the sphere if it is inside (kernels/collide.py ``sphere_hold_func``).
 
     ``v_in_place``: launched with ``v_out`` the same array as ``v_in``, which it reads and writes only where a
-    vertex is corrected (a vertex's v is its own; never on a tape, which keeps each state). ``unroll``, ``walk`` as
+    vertex is corrected (a vertex's v is its own; never on a tape, which keeps each state). ``layout``, ``walk`` as
     for :func:`mesh_verlet_kernel`."""
     vec3 = vector_type(dtype)
     vertex_of = vertex_of_thread_func(batched)
     is_pinned = pinned_func(has_pins)
-    direct = unroll == 0
-    provot_mean = provot_mean_func(dtype, has_pins=has_pins, unroll=unroll)
+    direct = not layout.differentiable
+    provot_mean = provot_mean_func(dtype, layout, has_pins=has_pins)
+    springs_of = springs_of_func(layout)
     read, write = state_access_funcs(dtype, direct=direct)
-    _, _, ranges_of = model_reads(dtype, direct=direct)
     hold = sphere_hold_func(dtype)
+    offsets = layout.offset_type
 
     @wp.func
-    def provot_vertex(c: int, i: int, ranges: wp.array(dtype=wp.vec4i), other: wp.array(dtype=wp.int32),
-                      rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32),
+    def provot_vertex(c: int, i: int, slice_start: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
+                      offset: wp.array(dtype=offsets), rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32),
                       colliders: colliders_struct(dtype), x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
                       x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
         x = read(x_in, c)
         delta = vec3(dtype(0.0))
         if is_pinned(pinned, i) == 0:
-            r = ranges_of(ranges, i)
-            delta = provot_mean(x_in, c - i, x, other, rest, pinned, r[0], r[3])
+            first, _, _, total = springs_of(slice_start, counts, i)
+            delta = provot_mean(x_in, c, i, x, offset, rest, pinned, first, total)
             if wp.static(sphere):
                 delta = hold(x + delta, colliders.sphere_origin, colliders.sphere_radius) - x
         write(x_out, c, x + delta)
@@ -314,12 +388,13 @@ def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_
         else:
             write(v_out, c, read(v_in, c) + delta)
 
-    @wp.kernel(module="unique", module_options=module_options(0 if v_in_place else unroll))
+    @wp.kernel(module="unique", module_options=layout.module_options())
     def mesh_provot(
         # Model:
         n: int,
-        ranges: wp.array(dtype=wp.vec4i),
-        other: wp.array(dtype=wp.int32),
+        slice_start: wp.array(dtype=wp.int32),
+        counts: wp.array(dtype=wp.int32),
+        offset: wp.array(dtype=offsets),
         rest: wp.array(dtype=dtype),
         pinned: wp.array(dtype=wp.int32),
         colliders: colliders_struct(dtype),
@@ -334,11 +409,12 @@ def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_
             copy = wp.tid()
             i = int(0)
             while i < n:
-                provot_vertex(copy * n + i, i, ranges, other, rest, pinned, colliders, x_in, v_in, x_out, v_out)
+                provot_vertex(copy * n + i, i, slice_start, counts, offset, rest, pinned, colliders, x_in, v_in,
+                              x_out, v_out)
                 i += 1
         else:
             tid = wp.tid()
             _, i = vertex_of(tid, n)
-            provot_vertex(tid, i, ranges, other, rest, pinned, colliders, x_in, v_in, x_out, v_out)
+            provot_vertex(tid, i, slice_start, counts, offset, rest, pinned, colliders, x_in, v_in, x_out, v_out)
 
     return mesh_provot

@@ -22,7 +22,7 @@ from cases import perturbed_start, probe, small, state_of
 from warpcloth.cloth_mesh import ClothMesh, cloth_mesh_from_grid
 from warpcloth.diff.loss import load_target
 from warpcloth.diff.rollout import Rollout
-from warpcloth.mesh_passes import mesh_adjacency
+from warpcloth.mesh_passes import MESH_SLICE, MeshPasses, mesh_adjacency, upload_adjacency
 from warpcloth.mesh_self_collision import excluded_pairs
 from warpcloth.model import build_grid
 from warpcloth.options import SolverOptions
@@ -187,9 +187,10 @@ def test_adjacency_lists_every_spring_from_both_ends():
 
 
 def test_mesh_layouts_agree_bit_for_bit(device):
-    # The CPU's forward form (each spring once, one thread a copy), the gather passes (CUDA's) and the
-    # differentiable solver's unrolled kernels make the same sums in the same order: the same states, bit for bit,
-    # on a general mesh with pins, per-vertex masses and two copies of different materials.
+    # The CPU's forward form (each spring once, one thread a copy), the gather passes over CSR and over CUDA's
+    # sliced layout, and the differentiable solver's unrolled kernels make the same sums in the same order: the
+    # same states, bit for bit, on a general mesh with pins, per-vertex masses and two copies of different
+    # materials.
     scene = scene_of("sphere").with_simulation(self_collision=False)
     mesh = irregular_mesh(scene)
     pinned = np.zeros(mesh.num_points, dtype=bool)
@@ -199,17 +200,27 @@ def test_mesh_layouts_agree_bit_for_bit(device):
     x[pinned] = mesh.rest_positions[pinned]
     x_last[pinned] = x[pinned]
     out = []
-    for layout in ({}, {"options": SolverOptions(grid_passes=True)}, {"differentiable": True}):
-        solver = Solver(scene, device=device, precision="float64", copies=2, mesh=mesh, **layout)
+    for layout in ({}, {"options": SolverOptions(grid_passes=True)}, {"differentiable": True}, "sliced"):
+        solver = Solver(scene, device=device, precision="float64", copies=2, mesh=mesh,
+                        **({} if layout == "sliced" else layout))
         mat = solver.material(ks=[5000.0, 8000.0], damping=[0.002, 0.01], mass=[0.06, 0.09],
                               sphere_friction=[0.3, 0.7])
         state = state_of(solver, np.tile(x, (2, 1)), np.tile(x - x_last, (2, 1)))
+        step = solver.step
+        if layout == "sliced":  # CUDA's layout, whatever the device: a warp's vertices interleave their springs
+            with wp.ScopedDevice(solver.device):
+                arrays = upload_adjacency(mesh, solver.model.adjacency, wp.float64, MESH_SLICE)
+            passes = MeshPasses(dataclasses.replace(solver.model, adjacency_arrays=arrays), collide=True)
+
+            def step(mat, src, dst, passes=passes):
+                passes.run_fused(mat, src, src, dst)
+
         for _ in range(20):
-            solver.step(mat, state, state)
+            step(mat, state, state)
         out.append(state.x.numpy())
     assert np.abs(out[0] - np.tile(x, (2, 1))).max() > 1e-3
-    np.testing.assert_array_equal(out[1], out[0])
-    np.testing.assert_array_equal(out[2], out[0])
+    for other in out[1:]:
+        np.testing.assert_array_equal(other, out[0])
 
 
 @pytest.mark.parametrize("differentiable", [False, True], ids=["forward", "differentiable"])
@@ -362,3 +373,9 @@ def test_mesh_self_collision_leaves_out_joined_neighbours(differentiable, device
     src, dst = state_of(solver, single.rest_positions, np.zeros_like(x)), solver.new_state()
     solver.run_stage("self_collision", solver.material(), src, src, dst)
     np.testing.assert_array_equal(dst.x.numpy(), single.rest_positions)
+
+
+def test_sequential_provot_is_refused_on_a_mesh():
+    scene = scene_of("pinned2").with_simulation(provot="sequential")
+    with pytest.raises(ValueError, match="mesh cloth"):
+        Solver(scene, mesh=mesh_of(scene))

@@ -10,6 +10,7 @@ is its own launch writing new arrays, for the tape.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,12 +19,16 @@ import warp as wp
 from .cloth_mesh import ClothMesh
 from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.mesh_springs import spring_verlet_kernel
-from .kernels.mesh_step import mesh_provot_kernel, mesh_verlet_kernel
+from .kernels.mesh_step import COUNT_BITS, SHORT_OFFSET, MeshLayout, mesh_provot_kernel, mesh_verlet_kernel
 
-__all__ = ["DeviceAdjacency", "MeshAdjacency", "MeshPasses", "mass_weights", "mesh_adjacency", "upload_adjacency"]
+__all__ = [
+    "MESH_SLICE", "DeviceAdjacency", "MeshAdjacency", "MeshPasses", "mass_weights", "mesh_adjacency",
+    "upload_adjacency",
+]
 
 # Entry classes of a vertex's adjacency, in the order a range holds them (kernels/mesh_step.py).
 PULLING, BENDING, PASSIVE = 0, 1, 2
+MESH_SLICE = 32  # CUDA's layout: the vertices of a warp interleave their springs (DeviceAdjacency)
 
 
 @dataclass(frozen=True)
@@ -105,30 +110,85 @@ def mesh_adjacency(mesh: ClothMesh, structural: bool, shearing: bool, bending: b
 
 @dataclass(frozen=True)
 class DeviceAdjacency:
-    """A :class:`MeshAdjacency` on the device, what the kernels read.
+    """A :class:`MeshAdjacency` on the device, in the layout its kernels walk (kernels/mesh_step.py).
 
     Attributes:
-        ranges: (N,) vec4i; other: (E,) int32; rest: (E,) of the solver's float type, scene units;
-            entry_spring: (E,) int32.
+        stride: the layout's stride: 1 (CSR), or the width of the slices whose vertices' springs are interleaved.
+        slice_start: (ceil(N / stride),) int32 each slice's first entry; vertex i's spring s is entry
+            ``slice_start[i // stride] + i % stride + s * stride``.
+        counts: (N,) int32 each vertex's pulling springs, the end of its bending ones and all its springs, packed
+            in ``COUNT_BITS`` each (kernels/mesh_step.py ``springs_of_func``).
+        offset: (E',) int16 or int32 each entry's other end less its vertex; rest: (E',) its rest length, of the
+            solver's float type; E' is E for CSR, and E with each slice padded to its vertices' largest count
+            otherwise.
+        entry_spring: (E',) int32 :attr:`MeshAdjacency.entry_spring` in the same layout.
         spring_a, spring_b: (M,) int32 the springs' ends in the class order; spring_rest: (M,) their rest lengths.
     """
 
-    ranges: wp.array
-    other: wp.array
+    stride: int
+    slice_start: wp.array
+    counts: wp.array
+    offset: wp.array
     rest: wp.array
     entry_spring: wp.array
     spring_a: wp.array
     spring_b: wp.array
     spring_rest: wp.array
 
+    @property
+    def layout(self) -> MeshLayout:
+        """The forward kernels' layout of these arrays (kernels/mesh_step.py ``MeshLayout``)."""
+        return MeshLayout(stride=self.stride, short_offsets=self.offset.dtype == wp.int16)
 
-def upload_adjacency(mesh: ClothMesh, adjacency: MeshAdjacency, dtype) -> DeviceAdjacency:
-    """The adjacency's arrays on the current device (``wp.ScopedDevice``), lengths as ``dtype``."""
+
+def sliced_entries(adjacency: MeshAdjacency, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(slice_start, place)``: each slice's first entry in the layout of ``stride`` and, for each CSR entry, its
+    place in that layout (CSR itself for a stride of 1). A slice is ``stride`` consecutive vertices; its width is
+    their largest count, so that every vertex's springs fit."""
+    begin, end = adjacency.ranges[:, 0].astype(np.int64), adjacency.ranges[:, 3].astype(np.int64)
+    count = end - begin
+    n = len(count)
+    vertex = np.repeat(np.arange(n), count)
+    s = np.arange(len(vertex)) - begin[vertex]  # each entry's place among its vertex's springs
+    if stride == 1:
+        return begin, begin[vertex] + s
+    slices = -(-n // stride)
+    padded = np.zeros(slices * stride, dtype=np.int64)
+    padded[:n] = count
+    width = padded.reshape(slices, stride).max(axis=1)
+    slice_start = np.concatenate([[0], np.cumsum(width * stride)])[:-1]
+    first = slice_start[np.arange(n) // stride] + np.arange(n) % stride
+    return slice_start, first[vertex] + s * stride
+
+
+def upload_adjacency(mesh: ClothMesh, adjacency: MeshAdjacency, dtype, stride: int = 1) -> DeviceAdjacency:
+    """The adjacency's arrays on the current device (``wp.ScopedDevice``) in the layout of ``stride``, lengths as
+    ``dtype``; the other ends as 16-bit offsets where every spring allows."""
+    slice_start, place = sliced_entries(adjacency, stride)
+    size = int(place.max()) + 1 if place.size else 1
+    begin, bending, passive, end = (adjacency.ranges[:, c].astype(np.int64) for c in range(4))
+    if (end - begin).max(initial=0) >= 1 << COUNT_BITS:
+        raise ValueError(f"a mesh vertex has {(end - begin).max()} springs; the solver takes at most "
+                         f"{(1 << COUNT_BITS) - 1} a vertex")
+    if size >= 2**31:
+        raise ValueError(f"a mesh of {mesh.num_springs} springs has more adjacency entries than int32 indices reach")
+    counts = (bending - begin) | (passive - begin) << COUNT_BITS | (end - begin) << 2 * COUNT_BITS
+    vertex = np.repeat(np.arange(len(begin)), end - begin)
+    offset = adjacency.other.astype(np.int64) - vertex
+    short = bool(np.abs(offset).max(initial=0) < SHORT_OFFSET)
+
+    def laid_out(values: np.ndarray, dtype_np) -> np.ndarray:
+        out = np.zeros(size, dtype=dtype_np)
+        out[place] = values
+        return out
+
     order = adjacency.order
-    return DeviceAdjacency(ranges=wp.array(adjacency.ranges, dtype=wp.vec4i),
-                           other=wp.array(adjacency.other, dtype=wp.int32),
-                           rest=wp.array(adjacency.rest, dtype=dtype),
-                           entry_spring=wp.array(adjacency.entry_spring, dtype=wp.int32),
+    return DeviceAdjacency(stride=stride, slice_start=wp.array(slice_start.astype(np.int32), dtype=wp.int32),
+                           counts=wp.array(counts.astype(np.int32), dtype=wp.int32),
+                           offset=wp.array(laid_out(offset, np.int16 if short else np.int32),
+                                           dtype=wp.int16 if short else wp.int32),
+                           rest=wp.array(laid_out(adjacency.rest, np.float64), dtype=dtype),
+                           entry_spring=wp.array(laid_out(adjacency.entry_spring, np.int32), dtype=wp.int32),
                            spring_a=wp.array(np.asarray(mesh.spring_a)[order], dtype=wp.int32),
                            spring_b=wp.array(np.asarray(mesh.spring_b)[order], dtype=wp.int32),
                            spring_rest=wp.array(np.asarray(mesh.rest_length)[order], dtype=dtype))
@@ -155,9 +215,11 @@ class MeshPasses:
         each_spring_once: the CPU's forward form: the Verlet pass evaluates each spring once and lets the vertices
             gather the forces (kernels/mesh_springs.py), and one thread walks each copy in both passes, instead of
             a thread a vertex evaluating its springs (kernels/mesh_step.py; CUDA's). The two agree bit for bit.
+        fast_math: CUDA's forward kernels with approximate float32 arithmetic (``SolverOptions.fast_math``).
     """
 
-    def __init__(self, model, *, collide: bool, differentiable: bool = False, each_spring_once: bool = False):
+    def __init__(self, model, *, collide: bool, differentiable: bool = False, each_spring_once: bool = False,
+                 fast_math: bool = False):
         s, dtype, dev = model.scene, model.dtype, model.device
         adj = model.adjacency
         self.model = model
@@ -172,18 +234,24 @@ class MeshPasses:
                   "plane": collide and s.plane is not None, "sphere": collide and s.sphere is not None}
         # The Provot pass keeps the sphere's inside empty (kernels/collide.py sphere_hold_func), as the grid's does.
         holds = {"has_pins": model.has_pins, "sphere": s.sphere is not None, "batched": batched}
-        unroll = adj.max_degree if differentiable else 0
+        # The differentiable kernels unroll their loops (kernels/mesh_step.py); the forward ones, on CUDA compiled
+        # with fast math where asked.
+        forward = dataclasses.replace(model.adjacency_arrays.layout, fast_math=fast_math and dev.is_cuda)
+        layout = (dataclasses.replace(forward, unroll=adj.max_degree, differentiable=True, fast_math=False)
+                  if differentiable else forward)
         if self.each_spring_once:  # one thread a copy (kernels/mesh_springs.py)
             self.pulling = adj.passive_start
             del verlet["batched"]
             self._verlet = launch(spring_verlet_kernel(dtype, **verlet), model.copies, dev)
             self._force = wp.empty(max(1, model.copies * self.pulling), dtype=model.vec3, device=dev)  # scratch
         else:
-            self._verlet = launch(mesh_verlet_kernel(dtype, unroll=unroll, **verlet), dim, dev)
+            self._verlet = launch(mesh_verlet_kernel(dtype, layout=layout, **verlet), dim, dev)
         # On the CPU one thread walks each copy's vertices (kernels/mesh_step.py ``walk``).
         walk, threads = (True, model.copies) if self.each_spring_once else (False, dim)
-        self._provot = launch(mesh_provot_kernel(dtype, unroll=unroll, walk=walk, **holds), threads, dev)
-        self._provot_in_place = launch(mesh_provot_kernel(dtype, v_in_place=True, walk=walk, **holds), threads, dev)
+        self._provot = launch(mesh_provot_kernel(dtype, layout=layout, walk=walk, **holds), threads, dev)
+        # In place: forward only, whatever the solver (never on a tape).
+        self._provot_in_place = launch(mesh_provot_kernel(dtype, v_in_place=True, layout=forward, walk=walk,
+                                                          **holds), threads, dev)
         self._dt = dtype(s.simulation.dt)
         # A uniform mesh's kernels read no weights; they still take an array argument.
         self._weights = model.mass_weight if model.mass_weight is not None else wp.empty(1, dtype=dtype, device=dev)
@@ -196,15 +264,15 @@ class MeshPasses:
         friction = (mat.plane_friction, mat.sphere_friction)
         if self.each_spring_once:
             self._verlet(self.n, self.pulling, m.adjacency.bending_start, a.spring_a, a.spring_b, a.spring_rest,
-                         a.ranges, a.entry_spring, self._weights, *step, mat.ks, mat.damping, mat.mass, *friction,
-                         x_in, v_in, self._force, x_out, v_out)
+                         a.slice_start, a.counts, a.entry_spring, self._weights, *step, mat.ks, mat.damping,
+                         mat.mass, *friction, x_in, v_in, self._force, x_out, v_out)
         else:
-            self._verlet(self.n, a.ranges, a.other, a.rest, self._weights, *step, mat.ks, mat.damping, mat.mass,
-                         *friction, x_in, v_in, x_out, v_out)
+            self._verlet(self.n, a.slice_start, a.counts, a.offset, a.rest, self._weights, *step, mat.ks,
+                         mat.damping, mat.mass, *friction, x_in, v_in, x_out, v_out)
 
     def _provot_pass(self, launch, x_in, v_in, x_out, v_out) -> None:
         m, a = self.model, self.model.adjacency_arrays
-        launch(self.n, a.ranges, a.other, a.rest, m.pinned, m.colliders, x_in, v_in, x_out, v_out)
+        launch(self.n, a.slice_start, a.counts, a.offset, a.rest, m.pinned, m.colliders, x_in, v_in, x_out, v_out)
 
     def run_verlet(self, mat, last, src, dst) -> None:
         self._verlet_pass(mat, src.x, src.v, dst.x, dst.v)

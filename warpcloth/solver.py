@@ -31,7 +31,15 @@ from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot import provot_scatter_kernel
 from .kernels.stencil import vector_type
 from .mesh_colliders import MeshColliders
-from .mesh_passes import DeviceAdjacency, MeshAdjacency, MeshPasses, mass_weights, mesh_adjacency, upload_adjacency
+from .mesh_passes import (
+    MESH_SLICE,
+    DeviceAdjacency,
+    MeshAdjacency,
+    MeshPasses,
+    mass_weights,
+    mesh_adjacency,
+    upload_adjacency,
+)
 from .mesh_self_collision import make_mesh_self_collision_stage
 from .model import ClothGrid, build_grid, surface_offset
 from .options import SolverOptions
@@ -152,12 +160,14 @@ def _device_model(scene: Scene, device, dtype, copies: int, mesh: ClothMesh | No
         if mesh is not None:
             c = scene.cloth
             adjacency = mesh_adjacency(mesh, c.enable_structural, c.enable_shearing, c.enable_bending)
+            # CUDA interleaves the springs of a warp's vertices (kernels/mesh_step.py MeshLayout); the CPU reads CSR.
+            stride = MESH_SLICE if device.is_cuda else 1
             _, weights = mass_weights(mesh.mass)
             return DeviceModel(scene=scene, grid=None, device=device, dtype=dtype, vec3=vec3, copies=copies,
                                rest_length=None, pinned=wp.array(mesh.pinned.astype(np.int32), dtype=wp.int32),
                                has_pins=bool(mesh.pinned.any()), gravity=vec3(*scene.simulation.gravity),
                                colliders=colliders, mesh=mesh, adjacency=adjacency,
-                               adjacency_arrays=upload_adjacency(mesh, adjacency, dtype),
+                               adjacency_arrays=upload_adjacency(mesh, adjacency, dtype, stride),
                                mass_weight=None if weights is None else wp.array(weights, dtype=dtype))
         return DeviceModel(scene=scene, grid=grid, device=device, dtype=dtype, vec3=vec3, copies=copies,
                            rest_length=wp.array(grid.rest_length, dtype=dtype),
@@ -435,15 +445,19 @@ class Solver:
         """The passes over a mesh cloth (warpcloth/mesh_passes.py), laid out as the grid's gather passes: forward,
         one stage where no self-collision comes between, else a pass a stage; differentiable, a launch a stage."""
         s = self.scene
+        if s.simulation.provot == "sequential":
+            raise ValueError(f"{s.source}: 'simulation.provot' \"sequential\" walks the grid's spring list; a mesh "
+                             "cloth takes Provot's \"mean\" form")
         colliders = tuple(k for k in ("plane", "sphere") if getattr(s, k) is not None)
         # Each spring once where the grid would scatter (the CPU by default), else each vertex evaluating its own.
         once = not (self.device.is_cuda if self.options.grid_passes is None else self.options.grid_passes)
+        layout = {"each_spring_once": once, "fast_math": self.options.fast_math}
         if not self.differentiable and not s.self_collision_active:
-            mesh = MeshPasses(self.model, collide=True, each_spring_once=once)
+            mesh = MeshPasses(self.model, collide=True, **layout)
             if s.meshes:  # their contact comes between the two passes (_with_mesh_collider_passes)
                 return [Pass(("verlet", *colliders), mesh.run_verlet), Pass(("provot",), mesh.run_provot)]
             return [Pass(("verlet", *colliders, "provot"), mesh.run_fused)]
-        mesh = MeshPasses(self.model, collide=False, differentiable=self.differentiable, each_spring_once=once)
+        mesh = MeshPasses(self.model, collide=False, differentiable=self.differentiable, **layout)
         passes = [Pass(("verlet",), mesh.run_verlet)]
         if s.self_collision_active:
             self.self_collision = make_mesh_self_collision_stage(self.model, self.options,
