@@ -14,7 +14,7 @@ not be ``x_in``. As in every pass, ``v_out = v_in + x_out - x_in``.
 
 The map is a table of chained buckets (``table`` heads, a chain link a mass), written to arrays the caller keeps:
 the adjoint walks the same candidates. The adjoint walks the masses back from the last, with the positions each
-turn saw (``x_out`` before it, ``x_in`` after it), which the tape keeps. A pushed mass moved by
+turn saw (the earlier masses at ``x_out``, the later ones at ``x_in``), which the tape keeps. A pushed mass moved by
 ``(1 / (count * substeps)) * sum_j p(x_i - x_j)`` with ``p(r) = r (2 t / |r| - 1)`` for ``0 < |r| < 2 t``, whose
 Jacobian is ``(2 t / L - 1) I - (2 t / L) u u^T`` (``L = |r|``, ``u = r / L``), symmetric: mass i's adjoint ``w``
 sends ``q_j = J_j w / (count * substeps)`` to itself and ``-q_j`` to each j.
@@ -26,6 +26,9 @@ import warp as wp
 
 from .provot_sequential import adjoint_seed_func
 from .stencil import pinned_func, vector_type
+
+# Earlier masses a mass's list holds (see self_collision_sequential_kernel); a mass with more walks its whole chain.
+NEAR_CAPACITY = 8
 
 
 @wp.func
@@ -71,10 +74,19 @@ def self_collision_sequential_kernel(dtype, *, has_pins: bool = True):
 
     Writes the map: ``boxes`` (each mass's box), ``bucket_head`` (``copies * table``: the last mass of each bucket,
     -1 for none) and ``bucket_next`` (the mass before it in its bucket, -1 for none); mass indices are the state's.
+    ``near_count`` and ``near`` are scratch (``NEAR_CAPACITY`` slots a mass).
+
+    A bucket's chain lists its masses last first, so a mass meets the later masses of its box first, down to
+    itself. Those it measures from where they start; the earlier ones have moved at their turns, each by less than
+    ``reach / substeps`` (the mean of pushes shorter than the reach, over the substeps). So an earlier mass that was
+    farther than ``reach * (1 + 1 / substeps)`` from this one at its own turn is out of reach now, and one nearer
+    listed itself then, in this mass's ``near`` slots: the mass walks its chain down to itself and then its list,
+    not the rest of the chain (about half of it), unless more listed themselves than it holds. The pushes found
+    are the same, and summed in the same order, as over the whole chain.
     """
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
-    box_of, seen_position, push_of = _map_funcs(dtype)
+    box_of, _, push_of = _map_funcs(dtype)
 
     @wp.kernel(module="unique", enable_backward=False)
     def self_collision_sequential(
@@ -94,10 +106,15 @@ def self_collision_sequential_kernel(dtype, *, has_pins: bool = True):
         boxes: wp.array(dtype=wp.vec3i),  # (copies * n,)
         bucket_head: wp.array(dtype=int),  # (copies * table,)
         bucket_next: wp.array(dtype=int),  # (copies * n,)
+        # Scratch:
+        near_count: wp.array(dtype=int),  # (copies * n,)
+        near: wp.array(dtype=int),  # (copies * n * NEAR_CAPACITY,)
     ):
         copy = wp.tid()
         first = copy * n
         heads = copy * table
+        # 1%: a margin for the rounding of the positions the two distances are taken from.
+        near_reach = reach * (dtype(1.0) + dtype(1.0) / substeps) * dtype(1.01)
         for t in range(table):
             bucket_head[heads + t] = -1
         for k in range(n):
@@ -107,25 +124,54 @@ def self_collision_sequential_kernel(dtype, *, has_pins: bool = True):
             h = heads + box_hash(c, table)
             bucket_next[i] = bucket_head[h]
             bucket_head[h] = i
+            near_count[i] = 0
         for k in range(n):
             i = first + k
             xi = x_in[i]
-            x_new = xi
-            if is_pinned(pinned, k) == 0:
-                c = boxes[i]
-                total = vec3(dtype(0.0))
-                count = wp.int32(0)
-                j = bucket_head[heads + box_hash(c, table)]
-                while j >= 0:
-                    cj = boxes[j]
-                    if j != i and cj[0] == c[0] and cj[1] == c[1] and cj[2] == c[2]:
-                        push, hit = push_of(xi - seen_position(j, i, x_in, x_out), reach)
+            free = is_pinned(pinned, k) == 0
+            c = boxes[i]
+            total = vec3(dtype(0.0))
+            count = wp.int32(0)
+            # The later masses, where they start; a near one gets this mass in its list (a pinned mass pushes too).
+            j = bucket_head[heads + box_hash(c, table)]
+            while j > i:
+                cj = boxes[j]
+                if cj[0] == c[0] and cj[1] == c[1] and cj[2] == c[2]:
+                    r = xi - x_in[j]
+                    if wp.dot(r, r) < near_reach * near_reach:
+                        listed = near_count[j]
+                        if listed < NEAR_CAPACITY:
+                            near[j * NEAR_CAPACITY + listed] = i
+                        near_count[j] = listed + 1
+                    if free:
+                        push, hit = push_of(r, reach)
                         if hit:
                             total += push
                             count += 1
-                    j = bucket_next[j]
-                if count > 0:
-                    x_new = xi + total / (dtype(count) * substeps)
+                j = bucket_next[j]
+            if free:
+                listed = near_count[i]
+                if listed <= NEAR_CAPACITY:
+                    # The earlier masses that listed themselves, where their turns left them, last first as in the
+                    # chain.
+                    for m in range(listed):
+                        push, hit = push_of(xi - x_out[near[i * NEAR_CAPACITY + listed - 1 - m]], reach)
+                        if hit:
+                            total += push
+                            count += 1
+                else:
+                    j = bucket_next[i]  # the rest of the chain: the earlier masses
+                    while j >= 0:
+                        cj = boxes[j]
+                        if cj[0] == c[0] and cj[1] == c[1] and cj[2] == c[2]:
+                            push, hit = push_of(xi - x_out[j], reach)
+                            if hit:
+                                total += push
+                                count += 1
+                        j = bucket_next[j]
+            x_new = xi
+            if count > 0:
+                x_new = xi + total / (dtype(count) * substeps)
             x_out[i] = x_new
             v_out[i] = v_in[i] + (x_new - xi)
 

@@ -100,15 +100,21 @@ def provot_case():
     return scene, x, rng.normal(scale=1e-3, size=x.shape)
 
 
-def self_collision_case():
-    # The vertical 12 x 12 cloth squeezed to 0.9 of its spacing with noise (reach 0.025 > spacing 0.0184), two pins.
+def self_collision_case(squeeze: float):
+    # The vertical 12 x 12 cloth squeezed to a fraction of its spacing with noise, two pins. At 0.9 (reach 0.025,
+    # spacing 0.0184) a mass has a few neighbours within reach; at 0.35 dozens, more earlier ones near it than its
+    # list holds (kernels/self_collision_sequential.py NEAR_CAPACITY), so it walks its whole chain.
     scene = sequential(small("selfCollision")).with_cloth(pinned=[[0, 0], [5, 5]])
     rng = np.random.default_rng(2)
-    x = build_grid(scene).rest_positions * 0.9 + rng.normal(scale=2e-3, size=(144, 3))
+    x = build_grid(scene).rest_positions * squeeze + rng.normal(scale=2e-3, size=(144, 3))
     return scene, x, rng.normal(scale=1e-3, size=x.shape)
 
 
-STAGES = {"provot": (provot_case, provot_numpy), "self_collision": (self_collision_case, self_collision_numpy)}
+STAGES = {  # case: (stage, input, NumPy port)
+    "provot": ("provot", provot_case, provot_numpy),
+    "self_collision": ("self_collision", lambda: self_collision_case(0.9), self_collision_numpy),
+    "self_collision_crowded": ("self_collision", lambda: self_collision_case(0.35), self_collision_numpy),
+}
 
 
 def run_stage(solver, stage, x, v, requires_grad=False):
@@ -119,10 +125,10 @@ def run_stage(solver, stage, x, v, requires_grad=False):
     return src, dst
 
 
-@pytest.mark.parametrize("stage", list(STAGES))
+@pytest.mark.parametrize("case", list(STAGES))
 @pytest.mark.parametrize("differentiable", [False, True])
-def test_stage_matches_numpy_port_of_cs184(stage, differentiable, device):
-    make, port = STAGES[stage]
+def test_stage_matches_numpy_port_of_cs184(case, differentiable, device):
+    stage, make, port = STAGES[case]
     scene, x, v = make()
     want_x, want_v, events = port(scene, x, v)
     assert events > 100  # corrections or pushes: the order matters
@@ -134,11 +140,11 @@ def test_stage_matches_numpy_port_of_cs184(stage, differentiable, device):
     assert np.array_equal(dst.x.numpy()[pins], x[pins])
 
 
-@pytest.mark.parametrize("stage", list(STAGES))
-def test_stage_adjoint_matches_finite_differences(stage):
+@pytest.mark.parametrize("case", list(STAGES))
+def test_stage_adjoint_matches_finite_differences(case):
     # The tape's vector-Jacobian product against central differences of the stage along random directions of its
     # inputs (x and v), for a random weighting of its outputs.
-    make, _ = STAGES[stage]
+    stage, make, _ = STAGES[case]
     scene, x, v = make()
     solver = Solver(scene, precision="float64", differentiable=True)
     rng = np.random.default_rng(3)

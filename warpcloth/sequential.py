@@ -23,6 +23,7 @@ from .kernels.integrate import rest_lengths_type
 from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot_sequential import DIRECTIONS, provot_sequential_adjoint_kernel, provot_sequential_kernel
 from .kernels.self_collision_sequential import (
+    NEAR_CAPACITY,
     self_collision_sequential_adjoint_kernel,
     self_collision_sequential_kernel,
 )
@@ -152,6 +153,9 @@ class SequentialSelfCollision(_TapedStage):
         self._box = model.vec3(w, h, max(w, h))
         self._reach, self._substeps = dtype(2.0 * c.thickness), dtype(float(s.simulation_steps))
         self._map = self._record()  # the map of an untaped step, rebuilt every step
+        dim = model.copies * n
+        self._near = (wp.empty(dim, dtype=int, device=model.device),
+                      wp.empty(dim * NEAR_CAPACITY, dtype=int, device=model.device))
 
     def _adjoint_model(self) -> tuple:
         m = self._model
@@ -167,7 +171,7 @@ class SequentialSelfCollision(_TapedStage):
                 wp.empty(dim, dtype=int, device=dev))
 
     def _forward_outputs(self, record) -> tuple:
-        return self._map if record is None else record
+        return (*(self._map if record is None else record), *self._near)
 
     def _adjoint_inputs(self, record, src, dst) -> tuple:
         return (*record, src.x, dst.x)
