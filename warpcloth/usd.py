@@ -3,11 +3,21 @@
 Stage layout: up axis Y, metersPerUnit 1, timeCodesPerSecond = framesPerSecond = the scene's frames_per_sec, time
 code k = frame k (the state after k * simulation_steps substeps; frame 0 is the initial state). ``/World/Cloth`` is
 a ``UsdGeom.Mesh`` whose topology, UVs (``primvars:st``) and display colour are written once and whose ``points``,
-``normals`` and ``extent`` are sampled per frame, in the scene's point order ``y * nw + x`` and scene units with no
-transform. ``/World/Sphere`` and ``/World/Plane`` (a finite quad) stand for the colliders, and
-``/World/MeshColliders/Mesh<k>`` for the scene's mesh colliders (points sampled per frame where one moves). The scene
-itself is kept
-in the stage's customData (``warpcloth:scene``, JSON) so that a stage can be traced back to what produced it.
+``normals`` and ``extent`` are sampled per frame:
+
+- a CS184 grid: its triangles (two per cell, as CS184), UVs per vertex, points in the scene's order ``y * nw + x``
+  and scene units with no transform;
+- a mesh cloth: the input's own polygons (``faceVertexCounts`` and ``faceVertexIndices`` as read, quads and
+  n-gons kept), its UVs per vertex, or per face corner (``faceVarying``) where the input has seams, none where it
+  has none, and the transform that placed it (the scene's ``transform``, then a USD input's own local-to-world
+  matrix) as the prim's xformOps, its points in the input's own coordinates: at frame 0 the prim is the input
+  prim, moved only as the scene moved it. A USD input's up axis and metersPerUnit are the stage's.
+
+``/World/Sphere`` and ``/World/Plane`` (a finite quad) stand for the colliders, and ``/World/MeshColliders/Mesh<k>``
+for the scene's mesh colliders, each with its input's polygons (wound outward where it is closed) and its points
+in the world, written once or, where it moves, at every frame up to the last one it moves in. The scene itself is
+kept in the stage's customData (``warpcloth:scene``, JSON) so that a stage can be traced back to what produced it;
+a mesh scene names its mesh files there by absolute path, and reading the stage back reads them.
 """
 
 from __future__ import annotations
@@ -22,7 +32,7 @@ import numpy as np
 from .atomic import atomic_output
 from .geometry import plane_square, vertex_normals
 from .model import grid_triangles, grid_uvs
-from .scene import Scene, SceneError, parse_scene
+from .scene import MeshCloth, Scene, SceneError, parse_scene
 
 __all__ = ["UsdTrajectory", "read_trajectory", "write_usd"]
 
@@ -75,19 +85,22 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
         world = UsdGeom.Xform.Define(stage, "/World")
         stage.SetDefaultPrim(world.GetPrim())
 
-        tris = grid_triangles(c.num_width_points, c.num_height_points)
         mesh = UsdGeom.Mesh.Define(stage, CLOTH_PATH)
-        mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(tris)))
-        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(tris.ravel().tolist()))
         mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
         mesh.CreateDoubleSidedAttr(True)
         mesh.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(*CLOTH_COLOR)]))
-        st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
-                                                     UsdGeom.Tokens.vertex)
-        st.Set(Vt.Vec2fArray.FromNumpy(grid_uvs(c.num_width_points, c.num_height_points).astype(np.float32)))
+        if isinstance(c, MeshCloth):
+            tris, traj_local = _mesh_cloth_layout(stage, mesh, c, traj)
+        else:
+            tris, traj_local = grid_triangles(c.num_width_points, c.num_height_points), traj
+            mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(tris)))
+            mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(tris.ravel().tolist()))
+            st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                         UsdGeom.Tokens.vertex)
+            st.Set(Vt.Vec2fArray.FromNumpy(grid_uvs(c.num_width_points, c.num_height_points).astype(np.float32)))
         mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
         points_attr, normals_attr, extent_attr = mesh.CreatePointsAttr(), mesh.CreateNormalsAttr(), mesh.CreateExtentAttr()
-        for k, frame in enumerate(traj):
+        for k, frame in enumerate(traj_local):
             p32 = frame.astype(np.float32)
             points_attr.Set(Vt.Vec3fArray.FromNumpy(p32), k)
             normals_attr.Set(Vt.Vec3fArray.FromNumpy(vertex_normals(frame, tris).astype(np.float32)), k)
@@ -112,7 +125,8 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
             from .mesh_colliders import collider_geometry
 
             for k, collider in enumerate(scene.meshes):
-                _write_mesh_collider(stage, f"{MESH_COLLIDERS_PATH}/Mesh{k}", collider_geometry(collider), len(traj))
+                _write_mesh_collider(stage, f"{MESH_COLLIDERS_PATH}/Mesh{k}", collider, collider_geometry(collider),
+                                     len(traj))
 
         data = {SCENE_KEY: json.dumps(scene.to_dict()), "warpcloth:source": scene.source}
         for key, value in (metadata or {}).items():
@@ -121,14 +135,71 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
         _export(stage.GetRootLayer(), tmp, layer_format, path)
 
 
-def _write_mesh_collider(stage, path: str, geometry, frames: int) -> None:
-    """A mesh collider as a ``UsdGeom.Mesh`` of its triangles: its points once, or at every frame up to the last one
-    it moves in (USD holds the last sample after it, as the simulation held the collider)."""
+def _mesh_cloth_layout(stage, mesh, cloth: MeshCloth, traj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Writes a mesh cloth's polygons, UVs and placing transform on ``mesh``; returns its fan triangles (for the
+    normals) and the trajectory in the prim's own coordinates (the inverse of that transform applied)."""
+    from pxr import Gf, Sdf, UsdGeom, Vt
+
+    from .mesh_io import fan_triangles
+
+    g = cloth.geometry
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray(np.asarray(g.face_counts).tolist()))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(np.asarray(g.face_indices).tolist()))
+    uvs, interpolation = (g.uvs, UsdGeom.Tokens.vertex) if g.uvs is not None else (g.corner_uvs,
+                                                                                     UsdGeom.Tokens.faceVarying)
+    if uvs is not None:
+        st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, interpolation)
+        st.Set(Vt.Vec2fArray.FromNumpy(np.asarray(uvs, dtype=np.float32)))
+    source = _source_matrix(g)
+    if source is not None:
+        UsdGeom.SetStageUpAxis(stage, source[1])
+        UsdGeom.SetStageMetersPerUnit(stage, source[2])
+    pose = cloth.transform
+    xform = UsdGeom.Xformable(mesh)
+    double = UsdGeom.XformOp.PrecisionDouble
+    if pose.translate != (0.0, 0.0, 0.0):
+        xform.AddTranslateOp(double).Set(Gf.Vec3d(*pose.translate))
+    if pose.rotate != (0.0, 0.0, 0.0):
+        xform.AddRotateXYZOp(double).Set(Gf.Vec3d(*pose.rotate))
+    if pose.scale != (1.0, 1.0, 1.0):
+        xform.AddScaleOp(double).Set(Gf.Vec3d(*pose.scale))
+    if source is not None and source[0] is not None:
+        xform.AddTransformOp(double, "source").Set(source[0])
+    tris = fan_triangles(g.face_counts, g.face_indices)[0]
+    if not xform.GetOrderedXformOps():
+        return tris, traj
+    row = np.array(xform.ComputeLocalToWorldTransform(0))  # as USD composes it: row vectors, p' = [p, 1] M
+    local = (traj - row[3, :3]) @ np.linalg.inv(row[:3, :3])
+    if not np.isfinite(local).all() or np.abs(local).max() > FLOAT32_MAX:
+        raise ValueError(f"{cloth.mesh}: the cloth's transform cannot be undone in float32 (its matrix is "
+                         "singular or too small); refusing to write its points")
+    return tris, local
+
+
+def _source_matrix(geometry):
+    """A USD input's ``(local-to-world matrix or None where it is the identity, up axis, metersPerUnit)``, at the
+    time it was read; None for an OBJ input."""
+    from pxr import Gf, Usd, UsdGeom
+
+    if geometry.prim is None:
+        return None
+    stage = Usd.Stage.Open(geometry.source)
+    matrix = UsdGeom.Xformable(stage.GetPrimAtPath(geometry.prim)).ComputeLocalToWorldTransform(
+        Usd.TimeCode.EarliestTime())
+    identity = Gf.IsClose(matrix, Gf.Matrix4d(1.0), 0.0)
+    return None if identity else matrix, UsdGeom.GetStageUpAxis(stage), UsdGeom.GetStageMetersPerUnit(stage)
+
+
+def _write_mesh_collider(stage, path: str, collider, geometry, frames: int) -> None:
+    """A mesh collider as a ``UsdGeom.Mesh`` of its input's polygons (wound as its triangles were oriented): its
+    points once, or at every frame up to the last one it moves in (USD holds the last sample after it, as the
+    simulation held the collider)."""
     from pxr import Gf, Usd, UsdGeom, Vt
 
+    counts, indices = _collider_polygons(collider, geometry)
     mesh = UsdGeom.Mesh.Define(stage, path)
-    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(geometry.triangles)))
-    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(geometry.triangles.ravel().tolist()))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray(counts.tolist()))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(indices.tolist()))
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
     mesh.CreateDoubleSidedAttr(not geometry.closed)
     points_attr, extent_attr = mesh.CreatePointsAttr(), mesh.CreateExtentAttr()
@@ -138,6 +209,21 @@ def _write_mesh_collider(stage, path: str, geometry, frames: int) -> None:
         points_attr.Set(Vt.Vec3fArray.FromNumpy(p32), time)
         extent_attr.Set(Vt.Vec3fArray([Gf.Vec3f(*p32.min(axis=0).tolist()), Gf.Vec3f(*p32.max(axis=0).tolist())]),
                         time)
+
+
+def _collider_polygons(collider, geometry) -> tuple[np.ndarray, np.ndarray]:
+    """The collider file's polygons (counts, indices), each reversed where the collider's triangles were turned to
+    face out (warpcloth.mesh_colliders orients a closed mesh); its triangles where the file's fan is not theirs."""
+    from .mesh_io import _reversed_corners, fan_triangles, read_mesh
+
+    mesh = read_mesh(collider.mesh, collider.prim)
+    counts, indices = np.asarray(mesh.face_counts), np.asarray(mesh.face_indices)
+    fan = fan_triangles(counts, indices)[0]
+    if np.array_equal(fan, geometry.triangles):
+        return counts, indices
+    if np.array_equal(fan[:, [0, 2, 1]], geometry.triangles):
+        return counts, indices[_reversed_corners(counts)]
+    return np.full(len(geometry.triangles), 3), np.asarray(geometry.triangles).ravel()
 
 
 def _export(layer, tmp: str, layer_format: str, path: str) -> None:
@@ -178,7 +264,8 @@ class UsdTrajectory:
 
 
 def read_trajectory(path: str | os.PathLike, num_points: int | None = None) -> UsdTrajectory:
-    """Reads the animated points of ``/World/Cloth``, or of the one point-based mesh of another stage.
+    """Reads the animated points of ``/World/Cloth``, or of the one point-based mesh of another stage, in the world:
+    the prim's transform (a mesh cloth's placing transform, or a foreign stage's xformOps) applied at each frame.
 
     Args:
         path: a .usda/.usd/.usdc stage.
@@ -199,9 +286,10 @@ def read_trajectory(path: str | os.PathLike, num_points: int | None = None) -> U
     scene = _stage_scene(stage, path)
     if scene is not None and scene.cloth.num_points != points.shape[1]:
         c = scene.cloth
+        cloth = (f"a mesh cloth of {c.num_points} vertices" if isinstance(c, MeshCloth) else
+                 f"{c.num_width_points} x {c.num_height_points} = {c.num_points}")
         raise SceneError(f"{path}: the mesh {prim.GetPath()} has {points.shape[1]} points, but the stage's own scene "
-                         f"({SCENE_KEY}) has {c.num_width_points} x {c.num_height_points} = {c.num_points}: the "
-                         "stage was edited or is not one warpcloth wrote")
+                         f"({SCENE_KEY}) has {cloth}: the stage was edited or is not one warpcloth wrote")
     return UsdTrajectory(points, frames, float(stage.GetTimeCodesPerSecond()), scene, str(prim.GetPath()))
 
 
@@ -283,13 +371,32 @@ def _point_samples(prim, path: str) -> tuple[list[int], np.ndarray]:
     if len(counts) > 1:
         raise SceneError(f"{path}: the mesh {prim.GetPath()} changes its point count between frames ({counts[0]} to "
                          f"{counts[-1]}); a cloth keeps the same points in every frame")
-    points = np.stack(arrays)
+    points = _in_world(prim, times, np.stack(arrays))
     finite = np.isfinite(points).all(axis=(1, 2))
     if not finite.all():
         first = frames[int(np.argmin(finite))]
         raise SceneError(f"{path}: the mesh {prim.GetPath()} holds non-finite points (NaN or infinity) in "
                          f"{int((~finite).sum())} of its {len(frames)} frames, first at frame {first}")
     return frames, points
+
+
+def _in_world(prim, times, points: np.ndarray) -> np.ndarray:
+    """(F, N, 3) points moved by the prim's local-to-world transform at each sample's time (unchanged where it is
+    the identity, as on a grid cloth's stage)."""
+    from pxr import Usd, UsdGeom
+
+    xform = UsdGeom.Xformable(prim)
+    at = list(times) if times and xform.TransformMightBeTimeVarying() else [times[0] if times else
+                                                                             Usd.TimeCode.Default()]
+    out = points
+    for k, time in enumerate(at):
+        row = np.array(xform.ComputeLocalToWorldTransform(time))  # row vectors: p' = [p, 1] M
+        if np.array_equal(row, np.eye(4)):
+            continue
+        rows = slice(k, k + 1) if len(at) > 1 else slice(None)
+        out = out.copy() if out is points else out
+        out[rows] = points[rows] @ row[:3, :3] + row[3, :3]
+    return out
 
 
 def _frame_points(value, prim, frame: int, path: str) -> np.ndarray:
