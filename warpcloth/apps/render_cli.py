@@ -156,7 +156,7 @@ def run_render(args: argparse.Namespace) -> int:
         check_memory(size[0] * size[1] * 4 * max(args.samples, 1) * 2, f"a {size[0]}x{size[1]} image")
         require_opengl()
         activity.will_write(args.out)
-        scene, positions = load_frame(args.input, args.frame, args.device, activity)
+        scene, positions, frame = load_frame(args.input, args.frame, args.device, activity)
         camera = framing_camera(scene, positions)
         if args.camera == "cs184":
             camera = default_camera(scene)
@@ -178,6 +178,7 @@ def run_render(args: argparse.Namespace) -> int:
             springs=springs,
             background=background,
             samples=args.samples,
+            frame=frame,
         )
     except (BadInput, ValueError, OSError) as e:  # SceneError is a ValueError: bad input too
         return fail(error_message(e))
@@ -243,27 +244,31 @@ def require_opengl() -> None:
 
 
 def load_frame(path: str, frame: int | None, device: str = "cpu", activity: Activity | None = None):
-    """The scene and the cloth positions of one frame of a scene JSON (simulated) or of a USD stage.
+    """The scene, the cloth positions and the frame number of one frame of a scene (simulated) or of a USD stage
+    that ``warpcloth simulate`` wrote.
+
+    A stage that holds no simulation but marks its prims with warpcloth's attributes (a stage as a scene,
+    :mod:`warpcloth.usd_scene`) is a scene: it is simulated to the frame.
 
     Returns:
-        ``(scene, positions)`` with positions (N, 3) float64.
+        ``(scene, positions, frame)`` with positions (N, 3) float64.
 
     Raises:
-        ValueError: the frame is not in the stage, or the stage holds no warpcloth scene.
+        ValueError: the frame is not in the stage, or the stage holds neither a warpcloth simulation nor a scene.
         SceneError: the file is not a valid scene or stage.
         BadInput: the file is not a USD stage pxr can read, or the simulation would not fit in memory.
     """
-    if os.path.splitext(path)[1].lower() in (".usda", ".usdc", ".usd"):
+    if os.path.splitext(path)[1].lower() in (".usda", ".usdc", ".usd") and not _marks_a_scene(path):
         trajectory = read_stage(path)
         if trajectory.scene is None:
             raise ValueError(f"{path}: the stage has no warpcloth scene (write it with `warpcloth simulate`)")
         if frame is None:
-            return trajectory.scene, trajectory.points[-1]
+            return trajectory.scene, trajectory.points[-1], trajectory.frames[-1]
         if frame not in trajectory.frames:
             raise ValueError(
                 f"{path}: no frame {frame} (frames {trajectory.frames[0]} to {trajectory.frames[-1]} are stored)"
             )
-        return trajectory.scene, trajectory.points[trajectory.frames.index(frame)]
+        return trajectory.scene, trajectory.points[trajectory.frames.index(frame)], frame
     from ..scene import load_scene
     from ..simulator import Simulator
     from .cli import simulate_rest
@@ -274,14 +279,25 @@ def load_frame(path: str, frame: int | None, device: str = "cpu", activity: Acti
         raise ValueError(f"--frame must be >= 0, got {frame}")
     check_memory(_trajectory_bytes(scene.cloth.num_points, frame), f"simulating {frame} frames")
     if frame == 0:
-        return scene, Simulator(scene, device=device).rollout(0)[-1]
+        return scene, Simulator(scene, device=device).rollout(0)[-1], 0
     simulator = Simulator(scene, device=device)
     progress = _progress_factory(activity)(f"simulating {os.path.basename(path)}")
     last = simulator.rollout(1)[-1]
     progress(1, frame)
     # Frame by frame as `simulate` goes, so that a far-beyond-usual run says what it will cost.
     rest = simulate_rest(simulator, frame, progress)
-    return scene, rest[-1] if len(rest) else last
+    return scene, rest[-1] if len(rest) else last, frame
+
+
+def _marks_a_scene(path: str) -> bool:
+    """Whether a stage is a scene (a prim marked ``warpcloth:cloth``) rather than one ``simulate`` wrote."""
+    from ..usd import SCENE_KEY, _open_stage
+    from ..usd_scene import CLOTH_FLAG
+
+    stage = _open_stage(path)
+    if SCENE_KEY in stage.GetRootLayer().customLayerData:
+        return False
+    return any(prim.GetAttribute(CLOTH_FLAG).Get() is True for prim in stage.Traverse())
 
 
 def read_stage(path: str, num_points: int | None = None):

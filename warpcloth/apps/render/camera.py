@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ...scene import Scene
+from ...scene import MeshCloth, Scene
 from .errors import RenderInputError, finite_points
 
 __all__ = ["Camera", "default_camera", "fit_camera", "framing_camera", "parse_camera"]
@@ -143,13 +143,17 @@ def default_camera(scene: Scene | None = None, positions: np.ndarray | None = No
 
     As ``ClothSimulator::init``, the target is the mean of the cloth's points with its height halved, so a hanging
     cloth and the colliders under it are in view. The cloth's initial layout is used when a scene is given (the
-    view stays put along a sequence); otherwise the given positions.
+    view stays put along a sequence; a mesh cloth's larger side is the largest side of its rest shape's bounding
+    box); otherwise the given positions.
 
     Args:
         scene: the scene, or None when only positions are known (then ``positions`` is required).
         positions: (N, 3) positions used without a scene.
     """
-    if scene is not None:
+    if scene is not None and isinstance(scene.cloth, MeshCloth):
+        reference = np.asarray(scene.cloth.geometry.points, dtype=np.float64)
+        size = float(np.ptp(reference, axis=0).max()) or 1.0  # the mesh's larger side, as the grid's below
+    elif scene is not None:
         from ...model import grid_positions
 
         reference = grid_positions(scene)
@@ -166,14 +170,15 @@ def default_camera(scene: Scene | None = None, positions: np.ndarray | None = No
 
 
 def framing_camera(scene: Scene, positions: np.ndarray, elevation_deg: float = 20.0, margin: float = 1.1) -> Camera:
-    """A view from CS184's side (+z), raised by ``elevation_deg``, that fits the cloth and the sphere in the frame.
+    """A view from CS184's side (+z), raised by ``elevation_deg``, that fits the cloth and the colliders in the frame.
 
     CS184's initial view (:func:`default_camera`) aims at the cloth's initial layout, so a cloth draped below
     it leaves the frame; this one aims at the bounding sphere of what is there now and backs off until that
     sphere fits the vertical field of view with ``margin`` to spare.
 
     Args:
-        scene: the scene (its sphere, if any, is framed too; the plane is unbounded and is not).
+        scene: the scene (its sphere and mesh colliders, if any, are framed too, a moving collider over all its
+            frames so that a sequence keeps one view; the plane is unbounded and is not).
         positions: (N, 3) cloth positions, or (F, N, 3) to frame a whole sequence with one view.
     """
     points = finite_points(positions).reshape(-1, 3)
@@ -181,6 +186,12 @@ def framing_camera(scene: Scene, positions: np.ndarray, elevation_deg: float = 2
     if scene.sphere is not None:
         o, r = np.asarray(scene.sphere.origin), scene.sphere.radius
         lo, hi = np.minimum(lo, o - r), np.maximum(hi, o + r)
+    if scene.meshes:
+        from ...mesh_colliders import collider_geometry
+
+        for collider in scene.meshes:
+            frames = collider_geometry(collider).frames
+            lo, hi = np.minimum(lo, frames.min(axis=(0, 1))), np.maximum(hi, frames.max(axis=(0, 1)))
     centre = 0.5 * (lo + hi)
     radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-3)
     fov = FOV_Y_DEGREES

@@ -1,8 +1,14 @@
-"""Triangle meshes of what is drawn: the cloth grid (rebuilt from positions each frame), the sphere and the plane.
+"""Triangle meshes of what is drawn: the cloth (a grid or any polygon mesh, rebuilt from positions each frame), the
+sphere, the plane and the mesh colliders.
 
 Every mesh carries what the materials need: positions, area-weighted normals, UVs and the two surface derivatives
 ``dP/du`` and ``dP/dv`` that span the tangent frame of bump mapping. Triangles wind counter-clockwise seen from the
 side their normal points to, so ``gl_FrontFacing`` tells which side of the cloth the eye sees.
+
+A mesh cloth or collider is drawn from its polygons' fan triangles (:func:`surface_mesh`): normals per vertex from
+the triangles (a collider's kept sharp across creases of more than :data:`COLLIDER_CREASE_DEGREES`), its texture
+coordinates per vertex or per face corner (a vertex on a UV seam is drawn once per side of the seam), and where it
+has none, :func:`planar_uvs`: its rest shape projected onto the plane of its two longest principal axes.
 """
 
 from __future__ import annotations
@@ -11,24 +17,34 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...geometry import PLANE_HALF_SIZE, plane_square, vertex_normals
+from ...geometry import PLANE_HALF_SIZE, crease_normals, plane_square, vertex_normals
 from ...model import SPRING_DIRECTIONS, SPRING_KINDS, grid_springs, grid_triangles, grid_uvs
 from .errors import RenderInputError, finite_points
 
 __all__ = [
+    "COLLIDER_CREASE_DEGREES",
     "Mesh",
     "check_drawable",
     "cloth_mesh",
+    "collider_surface",
     "grid_triangles",
     "grid_uvs",
+    "mesh_cloth_surface",
+    "mesh_spring_pairs",
+    "planar_uvs",
     "plane_quad",
     "spring_pairs",
+    "surface_mesh",
     "uv_sphere",
     "vertex_normals",
 ]
 
 # CS184 draws the sphere slightly smaller than it collides, so the cloth resting on it never dips into it on screen.
 SPHERE_DRAW_SCALE = 0.92
+# A collider (a table, a box, a chair) has edges meant to be sharp: faces meeting at more than this are shaded as
+# an edge, not smoothed into one another. Surfaces of revolution and bodies tessellated at 45 degrees or finer stay
+# smooth. A cloth is shaded smooth everywhere: its folds are its shape, not edges.
+COLLIDER_CREASE_DEGREES = 50.0
 
 
 @dataclass(frozen=True)
@@ -187,3 +203,177 @@ def spring_pairs(nw: int, nh: int) -> dict[str, np.ndarray]:
     for (_, _, kind), (i, j) in zip(SPRING_DIRECTIONS, grid_springs(nw, nh)):
         pairs[SPRING_KINDS[kind]].append(np.stack([i, j], 1))
     return {kind: np.concatenate(p).astype(np.int32) for kind, p in pairs.items()}
+
+
+def planar_uvs(points: np.ndarray) -> np.ndarray:
+    """Texture coordinates for a mesh that has none: its points projected along the axis (x, y or z) in which their
+    bounding box is thinnest, onto the other two in order (a horizontal cloth: ``u`` along x, ``v`` along z), one
+    unit of u and v per the longer side of the box in that plane (so the texture's squares stay square), from 0.
+
+    Args:
+        points: (V, 3) positions: the rest shape, so that the texture stays on the surface as it moves.
+
+    Returns:
+        (V, 2) float64.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    extent = np.ptp(p, axis=0)
+    kept = [axis for axis in range(3) if axis != int(np.argmin(extent))]
+    uv = p[:, kept] - p[:, kept].min(axis=0)
+    return uv / max(float(extent[kept].max()), 1e-300)
+
+
+def surface_mesh(
+    positions: np.ndarray,
+    triangles: np.ndarray,
+    corner_uvs: np.ndarray,
+    crease_degrees: float | None = None,
+) -> Mesh:
+    """A drawable mesh of any triangles, with texture coordinates per triangle corner.
+
+    Corners of one vertex that agree in their texture coordinates and (with ``crease_degrees``) in their normal's
+    smoothing group become one drawn vertex; a vertex on a UV seam or a crease becomes one per side. Normals are
+    area-weighted over each vertex's triangles (:func:`~warpcloth.geometry.vertex_normals`; across smooth edges only,
+    :func:`~warpcloth.geometry.crease_normals`, where ``crease_degrees`` is given); ``dP/du`` and ``dP/dv`` are
+    each triangle's (from its edges and their UV differences), area-weighted over the triangles of each drawn
+    vertex; where no triangle's UVs span a plane (a vertex whose triangles are all flat in UV), ``dP/du`` is a
+    direction across the normal and ``dP/dv`` the one across both, of the mesh's typical lengths.
+
+    Args:
+        positions: (V, 3) vertex positions, scene units.
+        triangles: (T, 3) vertex indices.
+        corner_uvs: (T, 3, 2) texture coordinates of each triangle corner.
+        crease_degrees: break the normals across edges sharper than this (degrees); None shades smooth.
+    """
+    p = finite_points(positions)
+    tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    uv = np.asarray(corner_uvs, dtype=np.float64).reshape(-1, 3, 2)
+    if crease_degrees is None:
+        groups, group_normals = tris, vertex_normals(p, tris)
+    else:
+        groups, group_normals = crease_normals(p, tris, crease_degrees)
+    # One drawn vertex per distinct (group, u, v): the UVs compared by their bits, as given.
+    bits = np.ascontiguousarray(uv.reshape(-1, 2)).view(np.int64)
+    keys = np.concatenate([groups.reshape(-1, 1), bits], axis=1)
+    _, first, drawn = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    drawn = drawn.reshape(-1, 3)
+    vertex = tris.ravel()[first]
+    out_p = p[vertex]
+    out_uv = uv.reshape(-1, 2)[first]
+    dp_du, dp_dv = _uv_derivatives(out_p, drawn, out_uv, group_normals[groups.ravel()[first]])
+    return Mesh(
+        positions=out_p.astype(np.float32),
+        normals=group_normals[groups.ravel()[first]].astype(np.float32),
+        uvs=out_uv.astype(np.float32),
+        dp_du=dp_du.astype(np.float32),
+        dp_dv=dp_dv.astype(np.float32),
+        triangles=drawn.astype(np.int32),
+    )
+
+
+def _uv_derivatives(p: np.ndarray, tris: np.ndarray, uv: np.ndarray, normals: np.ndarray):
+    """Per-vertex ``dP/du`` and ``dP/dv``: each triangle's solves ``[e1 e2] = [dP/du dP/dv] [duv1 duv2]``."""
+    e1, e2 = p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]]
+    d1, d2 = uv[tris[:, 1]] - uv[tris[:, 0]], uv[tris[:, 2]] - uv[tris[:, 0]]
+    det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    scale = np.maximum(np.abs(d1).max(axis=1), np.abs(d2).max(axis=1)) ** 2
+    ok = np.abs(det) > 1e-12 * np.maximum(scale, 1e-300)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)[:, None]
+    du = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) * inv
+    dv = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) * inv
+    weight = np.where(ok, area, 0.0)
+    out_u, out_v, total = np.zeros_like(p), np.zeros_like(p), np.zeros(len(p))
+    for k in range(3):
+        np.add.at(out_u, tris[:, k], du * weight[:, None])
+        np.add.at(out_v, tris[:, k], dv * weight[:, None])
+        np.add.at(total, tris[:, k], weight)
+    has = total > 0.0
+    out_u[has] /= total[has, None]
+    out_v[has] /= total[has, None]
+    if not has.all():
+        typical = float(np.median(np.linalg.norm(du[ok], axis=1))) if ok.any() else 1.0
+        n = normals[~has]
+        across = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+        t = np.cross(n, across)
+        t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+        out_u[~has] = typical * t
+        out_v[~has] = typical * np.cross(n, t)
+    return out_u, out_v
+
+
+def _fan_corners(face_counts: np.ndarray) -> np.ndarray:
+    """(T, 3) indices into a mesh's face corners of each of its fan triangles (as warpcloth.mesh_io splits them)."""
+    from ...mesh_io import fan_triangles
+
+    counts = np.asarray(face_counts, dtype=np.int64)
+    return fan_triangles(counts, np.arange(int(counts.sum())))[0]
+
+
+def mesh_cloth_surface(positions: np.ndarray, geometry) -> Mesh:
+    """A mesh cloth at one frame: its polygons' fan triangles, smooth normals, its UVs (per vertex, or per corner
+    where it has seams) or, where it has none, :func:`planar_uvs` of its rest shape.
+
+    Args:
+        positions: (N, 3) vertex positions, scene units.
+        geometry: the cloth's :class:`~warpcloth.mesh_io.PolygonMesh` (``scene.cloth.geometry``): its faces, UVs
+            and rest points.
+    """
+    p = finite_points(positions)
+    if p.shape != (geometry.num_points, 3):
+        raise RenderInputError(
+            "positions", f"must have shape ({geometry.num_points}, 3) for the mesh cloth's {geometry.num_points} "
+            f"vertices, got shape {p.shape}"
+        )
+    corners = _fan_corners(geometry.face_counts)
+    tris = np.asarray(geometry.face_indices, dtype=np.int64)[corners]
+    if geometry.uvs is not None:
+        corner_uvs = np.asarray(geometry.uvs)[tris]
+    elif geometry.corner_uvs is not None:
+        corner_uvs = np.asarray(geometry.corner_uvs)[corners]
+    else:
+        corner_uvs = planar_uvs(geometry.points)[tris]
+    return surface_mesh(p, tris, corner_uvs)
+
+
+def collider_surface(geometry, frame: int = 0, inset: float = 0.0) -> Mesh:
+    """A mesh collider at one frame (:class:`~warpcloth.mesh_colliders.ColliderGeometry`): its triangles, normals
+    sharp across creases of more than :data:`COLLIDER_CREASE_DEGREES`, :func:`planar_uvs` of its frame-0 shape.
+
+    Args:
+        geometry: the collider's triangles and frames.
+        frame: the frame whose pose is drawn (a moving collider's; the last one's after it stops).
+        inset: scene units each vertex is moved in along its smooth normal. A cloth resting on a curved collider
+            touches it at its vertices, and its flat triangles between them cut through the curve, so the collider
+            would show through the cloth; drawn slightly inside itself, it does not (CS184 draws its sphere at 0.92
+            of its radius for the same reason). Only a closed collider, whose normals point out, is moved.
+    """
+    tris = np.asarray(geometry.triangles, dtype=np.int64)
+    uvs = planar_uvs(geometry.points_at(0))
+    points = geometry.points_at(frame)
+    if inset > 0.0 and geometry.closed:
+        points = points - inset * _angle_weighted_normals(points, tris)
+    return surface_mesh(points, tris, uvs[tris], COLLIDER_CREASE_DEGREES)
+
+
+def _angle_weighted_normals(p: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Vertex normals weighted by each triangle's angle at the vertex: independent of how the faces around it are
+    split into triangles, so moving a box's corners along them keeps its faces flat."""
+    out = np.zeros_like(p)
+    face = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
+    unit = face / np.maximum(np.linalg.norm(face, axis=1, keepdims=True), 1e-300)
+    for k in range(3):
+        a = p[tris[:, (k + 1) % 3]] - p[tris[:, k]]
+        b = p[tris[:, (k + 2) % 3]] - p[tris[:, k]]
+        angle = np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ij,ij->i", a, b))
+        np.add.at(out, tris[:, k], unit * angle[:, None])
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+
+
+def mesh_spring_pairs(geometry) -> dict[str, np.ndarray]:
+    """The springs of a mesh cloth by type (:func:`warpcloth.mesh_model.mesh_springs`), as :func:`spring_pairs`."""
+    from ...mesh_model import mesh_springs
+
+    a, b, kind = mesh_springs(geometry)
+    ends = np.stack([a, b], axis=1).astype(np.int32)
+    return {name: ends[kind == k] for k, name in enumerate(SPRING_KINDS)}

@@ -10,12 +10,23 @@ from typing import Any
 
 import numpy as np
 
-from ...scene import Scene
+from ...scene import MeshCloth, Scene
 from . import textures
 from .camera import Camera, framing_camera
 from .context import check_image_size, gl_limits
 from .errors import RenderInputError, finite_points
-from .meshes import SPHERE_DRAW_SCALE, Mesh, check_drawable, cloth_mesh, plane_quad, spring_pairs, uv_sphere
+from .meshes import (
+    SPHERE_DRAW_SCALE,
+    Mesh,
+    check_drawable,
+    cloth_mesh,
+    collider_surface,
+    mesh_cloth_surface,
+    mesh_spring_pairs,
+    plane_quad,
+    spring_pairs,
+    uv_sphere,
+)
 from .programs import MATERIALS, FrameUniforms, Material, WireframeProgram
 
 __all__ = ["SHADERS", "SPRING_COLORS", "SPRING_STYLES", "TERMS", "RenderOptions", "render_frame", "save_png"]
@@ -30,6 +41,11 @@ SPRING_COLORS = {"structural": (0.95, 0.95, 0.95), "shearing": (1.0, 0.55, 0.15)
 # far above the rounding that tells two collinear springs apart, and under a millimetre at two units from the eye,
 # so a spring still hides behind the sphere or the plane.
 SPRING_STYLES = {"bending": (3.0, 0.0), "shearing": (1.0, -(2.0**-18)), "structural": (1.0, -(2.0**-18))}
+# A mesh collider is drawn this fraction of the cloth's median rest edge length inside itself, so that the cloth's
+# flat triangles resting on it do not show it through (warpcloth/apps/render/meshes.py collider_surface), and at
+# most this fraction of its own bounding box's diagonal, so that a coarse cloth does not shrink a small collider.
+MESH_DRAW_INSET = 0.3
+MESH_DRAW_INSET_CAP = 0.01
 
 
 @dataclass(frozen=True)
@@ -50,9 +66,9 @@ class RenderOptions:
         background: RGB clear colour in [0, 1].
         samples: multisampling samples per pixel (0 for none).
         springs: spring types of the wireframe; None shows those the scene enables.
-        colliders: draw the sphere and the plane.
+        colliders: draw the sphere, the plane and the mesh colliders.
         draw_cloth: draw the cloth (off to study a material on the sphere alone).
-        cloth_color, sphere_color, plane_color: albedos.
+        cloth_color, sphere_color, plane_color, mesh_color: albedos (``mesh_color``: the mesh colliders').
     """
 
     terms: str | tuple[str, ...] = TERMS
@@ -77,6 +93,7 @@ class RenderOptions:
     cloth_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
     sphere_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
     plane_color: tuple[float, float, float] = (0.7, 0.7, 0.7)
+    mesh_color: tuple[float, float, float] = (0.85, 0.85, 0.85)
 
 
 def render_frame(
@@ -85,17 +102,20 @@ def render_frame(
     shader: str = "phong",
     size: tuple[int, int] = (800, 600),
     camera: Camera | None = None,
+    frame: int = 0,
     **options: Any,
 ) -> np.ndarray:
-    """Renders the cloth at ``positions`` with the scene's sphere and plane.
+    """Renders the cloth at ``positions`` with the scene's sphere, plane and mesh colliders.
 
     Args:
-        scene: the scene (its cloth grid, sphere and plane).
-        positions: (N, 3) cloth point positions, scene units, index ``y * nw + x``.
+        scene: the scene (its cloth, a CS184 grid or a mesh, and its colliders).
+        positions: (N, 3) cloth point positions, scene units: a grid's in index ``y * nw + x``, a mesh cloth's in
+            its vertex order.
         shader: one of :data:`SHADERS`.
         size: (width, height) in pixels.
         camera: the view; default :func:`~warpcloth.apps.render.camera.framing_camera`, which fits the cloth and
-            the sphere in the frame.
+            the colliders in the frame.
+        frame: the frame ``positions`` are of, which poses the moving mesh colliders.
         **options: fields of :class:`RenderOptions`.
 
     Returns:
@@ -122,7 +142,7 @@ def render_frame(
     width, height = check_image_size(size, gpu.limits, samples)
     owned: list[Any] = []  # GPU objects made for this frame, released at the end
     try:
-        frame = FrameUniforms(
+        uniforms = FrameUniforms(
             view_projection=camera.view_projection(width / height),
             viewport=(width, height),
             cam_pos=camera.eye,
@@ -143,7 +163,7 @@ def render_frame(
         target, resolved = _framebuffers(ctx, (width, height), samples, owned)
         target.use()
         target.clear(*opts.background, 1.0)
-        _draw(gpu, scene, positions, shader, frame, opts, owned)
+        _draw(gpu, scene, positions, shader, uniforms, opts, owned, frame)
         if resolved is not target:
             ctx.copy_framebuffer(resolved, target)
         pixels = np.frombuffer(resolved.read(components=3, alignment=1), dtype=np.uint8)
@@ -171,18 +191,24 @@ def _cloth_positions(scene: Scene, positions: np.ndarray) -> np.ndarray:
     """The cloth's points as float64 (N, 3), checked before a camera is framed on them or a mesh built."""
     c = scene.cloth
     p = finite_points(positions)
-    count = c.num_width_points * c.num_height_points
+    if isinstance(c, MeshCloth):
+        count, what = c.num_points, f"mesh cloth of {c.num_points} vertices"
+    else:
+        count, what = c.num_width_points * c.num_height_points, f"{c.num_width_points} x {c.num_height_points} cloth"
     if p.shape != (count, 3):
-        raise RenderInputError(
-            "positions",
-            f"must have shape ({count}, 3) for the scene's {c.num_width_points} x {c.num_height_points} cloth, "
-            f"got shape {p.shape}",
-        )
+        raise RenderInputError("positions", f"must have shape ({count}, 3) for the scene's {what}, got shape {p.shape}")
     return p
 
 
 def _draw(
-    gpu: _Gpu, scene: Scene, positions: np.ndarray, shader: str, frame: FrameUniforms, opts: RenderOptions, owned: list
+    gpu: _Gpu,
+    scene: Scene,
+    positions: np.ndarray,
+    shader: str,
+    uniforms: FrameUniforms,
+    opts: RenderOptions,
+    owned: list,
+    frame: int,
 ) -> None:
     import moderngl
 
@@ -190,14 +216,17 @@ def _draw(
     ctx.enable(moderngl.DEPTH_TEST)
     ctx.disable(moderngl.CULL_FACE)  # the cloth is seen from both sides
     c = scene.cloth
-    cloth = cloth_mesh(positions, c.num_width_points, c.num_height_points)
+    if isinstance(c, MeshCloth):
+        cloth = mesh_cloth_surface(positions, c.geometry)
+    else:
+        cloth = cloth_mesh(positions, c.num_width_points, c.num_height_points)
     # The wireframe's colliders are solid Blinn-Phong, so the springs stand out in front of them.
     surface = gpu.material("phong" if shader == "wireframe" else shader)
-    surface.use(frame)
+    surface.use(uniforms)
     if opts.draw_cloth and shader == "wireframe":
-        for kind, ends in _spring_ends(scene, cloth.positions, opts.springs).items():
+        for kind, ends in _spring_ends(scene, positions, opts.springs).items():
             width, depth_offset = SPRING_STYLES[kind]
-            gpu.wireframe().draw_springs(frame, ends, SPRING_COLORS[kind], width, depth_offset)
+            gpu.wireframe().draw_springs(uniforms, ends, SPRING_COLORS[kind], width, depth_offset)
     elif opts.draw_cloth:
         _draw_mesh(surface, cloth, "positions", opts.cloth_color, owned)
     if not opts.colliders:
@@ -212,6 +241,26 @@ def _draw(
         plane = plane_quad(scene.plane.point, scene.plane.normal)
         _draw_mesh(surface, plane, "plane", opts.plane_color, owned, curved=False)
         ctx.polygon_offset = (0.0, 0.0)
+    if scene.meshes:
+        from ...mesh_colliders import collider_geometry
+
+        edge = _rest_edge_length(scene)
+        for k, collider in enumerate(scene.meshes):
+            geometry = collider_geometry(collider)
+            size = float(np.linalg.norm(np.ptp(geometry.points_at(0), axis=0)))
+            mesh = collider_surface(geometry, frame, min(MESH_DRAW_INSET * edge, MESH_DRAW_INSET_CAP * size))
+            _draw_mesh(surface, mesh, f"meshes[{k}]", opts.mesh_color, owned)
+
+
+def _rest_edge_length(scene: Scene) -> float:
+    """The median length of the cloth's edges at rest (a grid's: its spacing), scene units."""
+    c = scene.cloth
+    if isinstance(c, MeshCloth):
+        from ...mesh_io import edge_faces
+
+        a, b = np.divmod(edge_faces(c.geometry)[0], c.num_points)
+        return float(np.median(np.linalg.norm(c.geometry.points[a] - c.geometry.points[b], axis=1)))
+    return min(c.width / max(c.num_width_points - 1, 1), c.height / max(c.num_height_points - 1, 1))
 
 
 def _draw_mesh(material: Material, mesh: Mesh, option: str, color: tuple, owned: list, curved: bool = True) -> None:
@@ -236,8 +285,12 @@ def _spring_ends(scene: Scene, positions: np.ndarray, springs: Iterable[str] | N
     unknown = set(springs) - set(SPRING_COLORS)
     if unknown:
         raise ValueError(f"unknown spring types {sorted(unknown)} (expected: {', '.join(SPRING_COLORS)})")
-    pairs = spring_pairs(c.num_width_points, c.num_height_points)
-    return {kind: positions[pairs[kind]] for kind in SPRING_STYLES if kind in springs}
+    if isinstance(c, MeshCloth):
+        pairs = mesh_spring_pairs(c.geometry)
+    else:
+        pairs = spring_pairs(c.num_width_points, c.num_height_points)
+    points = np.asarray(positions, dtype=np.float32)
+    return {kind: points[pairs[kind]] for kind in SPRING_STYLES if kind in springs}
 
 
 def _terms_mask(terms: str | Iterable[str]) -> tuple[float, float, float]:
