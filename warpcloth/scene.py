@@ -151,6 +151,14 @@ class MeshCloth:
         """The pinned vertices (as :attr:`Cloth.pinned_indices` for the grid)."""
         return self.pinned_vertices
 
+    @property
+    def mass_per_point(self) -> float:
+        """kg: the mean vertex mass, the cloth's mass (density x its area) over its vertices, in either mass mode
+        (the solver's ``mass``, which scales every vertex's own share)."""
+        from .mesh_io import polygon_area
+
+        return self.density * float(polygon_area(self.geometry).sum()) / self.num_points
+
     def to_dict(self) -> dict[str, Any]:
         # Field by field, not asdict: that would deep-copy the geometry's arrays.
         out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("geometry", "transform", "prim")}

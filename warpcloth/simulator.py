@@ -11,8 +11,9 @@ import numpy as np
 import warp as wp
 
 from .cloth_mesh import ClothMesh
+from .mesh_model import build_cloth_mesh
 from .options import SolverOptions
-from .scene import MAX_MASSES, Scene, SceneError, parse_scene
+from .scene import MAX_MASSES, MeshCloth, Scene, SceneError, parse_scene
 from .solver import Solver
 from .stability import DivergenceError, grid_spacing, stable_timestep
 from .stability import check_precision as _check_precision
@@ -86,6 +87,8 @@ class Simulator:
         asked_chunk = _checked_chunk(substeps_per_chunk)
         variants = _checked_variants(scene, variants)
         self.copies = _count_variants(variants)
+        if mesh is None and isinstance(scene.cloth, MeshCloth):
+            mesh = build_cloth_mesh(scene)
         points = scene.cloth.num_points if mesh is None else mesh.num_points
         if (self.copies or 1) * points > MAX_MASSES:
             raise SceneError(f"{scene.source}: {self.copies} variants of {points} masses are "
@@ -214,7 +217,7 @@ class Simulator:
                 f"{limit:.3g} s for ks = {s.cloth.ks:g} and mass {s.cloth.mass_per_point:.3g} kg: use more substeps"
             )
         if s.self_collision_active and 2.0 * s.cloth.thickness > grid_spacing(s):
-            causes.append("2 * thickness exceeds the grid spacing: self-collision fights the springs")
+            causes.append("2 * thickness exceeds the spacing of the cloth's points: self-collision fights the springs")
         if not causes:
             causes.append("the timestep may be too large for ks and the mass per point")
         return (
@@ -328,7 +331,7 @@ def _material_values(scene: Scene, variants: dict[str, np.ndarray]) -> dict[str,
     for key, values in variants.items():
         if key == "density":
             c = scene.cloth
-            out["mass"] = values * c.width * c.height / c.num_points
+            out["mass"] = values * (c.mass_per_point / c.density)  # mass is linear in density, grid or mesh
         elif key == "damping":
             out["damping"] = np.array([scene.simulation.step_damping(v) for v in values])
         else:

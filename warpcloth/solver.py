@@ -40,10 +40,11 @@ from .mesh_passes import (
     mesh_adjacency,
     upload_adjacency,
 )
+from .mesh_model import build_cloth_mesh
 from .mesh_self_collision import make_mesh_self_collision_stage
 from .model import ClothGrid, build_grid, surface_offset
 from .options import SolverOptions
-from .scene import Scene
+from .scene import MeshCloth, Scene
 from .self_collision import make_self_collision_stage
 from .sequential import SequentialProvot, SequentialSelfCollision
 
@@ -225,6 +226,8 @@ class Solver:
         self.vec3 = vector_type(self.dtype)
         self.copies = copies
         self.differentiable = differentiable
+        if mesh is None and isinstance(scene.cloth, MeshCloth):
+            mesh = build_cloth_mesh(scene)  # a scene whose cloth is a mesh file steps that mesh
         gather = self.device.is_cuda if options.grid_passes is None else options.grid_passes
         if gather and differentiable and options.grid_passes:
             raise ValueError("SolverOptions(grid_passes=True) is a forward-only layout; the differentiable solver "

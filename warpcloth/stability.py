@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
 from .model import BENDING_KS_SCALE, SPRING_DIRECTIONS
-from .scene import Scene
+from .scene import MeshCloth, Scene
 
 __all__ = [
     "DivergenceError", "PrecisionError", "check_precision", "scene_warnings", "stable_timestep",
@@ -54,8 +55,11 @@ def stable_timestep(scene: Scene) -> float:
 
 
 def stiffness_factor(scene: Scene) -> float:
-    """``c`` in ``omega_max^2 = c * ks / m``: the stiffest plane wave of the grid's enabled springs (see above)."""
+    """``c`` in ``omega_max^2 = c * ks / m``: the stiffest plane wave of the grid's enabled springs (see above);
+    for a mesh cloth, :func:`mesh_stiffness_factor`."""
     c = scene.cloth
+    if isinstance(c, MeshCloth):
+        return _mesh_factor(c)
     sx = c.width / (c.num_width_points - 1) if c.num_width_points > 1 else 1.0
     sy = c.height / (c.num_height_points - 1) if c.num_height_points > 1 else 1.0
     kinds = (c.enable_structural, c.enable_shearing, c.enable_bending)
@@ -84,9 +88,44 @@ def stiffness_factor(scene: Scene) -> float:
     return float(lam.max())
 
 
+def mesh_stiffness_factor(mesh, structural: bool = True, shearing: bool = True, bending: bool = True) -> float:
+    """``c`` in ``omega_max^2 = c * ks / m`` for a mesh cloth (:class:`~warpcloth.cloth_mesh.ClothMesh`), ``m`` its
+    mean vertex mass: Gershgorin's bound on the stiffness matrix, ``omega^2 <= max_i 2 sum_s k_s / m_i`` over each
+    vertex's enabled springs. A mesh has no plane waves to take the exact maximum over, and the bound holds for any
+    topology; on CS184's grid it gives 17.6 where the exact value is 8 (a substep 1.5 times shorter than needed)."""
+    kinds = np.array([structural, shearing, bending])[mesh.spring_kind]
+    scale = np.where(mesh.spring_kind == 2, BENDING_KS_SCALE, 1.0) * kinds
+    per_vertex = np.bincount(mesh.spring_a, scale, len(mesh.mass)) + np.bincount(mesh.spring_b, scale, len(mesh.mass))
+    if not per_vertex.any():
+        return 0.0
+    free = ~mesh.pinned
+    if not free.any():
+        return 0.0
+    return float((2.0 * per_vertex[free] * (mesh.mass.mean() / mesh.mass[free])).max())
+
+
+@functools.lru_cache(maxsize=8)
+def _mesh_factor(cloth: MeshCloth) -> float:
+    from .mesh_model import build_cloth_mesh
+
+    mesh = build_cloth_mesh(Scene(cloth=cloth))
+    return mesh_stiffness_factor(mesh, cloth.enable_structural, cloth.enable_shearing, cloth.enable_bending)
+
+
+@functools.lru_cache(maxsize=8)
+def _shortest_edge(cloth: MeshCloth) -> float:
+    from .mesh_model import build_cloth_mesh
+
+    mesh = build_cloth_mesh(Scene(cloth=cloth))
+    structural = mesh.rest_length[mesh.spring_kind == 0]
+    return float(structural.min()) if len(structural) else math.inf
+
+
 def grid_spacing(scene: Scene) -> float:
-    """Smallest distance between neighbouring grid points (scene units)."""
+    """Smallest distance between neighbouring grid points (scene units); of a mesh cloth, its shortest edge."""
     c = scene.cloth
+    if isinstance(c, MeshCloth):
+        return _shortest_edge(c)
     steps = []
     if c.num_width_points > 1:
         steps.append(c.width / (c.num_width_points - 1))

@@ -51,7 +51,7 @@ class Parameter:
         if self.key == "ks":
             return value, 1.0
         if self.key == "density":
-            area_per_point = c.width * c.height / (c.num_width_points * c.num_height_points)
+            area_per_point = c.mass_per_point / c.density  # grid or mesh
             return value * area_per_point, area_per_point
         if self.key == "damping":
             step = s.step_damping(value)
@@ -70,7 +70,7 @@ class Parameter:
             upper = 4.0 * c.mass_per_point / (stiffness * dt * dt) if stiffness > 0 else 1e9
             return 1e-2, upper
         if self.key == "density":
-            area_per_point = c.width * c.height / (c.num_width_points * c.num_height_points)
+            area_per_point = c.mass_per_point / c.density  # grid or mesh
             lower = stiffness * c.ks * dt * dt / (4.0 * area_per_point)
             return max(lower, 1e-6), 1e6
         if self.key == "damping":
