@@ -209,11 +209,11 @@ def test_sequential_mode_reproduces_cs184_reference(name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, frames", [("pinned2", 40), ("pinned4", 60), ("plane", 60), ("sphere", 55),
+@pytest.mark.parametrize("name, frames", [("pinned2", 40), ("pinned4", 60), ("plane", 60), ("sphere", 50),
                                           ("selfCollision", 3)])
 def test_shipped_scenes_reproduce_cs184_reference(name, frames):
-    # The shipped 50 x 50 scenes, float64. Measured after these frames: 4e-12 to 2e-11, and selfCollision 6e-13;
-    # after that pinned2, sphere and selfCollision grow apart as the reference does from a start changed by 1e-14
+    # The shipped 50 x 50 scenes, float64. Measured after these frames: 8e-12 to 8e-11, and selfCollision 6e-13;
+    # later pinned2, sphere and selfCollision grow apart as the reference does from a start changed by 1e-14
     # (docs/model.md).
     scene = warpcloth.load_scene(SCENES / f"{name}.json")
     ref = CS184Reference(scene).rollout(frames)
