@@ -44,7 +44,7 @@ from .mesh_model import build_cloth_mesh
 from .mesh_self_collision import make_mesh_self_collision_stage
 from .model import ClothGrid, build_grid, surface_offset
 from .options import SolverOptions
-from .scene import MeshCloth, Scene
+from .scene import MeshCloth, Scene, SceneError
 from .self_collision import make_self_collision_stage
 from .sequential import SequentialProvot, SequentialSelfCollision
 
@@ -449,7 +449,7 @@ class Solver:
         one stage where no self-collision comes between, else a pass a stage; differentiable, a launch a stage."""
         s = self.scene
         if s.simulation.provot == "sequential":
-            raise ValueError(f"{s.source}: 'simulation.provot' \"sequential\" walks the grid's spring list; a mesh "
+            raise SceneError(f"{s.source}: 'simulation.provot' \"sequential\" walks the grid's spring list; a mesh "
                              "cloth takes Provot's \"mean\" form")
         colliders = tuple(k for k in ("plane", "sphere") if getattr(s, k) is not None)
         # Each spring once where the grid would scatter (the CPU by default), else each vertex evaluating its own.
