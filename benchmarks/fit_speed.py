@@ -8,7 +8,9 @@ Each target is simulated by ``Simulator`` with another material and the fit star
   * plane: plane.json, damping only (a flat cloth landing flat on a plane never stretches a spring, so ks has no
     effect), target damping 0.1, 56 frames (landing at frame 51);
   * tilted plane: plane.json with the plane tilted 15 degrees about z through (0, 0.5, 0), target ks 2000, damping
-    0.1, 40 frames (first contact at frame 34).
+    0.1, 40 frames (first contact at frame 34);
+  * pinned2_60: the other way round and longer, from ks 2000 / damping 0.5 to a target made with the scene's own
+    5000 / 0.2, 60 frames.
 
 With ``--noise`` also pinned2 with noisy and sparse targets.
 
@@ -21,6 +23,7 @@ import argparse
 import json
 import math
 import os
+import time
 from importlib.resources import files
 
 import numpy as np
@@ -45,19 +48,24 @@ CASES = {
     "sphere": (lambda: shipped("sphere"), {"ks": 2000.0, "damping": 0.1}, 45),
     "plane": (lambda: shipped("plane"), {"damping": 0.1}, 56),
     "tilted_plane": (tilted_plane, {"ks": 2000.0, "damping": 0.1}, 40),
+    "pinned2_60": (lambda: scene_with(shipped("pinned2"), {"ks": 2000.0, "damping": 0.5}),
+                   {"ks": 5000.0, "damping": 0.2}, 60),
 }
 
 
 def run(label, scene, truth, frames, target=None, **kwargs):
     if target is None:
         target = warpcloth.Simulator(scene_with(scene, truth)).rollout(frames)
+    cpu = time.process_time()
     result = fit(scene, target, list(truth), frames=frames, **kwargs)
+    cpu = time.process_time() - cpu  # on a machine that other jobs share, the process's own share of it
     errors = {k: result.params[k] / v - 1.0 for k, v in truth.items()}
     values = "  ".join(f"{k} {result.params[k]:.6g} ({errors[k]:+.2e})" for k in truth)
-    print(f"{label:22s} {result.wall_time:6.1f} s  {result.evaluations:3d} rollouts  {values}  [{result.stop_reason}]",
-          flush=True)
+    print(f"{label:22s} {result.wall_time:6.1f} s ({cpu:5.1f} s CPU)  {result.evaluations:3d} rollouts, "
+          f"{result.probe_rollouts:3d} probes  {values}  [{result.stop_reason}]", flush=True)
     return {"case": label, "frames": frames, "truth": truth, "params": result.params, "relative_error": errors,
-            "wall_time_s": result.wall_time, "evaluations": result.evaluations, "stop_reason": result.stop_reason,
+            "wall_time_s": result.wall_time, "cpu_time_s": cpu, "evaluations": result.evaluations,
+            "probe_rollouts": result.probe_rollouts, "stop_reason": result.stop_reason,
             "stages": result.stages, "settings": result.settings}
 
 

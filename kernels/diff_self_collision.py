@@ -12,10 +12,11 @@ rebuild with longer lists. The push loop has the static bound ``max_pairs`` (unr
 no loop-carried adjoint (the module's ``max_unroll`` is raised to ``max_pairs`` so that long lists are unrolled
 too).
 
-The hand-written adjoint of a substep (kernels/grid_adjoint.py) uses the same lists, filled on the CPU by
-``listed_pairs_kernel`` from the neighbour list kept over steps (kernels/neighbour_list.py; a hash grid built every
-step costs several times the CPU's whole forward step), and pushes with ``push_collide_kernel``, which resolves the
-colliders after the pushes in the same pass and is never differentiated by Warp.
+The hand-written adjoint of a substep (kernels/grid_adjoint.py) uses the same lists, filled on the CPU from the
+neighbour list kept over steps (kernels/neighbour_list.py; a hash grid built every step costs several times the
+CPU's whole forward step) by ``push_collide_kernel(listed=True)``, which also pushes, and on CUDA by
+``candidate_pairs`` before ``push_collide_kernel``, which resolves the colliders after the pushes in the same pass
+and is not differentiated by Warp.
 """
 
 
@@ -107,13 +108,15 @@ def pair_push_kernel(dtype, max_pairs: int):
 
 
 @functools.cache
-def listed_pairs_kernel(dtype, *, has_pins: bool = True):
-    """Kernel listing, per free mass, the other masses of its copy within ``radius`` (coincident ones included, as
-    ``candidate_pairs``), from a neighbour list that holds every such pair (kernels/neighbour_list.py: its pairs at
-    their lower mass, the grid neighbours (x + 1, y), (x, y + 1) left to the stencil, a mass with more pairs than the
-    list holds found in the build's cells). One thread a mass; ``found`` must be zero at the launch, and each pair
-    goes into both masses' lists, in the order found (``push_collide_kernel`` sorts them). CPU only: the lists
-    grow with plain increments, in the order of the threads."""
+def listed_pairs_func(dtype, *, has_pins: bool = True):
+    """``list_pairs(i, nw, nh, pinned, radius, neighbours, neighbour_count, gx, cell_rows, cell, cell_start,
+    cell_sorted, x_in, pairs, found)``: the pairs of mass ``i`` with the masses after it within ``radius``
+    (coincident ones included, as ``candidate_pairs``), from a neighbour list that holds every such pair
+    (kernels/neighbour_list.py: its pairs at their lower mass, the grid neighbours (x + 1, y), (x, y + 1) left to
+    the stencil, a mass with more pairs than the list holds found in the build's cells), each added to both masses'
+    lists (a pinned mass's list stays empty), in the order found. On the CPU, whose threads run one after the other
+    in index order, a pass of it over the masses (``found`` zero at its start) fills every list, and a mass's list
+    is whole once its own call is done: its pairs with lower masses were added before."""
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
 
@@ -127,40 +130,23 @@ def listed_pairs_kernel(dtype, *, has_pins: bool = True):
     @wp.func
     def consider(pairs: wp.array2d(dtype=wp.int32), found: wp.array(dtype=wp.int32), pinned: wp.array(dtype=wp.int32),
                  n: int, i: int, j: int, p: vec3, q: vec3, radius: dtype):
-        if wp.length(p - q) < radius:
+        d = p - q
+        if wp.dot(d, d) < radius * radius:  # no square root: the pushes test the distance itself
             first = (i // n) * n
             if is_pinned(pinned, i - first) == 0:
                 add(pairs, found, i, j)
             if is_pinned(pinned, j - first) == 0:
                 add(pairs, found, j, i)
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def listed_pairs(
-        # Model:
-        nw: int,
-        nh: int,
-        pinned: wp.array(dtype=wp.int32),
-        radius: dtype,
-        # Neighbour list and the cells of its build:
-        neighbours: wp.array2d(dtype=int),
-        neighbour_count: wp.array(dtype=int),
-        gx: int,
-        cell_rows: int,
-        cell: wp.array(dtype=wp.vec4i),
-        cell_start: wp.array(dtype=int),
-        cell_sorted: wp.array(dtype=int),
-        # State in:
-        x_in: wp.array(dtype=vec3),
-        # Out:
-        pairs: wp.array2d(dtype=wp.int32),
-        found: wp.array(dtype=wp.int32),
-    ):
-        i = wp.tid()
+    @wp.func
+    def list_pairs(i: int, nw: int, nh: int, pinned: wp.array(dtype=wp.int32), radius: dtype,
+                   neighbours: wp.array2d(dtype=int), neighbour_count: wp.array(dtype=int), gx: int, cell_rows: int,
+                   cell: wp.array(dtype=wp.vec4i), cell_start: wp.array(dtype=int), cell_sorted: wp.array(dtype=int),
+                   x_in: wp.array(dtype=vec3), pairs: wp.array2d(dtype=wp.int32), found: wp.array(dtype=wp.int32)):
         n = nw * nh
         local = i - (i // n) * n
-        px = local % nw
         p = x_in[i]
-        if px + 1 < nw:
+        if local % nw + 1 < nw:
             consider(pairs, found, pinned, n, i, i + 1, p, x_in[i + 1], radius)
         if local // nw + 1 < nh:
             consider(pairs, found, pinned, n, i, i + nw, p, x_in[i + nw], radius)
@@ -178,7 +164,7 @@ def listed_pairs_kernel(dtype, *, has_pins: bool = True):
                     if j > i and not stencil_pair(i, j, nw):
                         consider(pairs, found, pinned, n, i, j, p, x_in[j], radius)
 
-    return listed_pairs
+    return list_pairs
 
 
 @functools.cache
@@ -201,47 +187,38 @@ def listed_pushes_func(dtype):
 
 
 @functools.cache
-def push_collide_kernel(dtype, *, self_collision: bool, plane: bool, sphere: bool, has_pins: bool):
-    """Kernel: each free mass moved by the mean push of its listed pairs (``self_collision``), then the plane and the
-    sphere where the scene has them (kernels/collide.py ``colliders_func``, CS184's order after the
-    self-collision); with ``self_collision`` it first sorts each mass's list by index, so that the pushes are
-    summed in an order that does not depend on how the pairs were found, and keeps the most pairs a mass had."""
+def push_collide_func(dtype, *, self_collision: bool, plane: bool, sphere: bool, has_pins: bool):
+    """``push_collide(tid, n, pinned, thickness, inv_substeps, colliders, plane_friction, sphere_friction, pairs,
+    found, most_found, seen, slot, x_last, x_in, v_in, x_out, v_out)``: mass ``tid``, if free, moved by the mean
+    push of its listed pairs (``self_collision``), then by the plane and the sphere where the scene has them
+    (kernels/collide.py ``colliders_func``, CS184's order after the self-collision). With ``self_collision`` it
+    first sorts the mass's list by index, so that the pushes are summed in an order that does not depend on how the
+    pairs were found, and keeps the most pairs a mass had in ``most_found[0]`` and ``seen[slot]`` (which tells the
+    backward pass whether a substep had any)."""
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
     listed_pushes = listed_pushes_func(dtype)
     apply_pushes = apply_pushes_func(dtype)
     resolve = colliders_func(dtype, plane=plane, sphere=sphere)
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def push_collide(
-        # Model:
-        n: int,
-        pinned: wp.array(dtype=wp.int32),
-        thickness: dtype,
-        inv_substeps: dtype,
-        colliders: colliders_struct(dtype),
-        plane_friction: wp.array(dtype=dtype),
-        sphere_friction: wp.array(dtype=dtype),
-        # Pairs (sorted here):
-        pairs: wp.array2d(dtype=wp.int32),
-        found: wp.array(dtype=wp.int32),
-        most_found: wp.array(dtype=wp.int32),
-        # State in:
-        x_last: wp.array(dtype=vec3),
-        x_in: wp.array(dtype=vec3),
-        v_in: wp.array(dtype=vec3),
-        # Out:
-        x_out: wp.array(dtype=vec3),
-        v_out: wp.array(dtype=vec3),
-    ):
-        tid = wp.tid()
+    @wp.func
+    def push_collide(tid: int, n: int, pinned: wp.array(dtype=wp.int32), thickness: dtype, inv_substeps: dtype,
+                     colliders: colliders_struct(dtype), plane_friction: wp.array(dtype=dtype),
+                     sphere_friction: wp.array(dtype=dtype), pairs: wp.array2d(dtype=wp.int32),
+                     found: wp.array(dtype=wp.int32), most_found: wp.array(dtype=wp.int32),
+                     seen: wp.array(dtype=wp.int32), slot: int, x_last: wp.array(dtype=vec3),
+                     x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3),
+                     v_out: wp.array(dtype=vec3)):
         copy = tid // n
         x = x_in[tid]
         v = v_in[tid]
         if is_pinned(pinned, tid - copy * n) == 0:
             if wp.static(self_collision):
-                listed = wp.min(found[tid], pairs.shape[1])
-                wp.atomic_max(most_found, 0, found[tid])
+                count = found[tid]
+                if count > 0:
+                    wp.atomic_max(most_found, 0, count)
+                    wp.atomic_max(seen, slot, count)
+                listed = wp.min(count, pairs.shape[1])
                 for k in range(1, listed):  # insertion sort: most lists hold no pair, a few one or two
                     j = pairs[tid, k]
                     m = k
@@ -257,3 +234,59 @@ def push_collide_kernel(dtype, *, self_collision: bool, plane: bool, sphere: boo
         v_out[tid] = v
 
     return push_collide
+
+
+@functools.cache
+def push_collide_kernel(dtype, *, self_collision: bool, plane: bool, sphere: bool, has_pins: bool,
+                        listed: bool = False):
+    """Kernel: :func:`push_collide_func` at every mass, its pairs listed before (``found`` final); ``listed`` (the
+    CPU, with self-collision): at each mass in index order its pairs are listed first (:func:`listed_pairs_func`),
+    and then, its list whole, it is pushed: the listing and the pushes in one pass (``found`` zero at the launch).
+    Without ``listed`` the neighbour list's arguments are not read."""
+    vec3 = vector_type(dtype)
+    list_pairs = listed_pairs_func(dtype, has_pins=has_pins)
+    push_collide = push_collide_func(dtype, self_collision=self_collision, plane=plane, sphere=sphere,
+                                     has_pins=has_pins)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def push_collide_all(
+        # Model, and the neighbour list with the cells of its build:
+        nw: int,
+        nh: int,
+        pinned: wp.array(dtype=wp.int32),
+        radius: dtype,
+        neighbours: wp.array2d(dtype=int),
+        neighbour_count: wp.array(dtype=int),
+        gx: int,
+        cell_rows: int,
+        cell: wp.array(dtype=wp.vec4i),
+        cell_start: wp.array(dtype=int),
+        cell_sorted: wp.array(dtype=int),
+        # Pushes and colliders:
+        thickness: dtype,
+        inv_substeps: dtype,
+        colliders: colliders_struct(dtype),
+        plane_friction: wp.array(dtype=dtype),
+        sphere_friction: wp.array(dtype=dtype),
+        # Pairs (sorted here), and what they were:
+        pairs: wp.array2d(dtype=wp.int32),
+        found: wp.array(dtype=wp.int32),
+        most_found: wp.array(dtype=wp.int32),
+        seen: wp.array(dtype=wp.int32),
+        slot: int,
+        # State in:
+        x_last: wp.array(dtype=vec3),
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        # Out:
+        x_out: wp.array(dtype=vec3),
+        v_out: wp.array(dtype=vec3),
+    ):
+        i = wp.tid()
+        if wp.static(listed):
+            list_pairs(i, nw, nh, pinned, radius, neighbours, neighbour_count, gx, cell_rows, cell, cell_start,
+                       cell_sorted, x_in, pairs, found)
+        push_collide(i, nw * nh, pinned, thickness, inv_substeps, colliders, plane_friction, sphere_friction, pairs,
+                     found, most_found, seen, slot, x_last, x_in, v_in, x_out, v_out)
+
+    return push_collide_all

@@ -173,103 +173,21 @@ def colliders_adjoint_func(dtype, *, plane: bool, sphere: bool):
 
 
 @functools.cache
-def provot_adjoint_kernel(dtype, *, has_pins: bool, sphere: bool, recorded: bool = False):
-    """Kernel: Provot's mean and the sphere's hold at each mass, backward (step 1 of the module's list), and the
-    loss of the substep's end where ``weight`` is not 0 (``weight * |x - target|^2`` per mass, the loss kernel's
-    form, kernels/diff_loss.py). ``recorded``: the forward pass kept each mass's sums (``sums``: xyz the summed
-    corrections, w the summed weights, as the CPU's kernels/provot.py ``provot_scatter_kernel`` leaves them), which
-    spares gathering them again over the mass's twelve springs."""
-    vec3 = vector_type(dtype)
-    vec4 = wp.types.vector(4, dtype)
-    provot_sums = provot_sums_func(dtype, uniform_rest=False, has_pins=has_pins)
-    is_pinned = pinned_func(has_pins)
-
-    @wp.kernel(module="unique", enable_backward=False)
-    def provot_adjoint(
-        # Model:
-        nw: int,
-        nh: int,
-        rest_length: wp.array2d(dtype=dtype),
-        rest_uniform: vec6(dtype),
-        pinned: wp.array(dtype=wp.int32),
-        colliders: colliders_struct(dtype),
-        # Loss at the substep's end (weight 0: none):
-        weight: dtype,
-        target: wp.array(dtype=vec3),
-        # Record: the stage's input (and its sums, where recorded) and the substep's end.
-        x_in: wp.array(dtype=vec3),
-        sums: wp.array(dtype=vec4),
-        x_end: wp.array(dtype=vec3),
-        # Adjoint of the substep's end:
-        adj_x: wp.array(dtype=vec3),
-        adj_v: wp.array(dtype=vec3),
-        # Out: the direct part of the adjoint of x_in, and (a, b) per mass for the springs.
-        adj_x_in: wp.array(dtype=vec3),
-        mean_adj: wp.array(dtype=vec4),
-    ):
-        tid = wp.tid()
-        _copy, i, px, py = grid_coordinates(tid, nw, nw * nh)
-        gx = adj_x[tid]
-        if weight != dtype(0.0):
-            gx += (x_end[tid] - target[i]) * (dtype(2.0) * weight)
-        if is_pinned(pinned, i) != 0:
-            adj_x_in[tid] = gx
-            mean_adj[tid] = vec4(dtype(0.0))
-            return
-        gv = adj_v[tid]
-        xi = x_in[tid]
-        total = vec3(dtype(0.0))
-        weights = dtype(0.0)
-        if wp.static(recorded):
-            kept = sums[tid]
-            total = vec3(kept[0], kept[1], kept[2])
-            weights = kept[3]
-        else:
-            total, weights = provot_sums(x_in, tid, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
-        divisor = wp.max(weights, dtype(1.0))
-        g = gx + gv  # the corrected position is both x and, less x_in, the change of v
-        if wp.static(sphere):
-            offset = xi + total / divisor - colliders.sphere_origin
-            dist = wp.length(offset)
-            if dist < colliders.sphere_radius and dist > dtype(0.0):
-                u = offset / dist
-                g = (g - u * wp.dot(u, g)) * (colliders.sphere_radius / dist)
-        b = dtype(0.0)
-        if weights > dtype(1.0):
-            b = -wp.dot(total, g) / (divisor * divisor)
-        a = g / divisor
-        adj_x_in[tid] = g - gv
-        mean_adj[tid] = vec4(a[0], a[1], a[2], b)
-
-    return provot_adjoint
-
-
-@functools.cache
-def provot_spring_adjoint_kernel(dtype, *, has_pins: bool):
-    """Kernel: each spring's corrections and weight backward, from the mass that anchors it (step 2), added to the
-    adjoint of both ends' positions."""
+def provot_springs_adjoint_func(dtype, *, has_pins: bool):
+    """``springs(tid, i, px, py, nw, nh, rest, pinned, x_in, mean_adj, adj_x_in) -> total``: the springs that mass
+    ``tid`` (``i`` in its copy, at (px, py)) anchors, backward (step 2 of the module's list): the derivative of
+    their two corrections and their weight, added to the far ends' adjoint (``adj_x_in``) and returned for the
+    anchor's."""
     vec3 = vector_type(dtype)
     vec4 = wp.types.vector(4, dtype)
     share_of = share_func(dtype)
     is_pinned = pinned_func(has_pins)
     slope = weight_slope_func(dtype)
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def provot_spring_adjoint(
-        # Model:
-        nw: int,
-        nh: int,
-        rest: wp.array(dtype=rest_lengths_type(dtype)),
-        pinned: wp.array(dtype=wp.int32),
-        # Record: the stage's input.
-        x_in: wp.array(dtype=vec3),
-        # (a, b) per mass (provot_adjoint_kernel):
-        mean_adj: wp.array(dtype=vec4),
-        # Out (added to):
-        adj_x_in: wp.array(dtype=vec3),
-    ):
-        tid = wp.tid()
-        _copy, i, px, py = grid_coordinates(tid, nw, nw * nh)
+    @wp.func
+    def springs(tid: int, i: int, px: int, py: int, nw: int, nh: int, rest: wp.array(dtype=rest_lengths_type(dtype)),
+                pinned: wp.array(dtype=wp.int32), x_in: wp.array(dtype=vec3), mean_adj: wp.array(dtype=vec4),
+                adj_x_in: wp.array(dtype=vec3)):
         xi = x_in[tid]
         lengths = rest[i]
         mine = mean_adj[tid]
@@ -294,7 +212,118 @@ def provot_spring_adjoint_kernel(dtype, *, has_pins: bool):
                         q += m * (dtype(1.0) - ratio) + u * (ratio * wp.dot(u, m))
                     wp.atomic_add(adj_x_in, tid + o, q)
                     total -= q
-        wp.atomic_add(adj_x_in, tid, total)
+        return total
+
+    return springs
+
+
+@functools.cache
+def provot_adjoint_kernel(dtype, *, has_pins: bool, sphere: bool, recorded: bool = False, sequential: bool = False):
+    """Kernel: Provot's mean and the sphere's hold at each mass, backward (step 1 of the module's list), and the
+    loss of the substep's end where ``weight`` is not 0 (``weight * |x - target|^2`` per mass, the loss kernel's
+    form, kernels/diff_loss.py).
+
+    ``recorded``: the forward pass kept each mass's sums (``sums``: xyz the summed corrections, w the summed
+    weights, as the CPU's kernels/provot.py ``provot_scatter_kernel`` leaves them), which spares gathering them
+    again over the mass's twelve springs. ``sequential`` (the CPU, whose threads run one after the other in index
+    order): step 2 too, in the same pass. A mass's springs go to lower indices, whose (a, b) are then done, and
+    no later mass has added to its adjoint yet, so it writes it whole; without, :func:`provot_spring_adjoint_kernel`
+    follows."""
+    vec3 = vector_type(dtype)
+    vec4 = wp.types.vector(4, dtype)
+    provot_sums = provot_sums_func(dtype, uniform_rest=False, has_pins=has_pins)
+    is_pinned = pinned_func(has_pins)
+    springs = provot_springs_adjoint_func(dtype, has_pins=has_pins)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def provot_adjoint(
+        # Model:
+        nw: int,
+        nh: int,
+        rest_length: wp.array2d(dtype=dtype),
+        rest_uniform: vec6(dtype),
+        rest: wp.array(dtype=rest_lengths_type(dtype)),
+        pinned: wp.array(dtype=wp.int32),
+        colliders: colliders_struct(dtype),
+        # Loss at the substep's end (weight 0: none):
+        weight: dtype,
+        target: wp.array(dtype=vec3),
+        # Record: the stage's input (and its sums, where recorded) and the substep's end.
+        x_in: wp.array(dtype=vec3),
+        sums: wp.array(dtype=vec4),
+        x_end: wp.array(dtype=vec3),
+        # Adjoint of the substep's end:
+        adj_x: wp.array(dtype=vec3),
+        adj_v: wp.array(dtype=vec3),
+        # Out: the adjoint of x_in (without ``sequential``, its direct part), and (a, b) per mass for the springs.
+        adj_x_in: wp.array(dtype=vec3),
+        mean_adj: wp.array(dtype=vec4),
+    ):
+        tid = wp.tid()
+        _copy, i, px, py = grid_coordinates(tid, nw, nw * nh)
+        gx = adj_x[tid]
+        if weight != dtype(0.0):
+            gx += (x_end[tid] - target[i]) * (dtype(2.0) * weight)
+        direct = gx
+        mine = vec4(dtype(0.0))
+        if is_pinned(pinned, i) == 0:
+            gv = adj_v[tid]
+            xi = x_in[tid]
+            total = vec3(dtype(0.0))
+            weights = dtype(0.0)
+            if wp.static(recorded):
+                kept = sums[tid]
+                total = vec3(kept[0], kept[1], kept[2])
+                weights = kept[3]
+            else:
+                total, weights = provot_sums(x_in, tid, xi, px, py, nw, nh, i, rest_length, rest_uniform, pinned)
+            divisor = wp.max(weights, dtype(1.0))
+            g = gx + gv  # the corrected position is both x and, less x_in, the change of v
+            if wp.static(sphere):
+                offset = xi + total / divisor - colliders.sphere_origin
+                dist = wp.length(offset)
+                if dist < colliders.sphere_radius and dist > dtype(0.0):
+                    u = offset / dist
+                    g = (g - u * wp.dot(u, g)) * (colliders.sphere_radius / dist)
+            b = dtype(0.0)
+            if weights > dtype(1.0):
+                b = -wp.dot(total, g) / (divisor * divisor)
+            a = g / divisor
+            direct = g - gv
+            mine = vec4(a[0], a[1], a[2], b)
+        mean_adj[tid] = mine
+        if wp.static(sequential):
+            direct += springs(tid, i, px, py, nw, nh, rest, pinned, x_in, mean_adj, adj_x_in)
+        adj_x_in[tid] = direct
+
+    return provot_adjoint
+
+
+@functools.cache
+def provot_spring_adjoint_kernel(dtype, *, has_pins: bool):
+    """Kernel: each spring's corrections and weight backward, from the mass that anchors it (step 2), added to the
+    adjoint of both ends' positions."""
+    vec3 = vector_type(dtype)
+    vec4 = wp.types.vector(4, dtype)
+    springs = provot_springs_adjoint_func(dtype, has_pins=has_pins)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def provot_spring_adjoint(
+        # Model:
+        nw: int,
+        nh: int,
+        rest: wp.array(dtype=rest_lengths_type(dtype)),
+        pinned: wp.array(dtype=wp.int32),
+        # Record: the stage's input.
+        x_in: wp.array(dtype=vec3),
+        # (a, b) per mass (provot_adjoint_kernel):
+        mean_adj: wp.array(dtype=vec4),
+        # Out (added to):
+        adj_x_in: wp.array(dtype=vec3),
+    ):
+        tid = wp.tid()
+        _copy, i, px, py = grid_coordinates(tid, nw, nw * nh)
+        wp.atomic_add(adj_x_in, tid, springs(tid, i, px, py, nw, nh, rest, pinned, x_in, mean_adj, adj_x_in))
 
     return provot_spring_adjoint
 
@@ -364,27 +393,81 @@ def push_collide_adjoint_kernel(dtype, *, plane: bool, sphere: bool, has_pins: b
 
 
 @functools.cache
-def verlet_mass_adjoint_kernel(dtype, *, self_collision: bool, plane: bool, sphere: bool, has_pins: bool):
+def springs_adjoint_func(dtype, directions: tuple[int, ...]):
+    """``springs(tid, i, px, py, nw, nh, rest, k_force, x_in, displacement_adj, adj_x) -> (total, dk)``: the
+    enabled springs that mass ``tid`` anchors, backward (step 5): the adjoint of the forces on their ends
+    (``displacement_adj * dt^2 / mass``; ``k_force`` is ks times that factor) through each spring's Jacobian, added
+    to the far ends' adjoint (``adj_x``) and returned for the anchor's, with the springs' derivative in ks over
+    the factor."""
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def springs(tid: int, i: int, px: int, py: int, nw: int, nh: int, rest: wp.array(dtype=rest_lengths_type(dtype)),
+                k_force: dtype, x_in: wp.array(dtype=vec3), displacement_adj: wp.array(dtype=vec3),
+                adj_x: wp.array(dtype=vec3)):
+        xi = x_in[tid]
+        lengths = rest[i]
+        mine = displacement_adj[tid]
+        total = vec3(dtype(0.0))
+        dk = dtype(0.0)
+        for s in range(wp.static(len(directions))):
+            d = wp.static(directions[s])
+            dx = wp.static(DIRECTION_OFFSETS[directions[s]][0])
+            dy = wp.static(DIRECTION_OFFSETS[directions[s]][1])
+            scale = dtype(wp.static(KS_SCALES[directions[s]]))
+            if in_grid(px + dx, py + dy, nw, nh):
+                o = dy * nw + dx
+                e = x_in[tid + o] - xi
+                length_sq = wp.dot(e, e)
+                if length_sq > dtype(0.0):  # hooke_func's coincident ends have no force
+                    # a: the adjoint of the force on i less that on j, over dt^2 / mass. The force is
+                    # k (1 - r / |e|) e; its Jacobian k ((1 - r / |e|) I + r e e^T / |e|^3), one reciprocal root.
+                    a = mine - displacement_adj[tid + o]
+                    inverse = dtype(1.0) / wp.sqrt(length_sq)
+                    ratio = lengths[d] * inverse
+                    stretch = dtype(1.0) - ratio
+                    ea = wp.dot(e, a)
+                    q = (a * stretch + e * (ratio * inverse * inverse * ea)) * (k_force * scale)
+                    wp.atomic_add(adj_x, tid + o, q)
+                    total -= q
+                    dk += scale * stretch * ea
+        return total, dk
+
+    return springs
+
+
+@functools.cache
+def verlet_mass_adjoint_kernel(dtype, *, self_collision: bool, plane: bool, sphere: bool, has_pins: bool,
+                               springs: tuple[int, ...] | None = None):
     """Kernel: at each mass, the pushes of its pairs backward (with ``self_collision``; else the colliders, which
     then come right after Verlet), then Verlet's step at the mass (step 4): the adjoint of x and v at the
     substep's start, less the springs' share, and the adjoint of the mass's displacement, kept for the springs.
 
     With ``self_collision``, ``adj_x`` holds the colliders' share of the start positions
-    (:func:`push_collide_adjoint_kernel`), added to; without, it is replaced."""
+    (:func:`push_collide_adjoint_kernel`), added to; without, it is replaced. ``springs`` (the enabled directions,
+    on the CPU whose threads run one after the other in index order): step 5 too, in the same pass, as
+    :func:`provot_adjoint_kernel`'s ``sequential``; without, :func:`spring_adjoint_kernel` follows."""
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
     colliders_adjoint = colliders_adjoint_func(dtype, plane=plane, sphere=sphere)
+    spring_terms = springs_adjoint_func(dtype, springs or ())
 
     @wp.kernel(module="unique", enable_backward=False)
     def verlet_mass_adjoint(
         # Model:
-        n: int,
+        nw: int,
+        nh: int,
+        rest: wp.array(dtype=rest_lengths_type(dtype)),
         pinned: wp.array(dtype=wp.int32),
-        damping: wp.array(dtype=dtype),
+        dt: dtype,
         colliders: colliders_struct(dtype),
+        thickness: dtype,
+        # Material, per copy:
+        ks: wp.array(dtype=dtype),
+        damping: wp.array(dtype=dtype),
+        mass: wp.array(dtype=dtype),
         plane_friction: wp.array(dtype=dtype),
         sphere_friction: wp.array(dtype=dtype),
-        thickness: dtype,
         # Record: the pairs, the substep's start and Verlet's output.
         pairs: wp.array2d(dtype=wp.int32),
         found: wp.array(dtype=wp.int32),
@@ -402,8 +485,8 @@ def verlet_mass_adjoint_kernel(dtype, *, self_collision: bool, plane: bool, sphe
         grads: wp.array2d(dtype=wp.float64),  # added to
     ):
         tid = wp.tid()
-        copy = tid // n
-        free = is_pinned(pinned, tid - copy * n) == 0
+        copy, i, px, py = grid_coordinates(tid, nw, nw * nh)
+        free = is_pinned(pinned, i) == 0
         x_adj = adj_x_next[tid]
         v_adj = adj_v[tid]
         start = vec3(dtype(0.0))
@@ -430,15 +513,20 @@ def verlet_mass_adjoint_kernel(dtype, *, self_collision: bool, plane: bool, sphe
                 grads[GRAD_PLANE_FRICTION, tid] += wp.float64(adj_plane)
             if wp.static(sphere):
                 grads[GRAD_SPHERE_FRICTION, tid] += wp.float64(adj_sphere)
-        adj_x[tid] = start + x_adj
-        if not free:  # a pinned mass keeps x and a zero v
-            adj_v[tid] = vec3(dtype(0.0))
-            displacement_adj[tid] = vec3(dtype(0.0))
-            return
-        u = v_adj + x_adj  # Verlet's v, which x = x_last + v also carries
+        u = vec3(dtype(0.0))  # a pinned mass keeps x and a zero v
+        if free:
+            u = v_adj + x_adj  # Verlet's v, which x = x_last + v also carries
+            grads[GRAD_DAMPING, tid] += -wp.float64(wp.dot(u, v_last[tid]))
         adj_v[tid] = u * (dtype(1.0) - damping[copy])
         displacement_adj[tid] = u
-        grads[GRAD_DAMPING, tid] += -wp.float64(wp.dot(u, v_last[tid]))
+        total = start + x_adj
+        if wp.static(springs is not None):
+            to_force = dt * dt / mass[copy]
+            own, dk = spring_terms(tid, i, px, py, nw, nh, rest, ks[copy] * to_force, x_last, displacement_adj,
+                                   adj_x)
+            total += own
+            grads[GRAD_KS, tid] += wp.float64(dk * to_force)
+        adj_x[tid] = total
 
     return verlet_mass_adjoint
 
@@ -449,6 +537,7 @@ def spring_adjoint_kernel(dtype, directions: tuple[int, ...]):
     forces on its ends (``displacement_adj * dt^2 / mass``) through the spring's Jacobian to both ends' positions,
     and its derivative in ks."""
     vec3 = vector_type(dtype)
+    springs = springs_adjoint_func(dtype, directions)
 
     @wp.kernel(module="unique", enable_backward=False)
     def spring_adjoint(
@@ -469,34 +558,8 @@ def spring_adjoint_kernel(dtype, directions: tuple[int, ...]):
     ):
         tid = wp.tid()
         copy, i, px, py = grid_coordinates(tid, nw, nw * nh)
-        xi = x_in[tid]
-        lengths = rest[i]
         to_force = dt * dt / mass[copy]
-        k_force = ks[copy] * to_force
-        mine = displacement_adj[tid]
-        total = vec3(dtype(0.0))
-        dk = dtype(0.0)
-        for s in range(wp.static(len(directions))):
-            d = wp.static(directions[s])
-            dx = wp.static(DIRECTION_OFFSETS[directions[s]][0])
-            dy = wp.static(DIRECTION_OFFSETS[directions[s]][1])
-            scale = dtype(wp.static(KS_SCALES[directions[s]]))
-            if in_grid(px + dx, py + dy, nw, nh):
-                o = dy * nw + dx
-                e = x_in[tid + o] - xi
-                length_sq = wp.dot(e, e)
-                if length_sq > dtype(0.0):  # hooke_func's coincident ends have no force
-                    # a: the adjoint of the force on i less that on j, over dt^2 / mass. The force is
-                    # k (1 - r / |e|) e; its Jacobian k ((1 - r / |e|) I + r e e^T / |e|^3), one reciprocal root.
-                    a = mine - displacement_adj[tid + o]
-                    inverse = dtype(1.0) / wp.sqrt(length_sq)
-                    ratio = lengths[d] * inverse
-                    stretch = dtype(1.0) - ratio
-                    ea = wp.dot(e, a)
-                    q = (a * stretch + e * (ratio * inverse * inverse * ea)) * (k_force * scale)
-                    wp.atomic_add(adj_x, tid + o, q)
-                    total -= q
-                    dk += scale * stretch * ea
+        total, dk = springs(tid, i, px, py, nw, nh, rest, ks[copy] * to_force, x_in, displacement_adj, adj_x)
         wp.atomic_add(adj_x, tid, total)
         grads[GRAD_KS, tid] += wp.float64(dk * to_force)
 

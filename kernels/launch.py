@@ -25,12 +25,22 @@ class CachedLaunch:
         self.device = device
         self._args: tuple = ()
         self._launch = None
+        self._slots: dict = {}
 
     def __call__(self, *args) -> None:
         if args != self._args:  # a tuple comparison: identity first, in C, far cheaper than a Python loop
             self._launch = wp.launch(self.kernel, self.dim, inputs=list(args), device=self.device, record_cmd=True)
             self._args = args
         self._launch.launch()
+
+    def at(self, slot, *args) -> None:
+        """The call, with a recorded launch kept for each ``slot`` (any key): for a caller that cycles through
+        several sets of arrays, such as a rollout's records of each substep."""
+        kept = self._slots.get(slot)
+        if kept is None or kept[0] != args:
+            kept = self._slots[slot] = (args, wp.launch(self.kernel, self.dim, inputs=list(args), device=self.device,
+                                                        record_cmd=True))
+        kept[1].launch()
 
 
 class PlainLaunch:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from ..kernels.diff_self_collision import candidate_pairs_kernel, listed_pairs_kernel, pair_push_kernel
+from ..kernels.diff_self_collision import candidate_pairs_kernel, pair_push_kernel
 from ..kernels.launch import CachedLaunch
 from ..kernels.self_collision import stale_list_kernel, to_float32_kernel
 from ..options import SolverOptions
@@ -111,9 +111,9 @@ class PairStage:
             self._lists[dst.x] = lists
         return lists
 
-    def list_into(self, x: wp.array, lists: PairLists, v: wp.array | None = None) -> None:
+    def list_into(self, x: wp.array, lists: PairLists) -> None:
         """Lists the pairs within reach at positions ``x`` into ``lists`` (of :attr:`max_pairs` entries a mass), off
-        the tape: the neighbour search is not differentiated (``v``, the displacements, is not needed here)."""
+        the tape: the neighbour search is not differentiated."""
         dev = self._device
         points = x
         if self._to32 is not None:  # the hash grid takes float32 points
@@ -134,9 +134,9 @@ class PairStage:
 
 
 class ListedPairs:
-    """The pairs within reach of each step, from a neighbour list kept over steps (CPU; for the hand-written adjoint
-    of warpcloth/diff/substep_adjoint.py). :meth:`list_into` lists them as :class:`PairStage` does, with the same
-    counts (:attr:`max_pairs`, :attr:`most_found`, :meth:`grow`).
+    """The neighbour list the CPU lists each step's pairs from, for the hand-written adjoint
+    (warpcloth/diff/substep_adjoint.py, with kernels/diff_self_collision.py ``listed_push_collide_kernel``), and the
+    counts of :class:`PairStage` (:attr:`max_pairs`, :attr:`most_found`, :meth:`grow`).
 
     The list is the CPU forward stage's (warpcloth/self_collision.py ``NeighbourListStage``: a skin, builds that
     look ahead), checked each step; but its check exempts no fast masses, so that every pair within reach is in the
@@ -146,27 +146,29 @@ class ListedPairs:
     Args:
         model: the solver's :class:`~warpcloth.solver.DeviceModel` (a grid cloth on the CPU).
         options: the list's capacity and lead (:class:`~warpcloth.options.SolverOptions`).
+
+    Attributes:
+        list_inputs: the listing kernel's arguments that describe the list: the grid's width and height, the pins,
+            the reach, the listed neighbours and their counts, and the build's cells.
     """
 
     def __init__(self, model, options: SolverOptions, max_pairs: int = DEFAULT_MAX_PAIRS):
         dtype, dev = model.dtype, model.device
         reach = 2.0 * model.scene.cloth.thickness
         skin = SKIN * reach
-        self._model = model
         # A hair more than reach + skin, as the forward stage's list: rounding never loses a pair the bound promises.
-        self.list = NeighbourList(model, (reach + skin) * (1.0 + 1e-5), options.neighbour_list_capacity, skin,
-                                  options.neighbour_list_lead)
-        self._reach = dtype(reach)
+        self.list = nl = NeighbourList(model, (reach + skin) * (1.0 + 1e-5), options.neighbour_list_capacity, skin,
+                                       options.neighbour_list_lead)
         self._skin = dtype(skin)
-        masses = self.list.masses
         self._fast = wp.zeros(1, dtype=wp.int32, device=dev)  # the check's room for exempted masses: none kept
         self._fast_count = wp.zeros(1, dtype=wp.int32, device=dev)
-        self._is_fast = wp.zeros(masses, dtype=wp.int32, device=dev)
+        self._is_fast = wp.zeros(nl.masses, dtype=wp.int32, device=dev)
         self._stale = wp.zeros(1, dtype=wp.int32, device=dev)
         self._check = CachedLaunch(stale_list_kernel(dtype, 0), 1, dev)
-        self._list_pairs = listed_pairs_kernel(dtype, has_pins=model.has_pins)
         self._most_found = wp.zeros(1, dtype=wp.int32, device=dev)
         self.max_pairs = int(max_pairs)
+        self.list_inputs = (nl.nw, nl.nh, model.pinned, dtype(reach), nl.neighbours, nl.neighbour_count, nl.gx,
+                            nl.cell_rows, nl.cell, nl.cell_start, nl.cell_sorted)
 
     def set_max_pairs(self, max_pairs: int) -> None:
         """Lists of ``max_pairs`` entries from now on (their owner allocates them)."""
@@ -178,14 +180,11 @@ class ListedPairs:
     reset_count = PairStage.reset_count
     grow = PairStage.grow
 
-    def list_into(self, x: wp.array, lists: PairLists, v: wp.array | None = None) -> None:
-        """Lists the pairs within reach at positions ``x`` into ``lists`` (of :attr:`max_pairs` entries a mass);
-        ``v``: the masses' displacements per step, which a rebuild looks ahead along."""
+    def refresh(self, x: wp.array, v: wp.array, slot=None) -> None:
+        """Keeps the list valid for positions ``x``: rebuilt where the masses may have moved past its skin, looking
+        ahead along their displacements per step ``v``; ``slot``: which of the caller's sets of arrays these are
+        (the check's launch is recorded once for each, kernels/launch.py)."""
         nl = self.list
-        self._check(self._skin, nl.x_built, x, nl.centre, self._fast, self._fast_count, self._is_fast, self._stale)
+        self._check.at(slot, self._skin, nl.x_built, x, nl.centre, self._fast, self._fast_count, self._is_fast,
+                       self._stale)
         wp.capture_if(self._stale, on_true=nl.build, x=x, v=v)
-        lists.found.zero_()
-        wp.launch(self._list_pairs, nl.masses, device=self._model.device,
-                  inputs=[nl.nw, nl.nh, self._model.pinned, self._reach, nl.neighbours, nl.neighbour_count, nl.gx,
-                          nl.cell_rows, nl.cell, nl.cell_start, nl.cell_sorted, x],
-                  outputs=[lists.pairs, lists.found])
