@@ -15,8 +15,8 @@ import pytest
 
 from warpcloth import Simulator, load_scene
 from warpcloth.mesh_colliders import collider_geometry
-from warpcloth.mesh_model import build_cloth_mesh
 from warpcloth.scene import MeshCloth
+from warpcloth.stability import scene_warnings
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "scenes" / "examples"
 SCENES = ("tablecloth", "torus_drape", "skirt")
@@ -103,13 +103,18 @@ def test_each_example_loads_clear_of_its_colliders(name):
 def test_each_example_steps(name):
     # Two frames: falling freely at first, every mass still outside the collider.
     scene = load_scene(EXAMPLES / f"{name}.json")
-    traj = Simulator(scene, mesh=build_cloth_mesh(scene)).rollout(2)
+    traj = Simulator(scene).rollout(2)
     assert np.isfinite(traj).all()
     drop = scene.cloth.geometry.points[:, 1] - traj[-1][:, 1]
     g, t = 9.8, 2.0 / scene.simulation.frames_per_sec
     assert 0.5 * 0.5 * g * t**2 < np.median(drop) < 0.5 * g * t**2 * 1.01  # about gravity's, damped a little
     geometry = collider_geometry(scene.meshes[0])
     assert not inside(traj[-1], geometry.points_at(2), geometry.triangles.astype(np.int64)).any()
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_each_example_runs_without_warnings(name):
+    assert scene_warnings(load_scene(EXAMPLES / f"{name}.json")) == []
 
 
 # The gallery frame of each example and what its drape must show there.
@@ -120,7 +125,7 @@ GALLERY_FRAMES = {"tablecloth": 150, "torus_drape": 150, "skirt": 240}
 @pytest.mark.parametrize("name", SCENES)
 def test_each_example_drapes_on_its_collider(name):
     scene = load_scene(EXAMPLES / f"{name}.json")
-    traj = Simulator(scene, mesh=build_cloth_mesh(scene)).rollout(GALLERY_FRAMES[name])
+    traj = Simulator(scene).rollout(GALLERY_FRAMES[name])
     geometry = collider_geometry(scene.meshes[0])
     for frame in range(0, len(traj), 10):
         assert not inside(traj[frame], geometry.points_at(frame), geometry.triangles.astype(np.int64)).any(), frame
@@ -138,7 +143,7 @@ def test_each_example_drapes_on_its_collider(name):
         assert p[radius < 0.1, 1].max() < 0.2
         assert p[:, 1].min() < 0.01
     else:
-        # The waist (the last 64 vertices) caught on the hips (their widest at y 0.95), the hem hanging below.
-        waist = p[-64:]
-        assert 1.0 < waist[:, 1].mean() < 1.15 and p[:64, 1].max() < 0.75
+        # The waist (the last ring of 48 vertices) caught on the hips (their widest at y 0.95), the hem hanging below.
+        waist = p[-48:]
+        assert 1.0 < waist[:, 1].mean() < 1.15 and p[:48, 1].max() < 0.75
     assert np.median(speed) < 0.05  # come to rest

@@ -283,3 +283,43 @@ def test_a_mesh_scene_stage_renders_as_its_frame(tmp_path):
     direct = render_frame(meshed, back.points[2], "phong", size=(96, 72), samples=0, frame=2)
     np.testing.assert_array_equal(from_stage, direct)
     assert (np.abs(direct.astype(int) - round(0.25 * 255)).max(axis=2) > 0).mean() > 0.05
+
+
+STAGE_SCENE = """#usda 1.0
+(
+    upAxis = "Y"
+    metersPerUnit = 1
+)
+def Xform "World"
+{{
+    def Mesh "Cloth"
+    {{
+        point3f[] points = {points}
+        int[] faceVertexCounts = {counts}
+        int[] faceVertexIndices = {indices}
+        custom bool warpcloth:cloth = true
+        custom double warpcloth:ks = 5000
+        custom double warpcloth:density = 150
+        custom double warpcloth:damping = 0.2
+        custom double warpcloth:thickness = 0
+    }}
+}}
+"""
+
+
+def test_a_stage_that_is_a_scene_is_simulated_and_rendered(tmp_path):
+    # No simulation in it, only marked prims: render simulates it to the frame, as it does a scene file.
+    from warpcloth import Simulator, load_scene
+
+    quads = grid_quad_mesh(build_grid(render_scene(6, orientation=0)))
+    text = STAGE_SCENE.format(points=[tuple(p) for p in quads.points.tolist()], counts=quads.face_counts.tolist(),
+                              indices=quads.face_indices.tolist())
+    (tmp_path / "stage.usda").write_text(text)
+    code, image = _render_cli(tmp_path, tmp_path / "stage.usda", "stage", "--frame", "2")
+    assert code == 0
+    scene = load_scene(tmp_path / "stage.usda")
+    positions = Simulator(scene).rollout(2)[-1]
+    assert positions[:, 1].max() < 1.0  # it fell
+    expected = render_frame(scene, positions, "phong", size=(96, 72), samples=0, camera=framing_camera(scene,
+                                                                                                      positions))
+    np.testing.assert_array_equal(image, expected)

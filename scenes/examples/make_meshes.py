@@ -266,15 +266,17 @@ def scene_files() -> dict[str, str]:
     ring, ring_faces = torus(0.35, 0.12, 48, 20)
     ring[:, 1] += 0.12
     files["torus.obj"] = obj_text(ring, outward(ring, ring_faces), comment=f"torus, radii 0.35 m and 0.12 m; {credit}")
+    # Its rows' cut ends make edges of half a side (0.0136 m): a thinner cloth keeps its self-collision reach
+    # (twice the thickness) below them.
     files["torus_drape.json"] = _scene_json({
-        "cloth": {"mesh": "drape.obj", **MATERIAL},
+        "cloth": {"mesh": "drape.obj", **MATERIAL, "thickness": 0.006},
         "meshes": [{"mesh": "torus.obj", "friction": 0.3}],
         "plane": {"point": [0.0, 0.0, 0.0], "normal": [0.0, 1.0, 0.0], "friction": 0.5},
     })
 
     # A skirt 0.15 m in radius at the waist falling over a dress form whose hips are 0.48 m across, stiffer than
     # CS184's cloth so that its waist, holding the skirt's weight, stretches too little to slip over the hips.
-    skirt, skirt_faces, skirt_uvs = tube(0.3, 0.15, 0.5, 64, 24)
+    skirt, skirt_faces, skirt_uvs = tube(0.3, 0.15, 0.5, 48, 24)
     skirt[:, 1] += 1.1
     files["tube.obj"] = obj_text(skirt, skirt_faces, corner_uvs=skirt_uvs,
                                  comment=f"open tube, r = 0.3 m at the hem, 0.15 m at the waist, 0.5 m long; {credit}")

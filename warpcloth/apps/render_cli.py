@@ -269,8 +269,7 @@ def load_frame(path: str, frame: int | None, device: str = "cpu", activity: Acti
                 f"{path}: no frame {frame} (frames {trajectory.frames[0]} to {trajectory.frames[-1]} are stored)"
             )
         return trajectory.scene, trajectory.points[trajectory.frames.index(frame)], frame
-    from ..mesh_model import build_cloth_mesh
-    from ..scene import MeshCloth, load_scene
+    from ..scene import load_scene
     from ..simulator import Simulator
     from .cli import simulate_rest
 
@@ -279,11 +278,9 @@ def load_frame(path: str, frame: int | None, device: str = "cpu", activity: Acti
     if frame < 0:
         raise ValueError(f"--frame must be >= 0, got {frame}")
     check_memory(_trajectory_bytes(scene.cloth.num_points, frame), f"simulating {frame} frames")
-    # A mesh cloth is handed to the simulator as its springs, masses and pins (Simulator's ``mesh``).
-    mesh = build_cloth_mesh(scene) if isinstance(scene.cloth, MeshCloth) else None
     if frame == 0:
-        return scene, Simulator(scene, device=device, mesh=mesh).rollout(0)[-1], 0
-    simulator = Simulator(scene, device=device, mesh=mesh)
+        return scene, Simulator(scene, device=device).rollout(0)[-1], 0
+    simulator = Simulator(scene, device=device)
     progress = _progress_factory(activity)(f"simulating {os.path.basename(path)}")
     last = simulator.rollout(1)[-1]
     progress(1, frame)
