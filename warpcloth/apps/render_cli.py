@@ -75,8 +75,9 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="EX,EY,EZ[,TX,TY,TZ[,FOV]]|cs184",
         help="the view. Default: from the +z side, 20 degrees up, vertical field of view 35 degrees, backed off "
-        "until the cloth as it is at the rendered frame and the sphere fit in the image. 'cs184': CS184's initial "
-        "camera, fixed by the cloth's initial layout (looking along -z at the mean of its points with y halved, "
+        "until the cloth as it is at the rendered frame, the mesh colliders and the sphere fit in the image. "
+        "'cs184': CS184's initial camera, fixed by the cloth's initial layout (looking along -z at the mean of its "
+        "points with y halved, "
         "from 1.8 times its larger side away, field of view 35 degrees); it does not follow the cloth, so a cloth "
         "that falls or drapes may leave the frame. EX,EY,EZ[,TX,TY,TZ[,FOV]]: an explicit eye position and target, "
         "scene units, and vertical field of view, degrees; a missing target or field of view is the default view's",
