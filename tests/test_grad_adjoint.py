@@ -169,3 +169,31 @@ def test_hand_written_adjoint_refuses_what_it_does_not_cover():
     with pytest.raises(ValueError, match="hand-written adjoint covers grid cloths"):
         Rollout(scene, adjoint="hand")
     assert Rollout(scene)._hand is None  # "auto" takes the tape
+
+
+@pytest.mark.parametrize("name", ["sphere", "selfCollision"])
+def test_cpu_and_cuda_layouts_agree_over_a_segment(name):
+    # CUDA's layout (gather passes, hash-grid pairs, Provot's sums gathered again) run on the CPU against the
+    # CPU's, over a segment of 20 substeps with loss terms at two of them: the same loss and gradient but for the
+    # order of the sums.
+    scene, x, v = substep_case(name, np.random.default_rng(5))  # contact, or pairs, from the first substep
+    solver = Solver(scene, precision="float64", differentiable=True)
+    start = State(wp.array(x, dtype=solver.vec3), wp.array(v, dtype=solver.vec3))
+    target = wp.array(grid_positions(scene) - 0.01, dtype=solver.vec3)
+    targets = [target if i in (9, 19) else None for i in range(20)]
+    results = []
+    for gather in (False, True):
+        hand = SubstepAdjoint(solver, graph=False, gather=gather)
+        hand.ensure(20)
+        material = solver.material(**MATERIAL, requires_grad=True)
+        loss = wp.zeros(1, dtype=wp.float64)
+        hand.forward(material, start, 20, targets, 1e-3, loss)
+        hand.backward(material, 20, targets, 1e-3, carry=False)
+        results.append((loss.numpy()[0], {f: getattr(material, f).grad.numpy()[0] for f in FIELDS}))
+        if name == "selfCollision":
+            assert hand.pairs.most_found > 0
+    (loss_scatter, grad_scatter), (loss_gather, grad_gather) = results
+    assert grad_scatter["sphere_friction" if name == "sphere" else "plane_friction"] != 0.0
+    assert loss_gather == pytest.approx(loss_scatter, rel=1e-12)
+    for f in FIELDS:
+        assert grad_gather[f] == pytest.approx(grad_scatter[f], rel=1e-9, abs=1e-12 * abs(grad_scatter["damping"])), f

@@ -157,7 +157,6 @@ class SubstepAdjoint:
                                                                        springs=directions if sequential else None),
                                             dim, dev)
         self._springs = CachedLaunch(spring_adjoint_kernel(dtype, directions), dim, dev)
-        self._sequential = sequential
         self._gradient = CachedLaunch(material_gradient_kernel(dtype), solver.copies, dev)
         self.dtype = dtype
         self._thickness = dtype(c.thickness)
@@ -355,7 +354,7 @@ class SubstepAdjoint:
                                 self._no_target if target is None else target, rec.x2,
                                 self._no_sums if rec.sums is None else rec.sums, dst.x, self._adj_x, self._adj_v,
                                 self._adj_next, self._mean_adj)
-        if not self._sequential:
+        if not self._scatter:  # else done in the pass before (sequential)
             self._provot_springs.at(i, nw, nh, self._rest, m.pinned, rec.x2, self._mean_adj, self._adj_next)
         next_adj, verlet_adjoint = self._adj_next, self._plain_verlet_adjoint
         if rec.lists is not None and pairs:
@@ -369,6 +368,6 @@ class SubstepAdjoint:
                                 mat.damping, mat.mass, mat.plane_friction, mat.sphere_friction, lists.pairs,
                                 lists.found, src.x, src.v, rec.x1, next_adj, self._push_adj, self._adj_x, self._adj_v,
                                 self._displacement_adj, self._grads)
-        if not self._sequential:
+        if not self._scatter:
             self._springs.at(i, nw, nh, self._rest, self._dt, mat.ks, mat.mass, src.x, self._displacement_adj,
                              self._adj_x, self._grads)
