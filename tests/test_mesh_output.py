@@ -190,3 +190,26 @@ def test_a_stage_whose_scene_lost_its_mesh_file_says_so(tmp_path):
     (tmp_path / "strip.obj").unlink()
     with pytest.raises(warpcloth.SceneError, match=r"'cloth.mesh' = .*strip.obj.*: no such file"):
         read_trajectory(tmp_path / "out.usda")
+
+
+def test_a_foreign_stage_is_read_in_the_world_under_an_animated_parent(tmp_path):
+    # A mesh under an Xform that moves: each frame's points come back moved by that frame's transform.
+    text = """#usda 1.0
+def Xform "Rig"
+{
+    double3 xformOp:translate.timeSamples = {0: (0, 0, 0), 1: (0, 1, 0), 2: (0, 3, 0)}
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+    def Mesh "Cloth"
+    {
+        point3f[] points.timeSamples = {0: [(0, 0, 0), (1, 0, 0), (0, 0, 1)], 1: [(0, 0, 0), (1, 0, 0), (0, 0, 1)],
+                                        2: [(0, 0, 0), (1, 0, 0), (0, 0, 2)]}
+        int[] faceVertexCounts = [3]
+        int[] faceVertexIndices = [0, 2, 1]
+    }
+}
+"""
+    (tmp_path / "rig.usda").write_text(text)
+    back = read_trajectory(tmp_path / "rig.usda")
+    assert back.scene is None and back.frames == [0, 1, 2]
+    np.testing.assert_allclose(back.points[:, :, 1], [[0, 0, 0], [1, 1, 1], [3, 3, 3]])
+    np.testing.assert_allclose(back.points[2, 2], [0.0, 3.0, 2.0])

@@ -386,8 +386,11 @@ def _in_world(prim, times, points: np.ndarray) -> np.ndarray:
     from pxr import Usd, UsdGeom
 
     xform = UsdGeom.Xformable(prim)
-    at = list(times) if times and xform.TransformMightBeTimeVarying() else [times[0] if times else
-                                                                             Usd.TimeCode.Default()]
+    moving, p = False, prim
+    while p and not p.IsPseudoRoot():  # the prim's own ops or any parent's may be animated
+        moving = moving or (p.IsA(UsdGeom.Xformable) and UsdGeom.Xformable(p).TransformMightBeTimeVarying())
+        p = p.GetParent()
+    at = list(times) if times and moving else [times[0] if times else Usd.TimeCode.Default()]
     out = points
     for k, time in enumerate(at):
         row = np.array(xform.ComputeLocalToWorldTransform(time))  # row vectors: p' = [p, 1] M
