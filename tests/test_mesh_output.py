@@ -170,6 +170,7 @@ def test_mesh_colliders_keep_their_polygons_wound_outward(tmp_path):
     scene = scene_of(tmp_path, {"mesh": strip(tmp_path)}, meshes=[collider])
     warpcloth.write_usd(tmp_path / "out.usda", scene, motion(POINTS, 3))
     stage = Usd.Stage.Open(str(tmp_path / "out.usda"))
+    assert stage.GetPrimAtPath("/World/MeshColliders").IsA(UsdGeom.Xform)
     cube = UsdGeom.Mesh(stage.GetPrimAtPath("/World/MeshColliders/Mesh0"))
     assert list(cube.GetFaceVertexCountsAttr().Get()) == [4] * 6
     faces = np.asarray(cube.GetFaceVertexIndicesAttr().Get()).reshape(6, 4)

@@ -124,6 +124,7 @@ def write_usd(path: str | os.PathLike, scene: Scene, trajectory: np.ndarray, met
         if scene.meshes:
             from .mesh_colliders import collider_geometry
 
+            UsdGeom.Xform.Define(stage, MESH_COLLIDERS_PATH)  # a typed parent, as DCC tools expect of a group
             for k, collider in enumerate(scene.meshes):
                 _write_mesh_collider(stage, f"{MESH_COLLIDERS_PATH}/Mesh{k}", collider, collider_geometry(collider),
                                      len(traj))
