@@ -4,10 +4,10 @@ A substep maps ``(x0, v0)`` through Verlet to ``(x1, v1)``, through the self-col
 ``(x2, v2)`` and through Provot's constraint to ``(x3, v3)``. Given the adjoint of its end state, these kernels give
 the adjoint of its start and add the material's derivatives, in the reverse order of the stages:
 
-1. :func:`provot_adjoint_kernel`: at each mass, the mean of its corrections again (the sums S and the weights W
-   at x2), then the adjoint of the mean and the sphere's hold; it writes the direct part of the adjoint of x2 and,
-   for the springs, ``a = g / max(W, 1)`` and ``b = -(g . S) / W^2`` (g the adjoint of the corrected position;
-   b is 0 where W <= 1, whose divisor is 1);
+1. :func:`provot_adjoint_kernel`: at each mass, the sums S of its corrections and W of their weights at x2 (kept
+   by the CPU's forward pass, else gathered again), then the adjoint of the mean and the sphere's hold; it writes
+   the direct part of the adjoint of x2 and, for the springs, ``a = g / max(W, 1)`` and ``b = -(g . S) / W^2`` (g
+   the adjoint of the corrected position; b is 0 where W <= 1, whose divisor is 1);
 2. :func:`provot_spring_adjoint_kernel`: each spring once, from the mass that anchors it, adds the derivative of
    its two corrections and its weight (kernels/provot.py ``weight_func``, continuous with its slope) to both ends;
 3. :func:`push_collide_adjoint_kernel` (with self-collision): at each mass the pushes again (its listed pairs) and
@@ -17,15 +17,18 @@ the adjoint of its start and add the material's derivatives, in the reverse orde
 5. :func:`spring_adjoint_kernel`: each spring once, from its anchor, sends the adjoint of its force through the
    spring's Jacobian to both ends and adds its derivative in ks.
 
+On the CPU, whose threads run one after the other in index order, steps 2 and 5 run inside the passes of steps 1
+and 4: a mass's springs go to lower indices, whose values are then final (``sequential``, ``springs``).
+
 Against Warp's generated adjoints of the gather kernels this evaluates each spring once instead of twice in every
 pass, writes no adjoint for the intermediate arrays a tape keeps (the running adjoint of x and v is updated in
-place), and records nothing: the forward pass stores only the positions each stage read. The masses whose
-springs and pairs are all at rest (most of them) cost a length test per spring.
+place), and the forward pass keeps only what these kernels read. A spring of Provot's that is not near its limit
+(most of them) costs a length test.
 
 Material derivatives go to per-mass float64 accumulators (``grads``, rows :data:`GRAD_ROWS`), each thread adding
 to its own entries: no atomics on one address, and a fixed order of sums. The mass per point needs none of its
 own: only the springs' force over the mass enters the step (``f dt^2 / m``), so its derivative is
-``-ks / m`` times that of ks (the gradient's caller applies it).
+``-ks / m`` times that of ks (:func:`material_gradient_kernel`).
 
 Pinned masses keep their position and a zero displacement in every stage, so the adjoint that reaches them changes
 no other mass and no material derivative; it is passed on, but the self-collision's share of it is left out (the

@@ -197,3 +197,19 @@ def test_cpu_and_cuda_layouts_agree_over_a_segment(name):
     assert loss_gather == pytest.approx(loss_scatter, rel=1e-12)
     for f in FIELDS:
         assert grad_gather[f] == pytest.approx(grad_scatter[f], rel=1e-9, abs=1e-12 * abs(grad_scatter["damping"])), f
+
+
+def test_copies_have_the_gradients_of_their_own_rollouts():
+    # Two materials as copies of one rollout (the fit's batched starts): each copy's loss and gradient are those of
+    # its own rollout alone.
+    scene = small("selfCollision")
+    target = load_target(warpcloth.Simulator(scene.with_cloth(ks=4000.0), precision="float64").rollout(3),
+                         scene.cloth.num_points)
+    values = [dict(material_values(scene), ks=ks, damping=d) for ks, d in ((5000.0, 0.002), (3000.0, 0.004))]
+    batched = Rollout(scene, precision="float64", copies=2).evaluate(
+        {k: np.array([v[k] for v in values]) for k in values[0]}, target, 3)
+    for k, v in enumerate(values):
+        alone = Rollout(scene, precision="float64").evaluate(v, target, 3)
+        assert batched.loss[k] == pytest.approx(alone.loss[0], rel=1e-12)
+        for f in FIELDS:
+            assert batched.grad[f][k] == pytest.approx(alone.grad[f][0], rel=1e-9, abs=1e-15), f

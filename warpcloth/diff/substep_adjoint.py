@@ -3,20 +3,21 @@ what the backward pass reads, and kernels/grid_adjoint.py backward.
 
 A taped rollout (the differentiable solver under ``wp.Tape``) keeps every stage's output and its gradient and runs
 Warp's generated adjoint of each gather kernel, which evaluates every spring twice in each of them and adds its
-adjoint to both ends with atomics: a forward and backward substep cost 11 to 15 times the forward solver's. Here the
-forward pass is the forward solver's own (on the CPU its scatter kernels, which evaluate each spring once; on CUDA
-its gather passes), with the self-collision's pairs listed into per-substep lists (warpcloth/diff/
-self_collision_pairs.py) and pushed together with the colliders in one pass. Each substep records only the positions
-its later stages read (Verlet's output; the colliders' output where that stage runs), its pairs and, on the CPU,
-Provot's sums; the adjoint of x and v runs backward through the records in two buffers, updated in place, and the
-material's derivatives gather in per-mass accumulators.
+adjoint to both ends with atomics: a forward and backward substep cost many times the forward solver's
+(docs/gradients.md). Here the forward pass is the forward solver's own (on the CPU its scatter kernels, which
+evaluate each spring once; on CUDA its gather passes), with the self-collision's pairs listed into per-substep lists
+(warpcloth/diff/self_collision_pairs.py) and pushed together with the colliders in one pass. Each substep records
+only the positions its later stages read (Verlet's output; the colliders' output where that stage runs), its pairs
+and, on the CPU, Provot's sums; the adjoint of x and v runs backward through the records in two buffers, updated in
+place, and the material's derivatives gather in per-mass accumulators.
 
 Launches. ``wp.launch`` packs and checks every argument on each call, which on the CPU costs several times a small
 kernel's run, so every launch is recorded once for each substep's records and replayed (kernels/launch.py
 ``CachedLaunch.at``). On CUDA, where even a replayed launch takes longer than the kernel, the passes are captured
-as graphs from their second run on (warpcloth/diff/segment_graph.py). On the CPU, capturing costs some twenty
-launches' time per launch: only the forward passes without records, runs of substeps that a rollout repeats many
-times (a frame between two target frames, a checkpointed segment), are captured there, on their first run.
+as graphs from their second run on (warpcloth/diff/segment_graph.py). On the CPU, capturing a launch costs many
+times the launch (docs/gradients.md): only the forward passes without records, runs of substeps that a rollout
+repeats many times (a frame between two target frames, a checkpointed segment), are captured there, on their first
+run.
 
 Covers the grid cloths with Provot's mean (``"provot": "mean"``); a mesh cloth and CS184's sequential Provot run on
 the tape (:class:`~warpcloth.diff.rollout.Rollout` chooses).
