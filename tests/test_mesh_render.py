@@ -13,7 +13,8 @@ import json
 import numpy as np
 import pytest
 from cases import flat_positions, render_scene
-from test_render import _render_cli
+from test_render import SIZE, _render_cli, mask
+from test_render import render as render_small
 
 from warpcloth import parse_scene
 from warpcloth.apps.render import Camera, render_frame
@@ -31,20 +32,13 @@ from warpcloth.mesh_io import polygon_mesh, write_obj
 from warpcloth.mesh_model import grid_quad_mesh
 from warpcloth.model import build_grid
 
-SIZE = (160, 120)
-BLACK = (0.0, 0.0, 0.0)
 N = 12
 FRONT = Camera(eye=(0.5, 0.5, 2.0), target=(0.5, 0.5, 0.0))
 
 
 def render(scene, positions, shader="phong", camera=FRONT, **options) -> np.ndarray:
-    options.setdefault("background", BLACK)
-    options.setdefault("samples", 0)
-    return render_frame(scene, positions, shader, size=SIZE, camera=camera, **options)
-
-
-def mask(image: np.ndarray) -> np.ndarray:
-    return image.max(axis=2) > 0
+    """tests/test_render.py's small single-sampled image on black, from the front by default."""
+    return render_small(scene, positions, shader, camera, **options)
 
 
 def mesh_scene(folder, mesh, name: str = "cloth.obj", **extra):
