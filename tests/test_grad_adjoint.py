@@ -213,3 +213,25 @@ def test_copies_have_the_gradients_of_their_own_rollouts():
         assert batched.loss[k] == pytest.approx(alone.loss[0], rel=1e-12)
         for f in FIELDS:
             assert batched.grad[f][k] == pytest.approx(alone.grad[f][0], rel=1e-9, abs=1e-15), f
+
+
+@pytest.mark.parametrize("checkpoint", [None, 7])
+def test_replayed_graphs_give_the_launches_gradients(device, checkpoint):
+    # The hand-written passes replayed as graphs (on CUDA every pass from its second run; on the CPU the forward
+    # runs without records: the checkpoint pass, the loss alone) against the same passes launched one by one, over
+    # three materials: the first run, a capture, and a replay with a material the capture never saw.
+    scene = small("selfCollision")
+    frames = 3
+    truth = warpcloth.Simulator(scene.with_cloth(ks=4000.0, damping=0.3), precision="float64").rollout(frames)
+    target = load_target(truth, scene.cloth.num_points)
+    rollouts = {g: Rollout(scene, device=device, precision="float64", checkpoint=checkpoint, graph=g)
+                for g in (False, True)}
+    for ks, damping in ((5000.0, 0.002), (4500.0, 0.003), (3000.0, 0.0025)):
+        values = {"ks": ks, "damping": damping}
+        plain, graphed = (rollouts[g].evaluate(values, target, frames) for g in (False, True))
+        assert graphed.loss == pytest.approx(plain.loss, rel=1e-12)
+        for f in ("ks", "damping", "mass", "plane_friction"):
+            assert plain.grad[f][0] != 0.0
+            assert graphed.grad[f][0] == pytest.approx(plain.grad[f][0], rel=1e-12), f
+        loss_only = rollouts[True].evaluate(values, target, frames, grad=False)
+        assert loss_only.loss == pytest.approx(plain.loss, rel=1e-12)

@@ -21,7 +21,7 @@ def test_graphs_are_off_on_the_cpu_and_every_body_runs():
 
 def test_graph_true_with_self_collision_is_refused():
     with pytest.raises(ValueError, match="pair lists"):
-        Rollout(small("selfCollision"), graph=True)
+        Rollout(small("selfCollision"), graph=True, adjoint="tape")
 
 
 @pytest.mark.parametrize("checkpoint", [None, 7])
@@ -32,7 +32,7 @@ def test_replayed_segments_give_the_launches_gradients(device, checkpoint):
     frames = 4
     truth = warpcloth.Simulator(scene.with_cloth(ks=4000.0, damping=0.3), precision="float64").rollout(frames)
     target = load_target(truth, scene.cloth.num_points)
-    rollouts = {g: Rollout(scene, device=device, precision="float64", checkpoint=checkpoint, graph=g)
+    rollouts = {g: Rollout(scene, device=device, precision="float64", checkpoint=checkpoint, graph=g, adjoint="tape")
                 for g in (False, True)}
     # Three materials: the first run of each segment, its capture, and a replay with a material the capture
     # never saw.
