@@ -140,13 +140,18 @@ ROLLOUTS = {  # scene: frames (tests/test_grad_rollout.py's horizons, over which
     "sphere": 8,
     "plane": 8,
     "selfCollision": 6,
+    "pinned2:no-self-collision": 10,  # Verlet and Provot alone
+    "sphere:no-self-collision": 8,  # the colliders alone between them
 }
 
 
 @pytest.mark.parametrize("name", list(ROLLOUTS))
 def test_rollout_gradient_is_the_tapes(name, device):
     frames = ROLLOUTS[name]
-    scene = small(name)
+    base, _, change = name.partition(":")
+    scene = small(base)
+    if change:
+        scene = scene.with_simulation(self_collision=False)
     changes = {"ks": 4000.0, "damping": 0.3, "density": 180.0}
     if scene.plane is not None or scene.sphere is not None:
         changes["friction"] = 0.6
