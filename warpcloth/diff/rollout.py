@@ -87,8 +87,9 @@ class Rollout:
             (see :class:`~warpcloth.solver.Solver`).
         graph: on CUDA, replay each segment's taped forward and backward (and the checkpoint and forward-only
             passes) as CUDA graphs from its third evaluation on (warpcloth/diff/segment_graph.py); ``None``: on
-            CUDA wherever the scene has no self-collision, whose pair lists are checked on the host. With the
-            hand-written adjoint, graphs on every device unless ``graph`` is False.
+            CUDA wherever the scene has no self-collision, whose pair lists are checked on the host. The
+            hand-written adjoint's passes replay graphs of their own (warpcloth/diff/substep_adjoint.py) unless
+            ``graph`` is False.
         adjoint: how the gradient is computed: ``"hand"``, the forward solver's kernels forward and hand-written
             adjoints backward (warpcloth/diff/substep_adjoint.py: a grid cloth with Provot's mean); ``"tape"``,
             the differentiable solver on ``wp.Tape`` with Warp's generated adjoints; ``"auto"`` (default): the
