@@ -19,7 +19,8 @@ def test_graphs_are_off_on_the_cpu_and_every_body_runs():
     assert not graphs.enabled and len(runs) == 3 and len(graphs) == 0
 
 
-def test_graph_true_with_self_collision_is_refused():
+def test_graph_true_with_self_collision_on_the_tape_is_refused():
+    # The hand-written adjoint replays graphs of its own; the tape's pair lists are checked on the host.
     with pytest.raises(ValueError, match="pair lists"):
         Rollout(small("selfCollision"), graph=True, adjoint="tape")
 

@@ -192,8 +192,9 @@ class SubstepAdjoint:
 
     @staticmethod
     def covers(solver: Solver) -> bool:
-        """Whether the hand-written adjoint covers the solver's scene: a grid cloth with Provot's mean."""
-        return solver.grid is not None and solver.scene.simulation.provot == "mean"
+        """Whether the hand-written adjoint covers the solver's scene: a grid cloth with Provot's mean and no mesh
+        collider (whose contact its passes do not run: such scenes take the tape)."""
+        return solver.grid is not None and solver.scene.simulation.provot == "mean" and not solver.scene.meshes
 
     # --- buffers ----------------------------------------------------------------------------------------------
 
