@@ -205,14 +205,16 @@ def provot_springs_adjoint_func(dtype, *, has_pins: bool):
                 # The forward form's first test: a spring it ruled out has no weight and no correction.
                 if wp.dot(e, e) > dtype(0.99) * limit * limit:
                     length = wp.length(e)
+                    inverse = dtype(1.0) / length
                     theirs = mean_adj[tid + o]
-                    u = e / length
-                    q = u * ((mine[3] + theirs[3]) * slope(length, limit))
-                    if length > limit:
+                    q = vec3(dtype(0.0))
+                    if length > limit:  # its weight is 1 there, flat: the correction's derivative alone
                         m = (vec3(mine[0], mine[1], mine[2]) * share_of(is_pinned(pinned, i + o))
                              - vec3(theirs[0], theirs[1], theirs[2]) * share_of(is_pinned(pinned, i)))
-                        ratio = limit / length
-                        q += m * (dtype(1.0) - ratio) + u * (ratio * wp.dot(u, m))
+                        ratio = limit * inverse
+                        q = m * (dtype(1.0) - ratio) + e * (ratio * inverse * inverse * wp.dot(e, m))
+                    else:  # no correction yet, its weight rising
+                        q = e * ((mine[3] + theirs[3]) * slope(length, limit) * inverse)
                     wp.atomic_add(adj_x_in, tid + o, q)
                     total -= q
         return total
