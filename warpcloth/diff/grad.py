@@ -185,7 +185,7 @@ def loss_and_grad(
     memory_budget: int = DEFAULT_MEMORY_BUDGET,
     truncate: int | None = None,
 ) -> tuple[float, dict[str, float]]:
-    """The loss of ``scene`` against ``target`` and its derivatives w.r.t. ``params``, by the tape.
+    """The loss of ``scene`` against ``target`` and its derivatives w.r.t. ``params``, by the adjoint.
 
     The loss is the mean squared distance (scene units squared) between simulated and target positions, over the
     points and the target frames in ``1..frames``. Derivatives are in the scene's units: per N/m for ks, per
