@@ -55,6 +55,7 @@ from .self_collision_pairs import ListedPairs, PairLists, PairStage
 __all__ = ["SubstepAdjoint"]
 
 MAX_CPU_GRAPHS = 8  # captured runs of forward substeps kept on the CPU (a frame's, a checkpointed segment's)
+STAGES = frozenset({"verlet", "self_collision", "plane", "sphere", "provot"})  # the stages these passes run
 
 
 @dataclass
@@ -193,8 +194,10 @@ class SubstepAdjoint:
     @staticmethod
     def covers(solver: Solver) -> bool:
         """Whether the hand-written adjoint covers the solver's scene: a grid cloth with Provot's mean and no mesh
-        collider (whose contact its passes do not run: such scenes take the tape)."""
-        return solver.grid is not None and solver.scene.simulation.provot == "mean" and not solver.scene.meshes
+        collider (whose contact its passes do not run: such scenes take the tape), and no stage but those its passes
+        run (:data:`STAGES`)."""
+        return (solver.grid is not None and solver.scene.simulation.provot == "mean" and not solver.scene.meshes
+                and set(solver.stage_names) <= STAGES)
 
     # --- buffers ----------------------------------------------------------------------------------------------
 
