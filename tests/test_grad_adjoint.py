@@ -26,7 +26,7 @@ from warpcloth.diff.params import material_values, scene_with
 from warpcloth.diff.rollout import Rollout
 from warpcloth.diff.substep_adjoint import SubstepAdjoint
 from warpcloth.model import build_grid, grid_positions
-from warpcloth.scene import Scene
+from warpcloth.scene import Scene, parse_scene
 from warpcloth.solver import Solver, State
 
 H = 2e-8
@@ -142,19 +142,29 @@ ROLLOUTS = {  # scene: frames (tests/test_grad_rollout.py's horizons, over which
     "selfCollision": 6,
     "pinned2:no-self-collision": 10,  # Verlet and Provot alone
     "sphere:no-self-collision": 8,  # the colliders alone between them
+    "sphere:plane": 10,  # both colliders: a plane through the sphere, 2 cm below its top
 }
+
+
+def rollout_scene(name: str) -> Scene:
+    base, _, change = name.partition(":")
+    scene = small(base)
+    if change == "no-self-collision":
+        return scene.with_simulation(self_collision=False)
+    if change == "plane":
+        data = scene.to_dict()
+        top = data["sphere"]["origin"][1] + data["sphere"]["radius"]
+        data["plane"] = {"point": [0.0, top - 0.02, 0.0], "normal": [0.0, 1.0, 0.0], "friction": 0.4}
+        return parse_scene(data, source="sphere and plane")
+    return scene
 
 
 @pytest.mark.parametrize("name", list(ROLLOUTS))
 def test_rollout_gradient_is_the_tapes(name, device):
     frames = ROLLOUTS[name]
-    base, _, change = name.partition(":")
-    scene = small(base)
-    if change:
-        scene = scene.with_simulation(self_collision=False)
+    scene = rollout_scene(name)
     changes = {"ks": 4000.0, "damping": 0.3, "density": 180.0}
-    if scene.plane is not None or scene.sphere is not None:
-        changes["friction"] = 0.6
+    changes.update({f"{k}_friction": 0.6 for k in ("plane", "sphere") if getattr(scene, k) is not None})
     other = scene_with(scene, changes)
     target = load_target(warpcloth.Simulator(other, precision="float64").rollout(frames), scene.cloth.num_points)
     results = {}
