@@ -1,13 +1,24 @@
-"""Shared helpers of the benchmark scripts: the machine's name and scaled CS184 scenes."""
+"""Shared helpers of the benchmark scripts: the machine's name, the commit, and scaled CS184 scenes."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 
 from warpcloth import load_scene
 from warpcloth.apps.machine import cpu_name  # noqa: F401  (the benchmark scripts import it from here)
 from warpcloth.scene import Scene
 from importlib.resources import files
+
+
+def commit() -> str:
+    """The checkout's short commit hash, for the figures a benchmark prints ("unknown" outside a checkout)."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
+                             cwd=os.path.dirname(os.path.abspath(__file__)))
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
 
 
 def gpu_name() -> str:

@@ -21,6 +21,8 @@ import sys
 import time
 from importlib.resources import files
 
+from benchmarks.common import commit
+
 SCENES = ("pinned2", "sphere")
 LENGTHS = (34, 334)  # frames: 1,020 and 10,020 substeps at 30 substeps per frame
 
@@ -29,14 +31,6 @@ def card(device: str) -> str:
     import warp as wp
 
     return wp.get_device(device).name
-
-
-def commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def load(name: str):

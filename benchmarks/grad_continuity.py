@@ -15,22 +15,14 @@ from __future__ import annotations
 
 import argparse
 import platform
-import subprocess
 import time
 from importlib.resources import files
 
 import warp as wp
 
 import warpcloth
+from benchmarks.common import commit
 from warpcloth.diff import Objective
-
-
-def commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def main() -> None:
@@ -63,7 +55,8 @@ def main() -> None:
             plus, _ = objective({"ks": 5000.0 + h}, grad=False)
             minus, _ = objective({"ks": 5000.0 - h}, grad=False)
             fd = (plus - minus) / (2.0 * h)
-            print(f"  {h:8.0e} {fd:19.6e} {abs(fd - grad['ks']) / max(abs(fd), abs(grad['ks'])):9.1e}")
+            scale = max(abs(fd), abs(grad["ks"])) or 1.0  # both 0: ks has no effect over so short a horizon
+            print(f"  {h:8.0e} {fd:19.6e} {abs(fd - grad['ks']) / scale:9.1e}")
         print(f"  ({time.perf_counter() - t:.0f} s)")
 
 

@@ -26,7 +26,7 @@ import subprocess
 import sys
 import time
 
-from benchmarks.common import cpu_name, gpu_name
+from benchmarks.common import commit, cpu_name, gpu_name
 
 SCENES = ("pinned2", "pinned4", "sphere", "plane", "selfCollision")
 MEMORY_SCENES = ("pinned2", "sphere")
@@ -42,15 +42,6 @@ def machine(device: str) -> str:
         pass
     host = f"{cpu_name()}, {os.cpu_count()} logical CPUs, {mem}{platform.system()} {platform.release()}"
     return f"{gpu_name()} on {host}" if device.startswith("cuda") else host
-
-
-def commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
-                             cwd=os.path.dirname(os.path.abspath(__file__)))
-        return out.stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def _rss_kib(field: str) -> int:
@@ -182,8 +173,8 @@ def main() -> None:
         r = speed(name, args.device, args.frames, args.repeats, adjoints)
         report["speed"].append(r)
         print(f"{name:14s} {r['forward_ms']:8.3f}" + "".join(
-            f" | {'':6s}{r[a]['recorded_forward_ms']:8.3f} {r[a]['backward_ms']:7.3f} {r[a]['forward_backward_ms']:8.3f} "
-            f"{r[a]['ratio']:6.2f}" for a in adjoints), flush=True)
+            f" | {'':6s}{r[a]['recorded_forward_ms']:8.3f} {r[a]['backward_ms']:7.3f} "
+            f"{r[a]['forward_backward_ms']:8.3f} {r[a]['ratio']:6.2f}" for a in adjoints), flush=True)
     print("  forward: Simulator; auto: Rollout's default (the hand-written adjoints); tape: Warp's generated adjoints "
           "on the tape; rec.fwd: the forward that records what the backward reads")
 
