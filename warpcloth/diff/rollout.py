@@ -93,7 +93,9 @@ class Rollout:
         adjoint: how the gradient is computed: ``"hand"``, the forward solver's kernels forward and hand-written
             adjoints backward (warpcloth/diff/substep_adjoint.py: a grid cloth with Provot's mean); ``"tape"``,
             the differentiable solver on ``wp.Tape`` with Warp's generated adjoints; ``"auto"`` (default): the
-            former where it covers the scene.
+            former where it covers the scene, on the CPU; on CUDA the tape, whose gradients have been measured
+            equal to the CPU's on a GPU, while the hand-written passes' CUDA layout has been checked only on the
+            CPU, whose threads run in order (``"hand"`` chooses it on CUDA too).
 
     Raises:
         PrecisionError: float32 cannot represent the scene's motion at its substep count.
@@ -130,7 +132,9 @@ class Rollout:
         # The PairStage, where the scene has self-collision (CS184's sequential stage lists no pairs).
         self.pairs = self.solver.self_collision if isinstance(self.solver.self_collision, PairStage) else None
         self._hand = None  # the hand-written adjoint's passes, where they run
-        if adjoint == "hand" or (adjoint == "auto" and SubstepAdjoint.covers(self.solver)):
+        hand = adjoint == "hand" or (adjoint == "auto" and self.solver.device.is_cpu
+                                     and SubstepAdjoint.covers(self.solver))
+        if hand:
             self._hand = SubstepAdjoint(self.solver, graph=graph is not False)
             self.pairs = self._hand.pairs
         self.material = self.solver.material(requires_grad=True)
@@ -150,7 +154,8 @@ class Rollout:
             raise ValueError(f"{scene.source}: graph=True: the self-collision's pair lists are checked on the host "
                              "between substeps, which a CUDA graph cannot do; use graph=None or False")
         # The hand-written passes replay graphs of their own.
-        self.graphs = SegmentGraphs(self.device, self._hand is None and (self.pairs is None if graph is None else graph))
+        taped_graphs = self._hand is None and (self.pairs is None if graph is None else graph)
+        self.graphs = SegmentGraphs(self.device, taped_graphs)
 
     # --- memory -----------------------------------------------------------------------------------------------
 
