@@ -250,3 +250,18 @@ def test_replayed_graphs_give_the_launches_gradients(device, checkpoint):
             assert graphed.grad[f][0] == pytest.approx(plain.grad[f][0], rel=1e-12), f
         loss_only = rollouts[True].evaluate(values, target, frames, grad=False)
         assert loss_only.loss == pytest.approx(plain.loss, rel=1e-12)
+
+
+def test_loss_and_grad_and_fit_take_the_adjoint_they_are_given():
+    # The public entry points pass `adjoint` through: the two give the same derivatives, and a wrong name is refused.
+    scene = small("pinned2")
+    target = warpcloth.Simulator(scene.with_cloth(ks=0.8 * scene.cloth.ks), precision="float64").rollout(3)
+    hand = warpcloth.loss_and_grad(scene, target, ["ks", "damping"], precision="float64", adjoint="hand")
+    tape = warpcloth.loss_and_grad(scene, target, ["ks", "damping"], precision="float64", adjoint="tape")
+    assert hand[0] == pytest.approx(tape[0], rel=1e-12)
+    for name in ("ks", "damping"):
+        assert hand[1][name] != 0.0 and hand[1][name] == pytest.approx(tape[1][name], rel=1e-9)
+    result = warpcloth.fit(scene, target, ["ks"], precision="float64", max_iterations=2, adjoint="tape")
+    assert result.settings["adjoint"] == "tape"
+    with pytest.raises(ValueError, match="adjoint must be"):
+        warpcloth.loss_and_grad(scene, target, ["ks"], adjoint="generated")

@@ -306,6 +306,7 @@ def fit(
     progress: Callable[[dict[str, Any]], None] | bool | None = None,
     *,
     starts: int | Sequence[Mapping[str, float]] = 1,
+    adjoint: str = "auto",
 ) -> FitResult:
     """Fits ``params`` of ``scene`` so that its rollout matches ``target``.
 
@@ -340,6 +341,8 @@ def fit(
             the others spread around it (a factor of up to 4 either way for the log-scaled parameters, the whole
             range for frictions, by a Halton sequence, kept inside the bounds); their rollouts run batched, as
             copies of one rollout. The result is the best start's, with all of them in ``starts``.
+        adjoint: how the gradients are computed: ``"auto"`` (default), ``"hand"`` or ``"tape"``
+            (:class:`~warpcloth.diff.rollout.Rollout`).
 
     Returns:
         A :class:`FitResult`.
@@ -354,7 +357,7 @@ def fit(
     if truncate == "auto":
         truncate = scene.simulation.simulation_steps if scene.plane is not None else None
     objective = Objective(scene, target, params, frames=frames, device=device, precision=precision,
-                          checkpoint=checkpoint, memory_budget=memory_budget, truncate=truncate)
+                          checkpoint=checkpoint, memory_budget=memory_budget, truncate=truncate, adjoint=adjoint)
     frames = objective.frames
     names = objective.names
     start = objective.values()
@@ -388,7 +391,8 @@ def fit(
 
     points = _starting_points(start, starts, space)
     report = _printer() if progress is True else progress or None
-    settings = {"device": device, "precision": precision, "truncate": truncate, "checkpoint": checkpoint}
+    settings = {"device": device, "precision": precision, "truncate": truncate, "checkpoint": checkpoint,
+                "adjoint": adjoint}
     runs = []
     for k, point in enumerate(points):
         result = FitResult(params={}, initial=dict(point), loss=math.nan, frames=frames, settings=dict(settings))

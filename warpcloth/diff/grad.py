@@ -29,7 +29,8 @@ class Objective:
         params: names among ks, damping, density, friction, sphere_friction, plane_friction (or a comma-separated
             string).
         frames: frames simulated; the loss counts the target frames in ``1..frames``. Default: the target's last.
-        device, precision, checkpoint, memory_budget, truncate: see :class:`~warpcloth.diff.rollout.Rollout`.
+        device, precision, checkpoint, memory_budget, truncate, adjoint: see :class:`~warpcloth.diff.rollout.Rollout`
+            (``adjoint``: ``"auto"``, ``"hand"`` or ``"tape"``, how the derivatives are computed).
     """
 
     def __init__(
@@ -43,6 +44,7 @@ class Objective:
         checkpoint: int | str | None = "auto",
         memory_budget: int = DEFAULT_MEMORY_BUDGET,
         truncate: int | None = None,
+        adjoint: str = "auto",
     ):
         self.scene = scene
         self.params: list[Parameter] = resolve_parameters(scene, params)
@@ -53,10 +55,10 @@ class Objective:
         if not self.target.frames(self.frames):
             raise ValueError(f"{self.target.source}: no target frame in 1..{self.frames}")
         self.rollout = Rollout(scene, device=device, precision=precision, checkpoint=checkpoint,
-                               memory_budget=memory_budget, truncate=truncate)
+                               memory_budget=memory_budget, truncate=truncate, adjoint=adjoint)
         self.last: Evaluation | None = None
         self._settings = {"device": device, "precision": precision, "checkpoint": checkpoint,
-                          "memory_budget": memory_budget, "truncate": truncate}
+                          "memory_budget": memory_budget, "truncate": truncate, "adjoint": adjoint}
         self._batched: dict[int, Rollout] = {}  # copies -> rollout
 
     @property
@@ -184,6 +186,7 @@ def loss_and_grad(
     checkpoint: int | str | None = "auto",
     memory_budget: int = DEFAULT_MEMORY_BUDGET,
     truncate: int | None = None,
+    adjoint: str = "auto",
 ) -> tuple[float, dict[str, float]]:
     """The loss of ``scene`` against ``target`` and its derivatives w.r.t. ``params``, by the adjoint.
 
@@ -202,6 +205,8 @@ def loss_and_grad(
             ``"sqrt"``, ``None`` or a number of substeps per segment.
         truncate: differentiate each loss term through at most this many substeps back (default: the exact
             gradient); see :class:`~warpcloth.diff.rollout.Rollout`.
+        adjoint: ``"auto"`` (default), ``"hand"`` or ``"tape"``: the hand-written adjoint or Warp's tape (see
+            :class:`~warpcloth.diff.rollout.Rollout`); both give the same derivatives to rounding.
 
     Returns:
         ``(loss, {name: d loss / d parameter})``.
@@ -211,5 +216,5 @@ def loss_and_grad(
         DivergenceError: the rollout became non-finite.
     """
     objective = Objective(scene, target, params, frames=frames, device=device, precision=precision,
-                          checkpoint=checkpoint, memory_budget=memory_budget, truncate=truncate)
+                          checkpoint=checkpoint, memory_budget=memory_budget, truncate=truncate, adjoint=adjoint)
     return objective()
