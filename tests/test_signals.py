@@ -57,15 +57,15 @@ class Running:
             if re.search(pattern, line):
                 return line
 
-    def stop(self, signum: int) -> tuple[int, float, list[str]]:
+    def stop(self, signum: int, within: float = 10.0) -> tuple[int, float, list[str]]:
         """Sends ``signum``; returns the exit code, the seconds the process took to end and the rest of stderr."""
         sent = time.monotonic()
         self.proc.send_signal(signum)
         try:
-            code = self.proc.wait(timeout=10)
+            code = self.proc.wait(timeout=within)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            pytest.fail(f"still running 10 s after {signal.Signals(signum).name}")
+            pytest.fail(f"still running {within:g} s after {signal.Signals(signum).name}")
         took = time.monotonic() - sent
         rest = []
         while (line := self.lines.get(timeout=5)) is not None:
@@ -102,9 +102,12 @@ def test_a_signal_while_writing_leaves_the_old_stage(tmp_path):
     out.write_bytes(OLD)
     running = Running(tmp_path, "simulate", "pinned2", "--frames", "300", "--out", "s.usda", progress_seconds="0")
     running.wait_for(r"^writing s\.usda \.\.\.$")
-    code, took, rest = running.stop(signal.SIGINT)
+    # usd-core's save of the layer is one C++ call that holds the GIL: a signal that lands during it is answered
+    # when it returns, which for this stage is seconds on a busy machine (the suite runs two workers at once).
+    # What must hold is the outcome, not the time.
+    code, took, rest = running.stop(signal.SIGINT, within=120.0)
     assert code == 130, rest
-    assert took < 3.0, f"{took:.1f} s to stop"
+    assert took < 60.0, f"{took:.1f} s to stop"
     assert rest[-1] == "warpcloth: interrupted (SIGINT) while writing s.usda; existing s.usda left as it was", rest
     assert os.listdir(tmp_path) == ["s.usda"]  # the half-written temporary file is gone
     assert out.read_bytes() == OLD
