@@ -88,7 +88,7 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         metafunc.parametrize("device", stash[_DEVICES], ids=stash[_DEVICES], indirect=True)
 
 
-@pytest.fixture(scope="session")  # session: a module-scoped fixture may take it too
+@pytest.fixture(scope="module")  # module-scoped, so that the module-scoped fixtures may take it too
 def device(request: pytest.FixtureRequest) -> str:
     """A Warp device name (``"cpu"``, ``"cuda:0"``); the test runs once for each selected device."""
     return request.param
