@@ -75,19 +75,40 @@ def pinned2_like(n: int):
     return scene.with_simulation(simulation_steps=substeps)
 
 
-def fit_case(n: int, frames: int, device: str, time_limit: float) -> dict:
+def fit_case(n: int, frames: int, device: str, time_limit: float, adjoint: str = "auto") -> dict:
+    import numpy as np
+
     import warpcloth
-    from warpcloth.diff import fit, scene_with
+    from warpcloth.diff import fit, loss_and_grad, scene_with
 
     scene = pinned2_like(n)
     start = time.perf_counter()
     target = warpcloth.Simulator(scene_with(scene, {"ks": 5000.0, "damping": 0.2}), device=device).rollout(frames)
     target_s = time.perf_counter() - start
-    result = fit(scene, target, ["ks", "damping"], frames=frames, device=device,
-                 initial={"ks": 2000.0, "damping": 0.5}, time_limit=time_limit)
+    if not np.isfinite(target).all():
+        raise RuntimeError(f"the target of {n}x{n} diverged")
+    initial = {"ks": 2000.0, "damping": 0.5}
+    # The first gradient by each adjoint: both must be finite and agree before the fit's figures mean anything.
+    first = {}
+    for way in ("hand", "tape"):
+        t0 = time.perf_counter()
+        loss, grads = loss_and_grad(scene_with(scene, initial), target, frames=frames, device=device, adjoint=way)
+        first[way] = {"loss": loss, "grads": grads, "seconds": time.perf_counter() - t0}
+        print(f"  {n}x{n} first gradient, {way}: loss {loss:.6e}, d/dks {grads['ks']:.6e}, "
+              f"d/ddamping {grads['damping']:.6e} ({first[way]['seconds']:.2f} s, compile included)", flush=True)
+
+    def show(ev):
+        print(f"  stage {ev['stage']}/{ev['stages']} frames {ev['frames']:3d} it {ev['iteration']:3d} loss "
+              f"{ev['loss']:.6e} ks {ev['params']['ks']:.3f} damping {ev['params']['damping']:.6f} "
+              f"{ev['elapsed_s']:.1f} s", flush=True)
+
+    result = fit(scene, target, ["ks", "damping"], frames=frames, device=device, initial=initial,
+                 time_limit=time_limit, adjoint=adjoint, progress=show)
     return {"size": n, "frames": frames, "substeps": scene.simulation.simulation_steps, "target_s": target_s,
+            "adjoint": adjoint, "first_gradient": first,
             "ks": result.params["ks"], "damping": result.params["damping"],
             "ks_error": result.params["ks"] / 5000.0 - 1.0, "damping_error": result.params["damping"] / 0.2 - 1.0,
+            "uncertainty": result.uncertainty, "determined": result.determined,
             "wall_s": result.wall_time, "evaluations": result.evaluations, "probe_rollouts": result.probe_rollouts,
             "s_per_evaluation": result.wall_time / max(result.evaluations, 1), "stop": result.stop_reason}
 
@@ -98,6 +119,7 @@ def main() -> None:
     ap.add_argument("--sizes", default="256,1024")
     ap.add_argument("--frames", default="60,20", help="horizon of each size's fit")
     ap.add_argument("--time-limit", type=float, default=240.0, help="seconds each fit may take")
+    ap.add_argument("--adjoint", default="auto", choices=["auto", "hand", "tape"], help="the fits' adjoint")
     ap.add_argument("--skip-memory", action="store_true")
     ap.add_argument("--skip-fits", action="store_true")
     ap.add_argument("--json", default=None)
@@ -120,7 +142,8 @@ def main() -> None:
             for frames in LENGTHS:
                 for checkpoint in ("none", "sqrt"):
                     out = subprocess.run([sys.executable, "-m", "benchmarks.gpu_grad", "--child", name, str(frames),
-                                          checkpoint, "--device", args.device], capture_output=True, text=True)
+                                          checkpoint, "--device", args.device], check=False, capture_output=True,
+                                         text=True)
                     if out.returncode != 0:
                         print(f"{name:9s} {frames:9d} {checkpoint:>10s}: failed: {out.stderr.strip()[-300:]}")
                         continue
@@ -134,12 +157,12 @@ def main() -> None:
         horizons = [int(f) for f in args.frames.split(",")]
         for n, frames in zip(sizes, horizons + horizons[-1:] * len(sizes)):
             try:
-                r = fit_case(n, frames, args.device, args.time_limit)
-            except Exception as e:  # a size that does not fit the card is a result too
+                r = fit_case(n, frames, args.device, args.time_limit, args.adjoint)
+            except Exception as e:  # noqa: BLE001 (a size that does not fit the card is a result too)
                 print(f"\nfit {n}x{n}: {type(e).__name__}: {e}")
                 continue
             report["fits"].append(r)
-            print(f"\nfit {n}x{n}, {frames} frames of {r['substeps']} substeps: ks {r['ks']:.2f} "
+            print(f"\nfit {n}x{n} ({r['adjoint']} adjoint), {frames} frames of {r['substeps']} substeps: ks {r['ks']:.2f} "
                   f"({r['ks_error']:+.2e}), damping {r['damping']:.5f} ({r['damping_error']:+.2e}); "
                   f"{r['wall_s']:.1f} s, {r['evaluations']} gradient rollouts ({r['s_per_evaluation']:.2f} s each "
                   f"on average, probes included), {r['probe_rollouts']} probe rollouts; target {r['target_s']:.1f} s; "

@@ -4,7 +4,8 @@ Reports, per scene, in one process and on one device:
   * forward ms/substep: the production forward (``Simulator``, its frames replayed as graphs);
   * forward + backward ms/substep of a rollout's loss gradient (``Objective``, one segment): the recorded forward,
     the backward, both together, and the ratio of both together to the forward. By default with the hand-written
-    adjoint (``Rollout(adjoint="auto")``); ``--tape`` adds the same for Warp's generated adjoints on the tape;
+    adjoint (``Rollout(adjoint="hand")``, the CPU's default); ``--tape`` adds the same for Warp's generated adjoints
+    on the tape (CUDA's default);
     each measurement is repeated (``--repeats``) alternating with the forward, and the best of each is kept, so
     that other jobs on a shared machine inflate neither side of the ratio more than the other;
   * peak memory of a forward + backward over about 1,000 and 10,000 substeps (34 and 334 frames), with and without
@@ -164,7 +165,7 @@ def main() -> None:
     print(f"machine: {host}\nwarp {wp.__version__}, device {args.device}, float32, commit {commit()}, "
           f"{datetime.date.today()}, load average {os.getloadavg()[0]:.2f} at start")
     report = {"machine": host, "device": args.device, "commit": commit(), "speed": [], "memory": []}
-    adjoints = ("auto", "tape") if args.tape else ("auto",)
+    adjoints = ("hand", "tape") if args.tape else ("hand",)
     print(f"\nms per substep ({args.frames * 30:,} substeps, best of {args.repeats}); ratio: forward + backward over "
           "the forward")
     print(f"{'scene':14s} {'forward':>8s}" + "".join(f" | {a + ':':6s}{'rec.fwd':>8s} {'bwd':>7s} {'fwd+bwd':>8s} "
@@ -175,7 +176,7 @@ def main() -> None:
         print(f"{name:14s} {r['forward_ms']:8.3f}" + "".join(
             f" | {'':6s}{r[a]['recorded_forward_ms']:8.3f} {r[a]['backward_ms']:7.3f} "
             f"{r[a]['forward_backward_ms']:8.3f} {r[a]['ratio']:6.2f}" for a in adjoints), flush=True)
-    print("  forward: Simulator; auto: Rollout's default (the hand-written adjoints); tape: Warp's generated adjoints "
+    print("  forward: Simulator; hand: the hand-written adjoints; tape: Warp's generated adjoints "
           "on the tape; rec.fwd: the forward that records what the backward reads")
 
     names = [n for n in MEMORY_SCENES if n in args.scenes.split(",")]

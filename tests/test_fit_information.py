@@ -173,3 +173,37 @@ def test_gauss_newton_hessian_matches_differences_of_the_tape_gradient():
     gn = np.array(result.hessian)
     assert np.allclose(gn, fd, rtol=0.05, atol=0.05 * np.abs(fd).max()), (gn, fd)
     assert all(0.0 < v < math.inf for v in result.uncertainty.values())
+
+
+def test_a_gradient_that_is_not_finite_is_backed_off_from(monkeypatch):
+    """A float32 gradient can overflow over a long horizon where the loss does not: the search must treat such a
+    point as diverged and back off, never step to NaN parameters."""
+    scene = small("pinned2")
+    truth = {"ks": 2000.0, "damping": 0.5}
+    target = warpcloth.Simulator(scene_with(scene, truth)).rollout(8)
+    original = Objective.evaluate_many
+    poisoned = []
+
+    def overflowing_above(limit):
+        def evaluate_many(self, points, frames=None, grad=True):
+            out = original(self, points, frames=frames, grad=grad)
+            for k, point in enumerate(points):
+                if grad and point["ks"] > limit:
+                    poisoned.append(dict(point))
+                    out[k] = (out[k][0], {n: math.nan for n in out[k][1]})
+            return out
+        return evaluate_many
+
+    # Everywhere: the fit stops at its start and says why.
+    monkeypatch.setattr(Objective, "evaluate_many", overflowing_above(0.0))
+    with pytest.raises(warpcloth.DivergenceError, match="gradient is not finite over 8 frames"):
+        fit(scene, target, ["ks", "damping"], frames=8, initial={"ks": 3000.0, "damping": 0.4}, curriculum=None)
+    # Poisoned beyond a ks short of the target: the search backs off there, and the Gauss-Newton steps (which need
+    # no gradient) carry the fit on to the target.
+    poisoned.clear()
+    monkeypatch.setattr(Objective, "evaluate_many", overflowing_above(1800.0))
+    result = fit(scene, target, ["ks", "damping"], frames=8, initial={"ks": 1200.0, "damping": 0.6}, curriculum=None)
+    monkeypatch.undo()
+    assert poisoned, "the search never reached the poisoned region: the case tests nothing"
+    assert all(math.isfinite(v) for v in result.params.values()), result.stop_reason
+    assert abs(result.params["ks"] / truth["ks"] - 1.0) < 0.01, result.params

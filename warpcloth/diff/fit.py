@@ -267,9 +267,10 @@ class Information:
         j = self._index(horizon)
         gram = self.gram[j][np.ix_(which, which)]
         try:
-            return -np.linalg.solve(gram, self.jtr[j][which])
+            step = -np.linalg.solve(gram, self.jtr[j][which])
         except np.linalg.LinAlgError:
             return np.zeros(len(which))
+        return step if np.isfinite(step).all() else np.zeros(len(which))
 
     def determined(self, horizon: int) -> np.ndarray:
         """Per coordinate: informative over ``horizon`` and in no flat direction of the Gauss-Newton Hessian."""
@@ -405,7 +406,8 @@ def fit(
     results = [r for r, _ in runs]
     ok = [r for r in results if math.isfinite(r.loss)]
     if not ok:
-        raise DivergenceError(f"{scene.source}: the rollout diverges at the starting values {results[0].initial}", 0)
+        why = results[0].stop_reason.removeprefix("failed: ")
+        raise DivergenceError(f"{scene.source}: the fit cannot start from {results[0].initial}: {why}", 0)
     for r in ok:
         r.scene = scene_with(scene, r.params)
     best = min(ok, key=lambda r: r.loss)
@@ -580,6 +582,7 @@ def _fit_one(result: FitResult, start: dict[str, float], space: _Space, schedule
     info = None
     late: dict[int, list[int]] = {}  # the horizons of each parameter that the first stage cannot see
     fitted: set[int] = set()  # the parameters fitted by some stage so far
+    nonfinite: list[dict[str, float]] = []  # points whose loss was finite and gradient not
     while True:
         if info is None or np.max(np.abs(info.u - space.u(current)), initial=0.0) > REUSE:
             info = yield from _probe(space, current, target, frames, result)
@@ -615,7 +618,11 @@ def _fit_one(result: FitResult, start: dict[str, float], space: _Space, schedule
         def fg(u_trial: np.ndarray, horizon=horizon, box=box) -> Generator[Request, Any, tuple[float, np.ndarray]]:
             values = space.values(u_trial)
             loss, grads = yield ("grad", horizon, values)
-            if not math.isfinite(loss):
+            if not math.isfinite(loss) or not all(math.isfinite(grads[n]) for n in names):
+                # A gradient that overflowed where the loss did not (float32 over a long horizon) would send the
+                # search to NaN parameters; it is taken as a diverged point, which the search backs off from.
+                if math.isfinite(loss):
+                    nonfinite.append(dict(values))
                 return math.inf, np.zeros(len(names))
             result.evaluations += 1
             if len(evaluated) > 32:
@@ -637,9 +644,11 @@ def _fit_one(result: FitResult, start: dict[str, float], space: _Space, schedule
                         "frames": horizon, "iteration": len(result.loss_history) - 1, "loss": f * box[0],
                         "params": values, "elapsed_s": time.perf_counter() - start_time})
 
+        seen = len(nonfinite)
         f0, g0 = yield from fg(u)
         if not math.isfinite(f0):
-            reason = f"failed: the rollout diverges over {horizon} frames at {current}"
+            what = "its gradient is not finite" if len(nonfinite) > seen else "the rollout diverges"
+            reason = f"failed: {what} over {horizon} frames at {current}"
             break
         if result.stages[:-1] and not np.array_equal(stage_start, u):
             # Keep the curriculum from doing harm: where the last stage fitted noise (its horizon too short to
