@@ -22,9 +22,8 @@ follows the grid to rounding.
 
 Masses are per vertex: ``mass[copy] * mass_weight[i]``, the copy's mean vertex mass times the vertex's share of it
 (1 everywhere for a uniform mesh, which then reads no weights: ``uniform_mass``). Written for batches as the grid's
-kernels are: thread ``tid`` is vertex ``tid % n`` of copy ``tid // n``; or, with ``walk`` (the CPU's forward
-passes), one thread a copy walks its vertices in order: the CPU runs a launch's threads one after the other anyway,
-and a thread's start (a call, its index) would otherwise be paid once a vertex.
+kernels are: thread ``tid`` is vertex ``tid % n`` of copy ``tid // n``. The CPU's forward passes are
+kernels/mesh_springs.py's, which visit each spring once.
 
 Two loop forms: forward kernels walk each vertex's springs in a loop of run-time length, reading the arrays
 through their pointers (kernels/grid_mass.py ``position_func``); the differentiable solver's kernels (``unroll``:
@@ -246,6 +245,27 @@ def provot_mean_func(dtype, layout: MeshLayout, *, has_pins: bool):
 
 
 @functools.cache
+def provot_write_func(dtype, *, direct: bool, v_in_place: bool):
+    """``moved(x_out, v_in, v_out, c, x, delta)``: a vertex at ``c`` (position ``x``) moved by Provot's ``delta``,
+    which its displacement gains too; with ``v_in_place`` (``v_out`` the array ``v_in``) v written only where the
+    vertex moved (see :func:`mesh_provot_kernel`)."""
+    vec3 = vector_type(dtype)
+    read, write = state_access_funcs(dtype, direct=direct)
+
+    @wp.func
+    def moved(x_out: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3), c: int, x: vec3,
+              delta: vec3):
+        write(x_out, c, x + delta)
+        if wp.static(v_in_place):
+            if delta[0] != dtype(0.0) or delta[1] != dtype(0.0) or delta[2] != dtype(0.0):
+                write(v_out, c, read(v_out, c) + delta)
+        else:
+            write(v_out, c, read(v_in, c) + delta)
+
+    return moved
+
+
+@functools.cache
 def integrate_func(dtype, *, plane: bool, sphere: bool):
     """``integrate(x, vi, f, m, keep, dt, copy, colliders, plane_friction, sphere_friction) -> (x, v)``: a free
     vertex's Verlet step from its force ``f`` (``keep``: 1 - damping), then the plane and the sphere where set."""
@@ -268,9 +288,9 @@ def integrate_func(dtype, *, plane: bool, sphere: bool):
 
 @functools.cache
 def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool, sphere: bool, batched: bool,
-                       layout: MeshLayout = CPU_LAYOUT, walk: bool = False):
+                       layout: MeshLayout = CPU_LAYOUT):
     """Kernel: gravity and the springs of every vertex, Verlet, then the plane and the sphere (CS184's order) where
-    ``plane``/``sphere`` are set; over ``copies * n`` threads, or ``copies`` with ``walk``. A pinned vertex keeps its
+    ``plane``/``sphere`` are set; over ``copies * n`` threads. A pinned vertex keeps its
     position with a zero displacement. ``layout``: how the adjacency is laid out and walked (:class:`MeshLayout`)."""
     vec3 = vector_type(dtype)
     vertex_of = vertex_of_thread_func(batched)
@@ -333,31 +353,22 @@ def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool
         x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
     ):
-        if wp.static(walk):
-            copy = wp.tid()
-            i = int(0)
-            while i < n:
-                verlet_vertex(copy * n + i, i, copy, slice_start, counts, offset, rest, mass_weight, pinned, gravity,
-                              dt, colliders, ks, damping, mass, plane_friction, sphere_friction, x_in, v_in, x_out,
-                              v_out)
-                i += 1
-        else:
-            tid = wp.tid()
-            copy, i = vertex_of(tid, n)
-            verlet_vertex(tid, i, copy, slice_start, counts, offset, rest, mass_weight, pinned, gravity, dt,
-                          colliders, ks, damping, mass, plane_friction, sphere_friction, x_in, v_in, x_out, v_out)
+        tid = wp.tid()
+        copy, i = vertex_of(tid, n)
+        verlet_vertex(tid, i, copy, slice_start, counts, offset, rest, mass_weight, pinned, gravity, dt, colliders,
+                      ks, damping, mass, plane_friction, sphere_friction, x_in, v_in, x_out, v_out)
 
     return mesh_verlet
 
 
 @functools.cache
 def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_in_place: bool = False,
-                       layout: MeshLayout = CPU_LAYOUT, walk: bool = False):
+                       layout: MeshLayout = CPU_LAYOUT):
     """Kernel: Provot's constraint on every spring, each free vertex moved by the mean correction, then, with
     ``sphere``, onto the sphere if it is inside (kernels/collide.py ``sphere_hold_func``).
 
     ``v_in_place``: launched with ``v_out`` the same array as ``v_in``, which it reads and writes only where a
-    vertex is corrected (a vertex's v is its own; never on a tape, which keeps each state). ``layout``, ``walk`` as
+    vertex is corrected (a vertex's v is its own; never on a tape, which keeps each state). ``layout`` as
     for :func:`mesh_verlet_kernel`."""
     vec3 = vector_type(dtype)
     vertex_of = vertex_of_thread_func(batched)
@@ -365,7 +376,8 @@ def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_
     direct = not layout.differentiable
     provot_mean = provot_mean_func(dtype, layout, has_pins=has_pins)
     springs_of = springs_of_func(layout)
-    read, write = state_access_funcs(dtype, direct=direct)
+    read, _ = state_access_funcs(dtype, direct=direct)
+    moved = provot_write_func(dtype, direct=direct, v_in_place=v_in_place)
     hold = sphere_hold_func(dtype)
     offsets = layout.offset_type
 
@@ -381,12 +393,7 @@ def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_
             delta = provot_mean(x_in, c, i, x, offset, rest, pinned, first, total)
             if wp.static(sphere):
                 delta = hold(x + delta, colliders.sphere_origin, colliders.sphere_radius) - x
-        write(x_out, c, x + delta)
-        if wp.static(v_in_place):
-            if delta[0] != dtype(0.0) or delta[1] != dtype(0.0) or delta[2] != dtype(0.0):
-                write(v_out, c, read(v_out, c) + delta)
-        else:
-            write(v_out, c, read(v_in, c) + delta)
+        moved(x_out, v_in, v_out, c, x, delta)
 
     @wp.kernel(module="unique", module_options=layout.module_options())
     def mesh_provot(
@@ -405,16 +412,8 @@ def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_
         x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
     ):
-        if wp.static(walk):
-            copy = wp.tid()
-            i = int(0)
-            while i < n:
-                provot_vertex(copy * n + i, i, slice_start, counts, offset, rest, pinned, colliders, x_in, v_in,
-                              x_out, v_out)
-                i += 1
-        else:
-            tid = wp.tid()
-            _, i = vertex_of(tid, n)
-            provot_vertex(tid, i, slice_start, counts, offset, rest, pinned, colliders, x_in, v_in, x_out, v_out)
+        tid = wp.tid()
+        _, i = vertex_of(tid, n)
+        provot_vertex(tid, i, slice_start, counts, offset, rest, pinned, colliders, x_in, v_in, x_out, v_out)
 
     return mesh_provot

@@ -18,7 +18,7 @@ import warp as wp
 
 from .cloth_mesh import ClothMesh
 from .kernels.launch import CachedLaunch, PlainLaunch
-from .kernels.mesh_springs import spring_verlet_kernel
+from .kernels.mesh_springs import spring_provot_kernel, spring_verlet_kernel
 from .kernels.mesh_step import COUNT_BITS, SHORT_OFFSET, MeshLayout, mesh_provot_kernel, mesh_verlet_kernel
 
 __all__ = [
@@ -246,12 +246,17 @@ class MeshPasses:
             self._force = wp.empty(max(1, model.copies * self.pulling), dtype=model.vec3, device=dev)  # scratch
         else:
             self._verlet = launch(mesh_verlet_kernel(dtype, layout=layout, **verlet), dim, dev)
-        # On the CPU one thread walks each copy's vertices (kernels/mesh_step.py ``walk``).
-        walk, threads = (True, model.copies) if self.each_spring_once else (False, dim)
-        self._provot = launch(mesh_provot_kernel(dtype, layout=layout, walk=walk, **holds), threads, dev)
-        # In place: forward only, whatever the solver (never on a tape).
-        self._provot_in_place = launch(mesh_provot_kernel(dtype, v_in_place=True, layout=forward, walk=walk,
-                                                          **holds), threads, dev)
+        if self.each_spring_once:  # Provot too visits each spring once, one thread a copy (kernels/mesh_springs.py)
+            del holds["batched"]
+            self.springs = model.mesh.num_springs
+            self._provot = launch(spring_provot_kernel(dtype, **holds), model.copies, dev)
+            self._provot_in_place = launch(spring_provot_kernel(dtype, v_in_place=True, **holds), model.copies, dev)
+            self._acc = wp.empty(model.copies * self.n, dtype=wp.types.vector(4, dtype), device=dev)  # scratch
+        else:
+            self._provot = launch(mesh_provot_kernel(dtype, layout=layout, **holds), dim, dev)
+            # In place: forward only, whatever the solver (never on a tape).
+            self._provot_in_place = launch(mesh_provot_kernel(dtype, v_in_place=True, layout=forward, **holds), dim,
+                                           dev)
         self._dt = dtype(s.simulation.dt)
         # A uniform mesh's kernels read no weights; they still take an array argument.
         self._weights = model.mass_weight if model.mass_weight is not None else wp.empty(1, dtype=dtype, device=dev)
@@ -272,7 +277,12 @@ class MeshPasses:
 
     def _provot_pass(self, launch, x_in, v_in, x_out, v_out) -> None:
         m, a = self.model, self.model.adjacency_arrays
-        launch(self.n, a.slice_start, a.counts, a.offset, a.rest, m.pinned, m.colliders, x_in, v_in, x_out, v_out)
+        if self.each_spring_once:
+            launch(self.n, self.springs, a.spring_a, a.spring_b, a.spring_rest, m.pinned, m.colliders, x_in, v_in,
+                   self._acc, x_out, v_out)
+        else:
+            launch(self.n, a.slice_start, a.counts, a.offset, a.rest, m.pinned, m.colliders, x_in, v_in, x_out,
+                   v_out)
 
     def run_verlet(self, mat, last, src, dst) -> None:
         self._verlet_pass(mat, src.x, src.v, dst.x, dst.v)
