@@ -37,6 +37,20 @@ def is_excluded(excluded_start: wp.array(dtype=wp.int32), excluded: wp.array(dty
 
 
 @functools.cache
+def near_func(dtype):
+    """``near(e, r)``: whether ``wp.length(e) < r`` may hold, without a square root: true for every such vector
+    (the bound's 1% is far above the rounding of either side), false for most others, so that a test of the length
+    behind it decides as the length alone would."""
+    vec3 = vector_type(dtype)
+
+    @wp.func
+    def near(e: vec3, r: dtype):
+        return wp.dot(e, e) < dtype(1.01) * r * r
+
+    return near
+
+
+@functools.cache
 def queried_pushes_func(dtype):
     """``queried_pushes(grid, at, radius, n, tid, p, x_in, reach, excluded_start, excluded) -> (total, count)``: the
     pushes on vertex ``tid`` (at ``p``) of the vertices of its copy that a hash grid query of ``radius`` about
@@ -111,6 +125,7 @@ def mesh_candidate_pairs_kernel(dtype, max_pairs: int):
     listed and all counted. The differentiable solver's candidate pairs (off the tape, within reach) and the CPU
     stage's list (within reach + skin, at the build's positions)."""
     vec3 = vector_type(dtype)
+    near = near_func(dtype)
 
     @wp.kernel(module="unique", enable_backward=False)
     def mesh_candidate_pairs(
@@ -132,18 +147,21 @@ def mesh_candidate_pairs_kernel(dtype, max_pairs: int):
         tid = wp.tid()
         copy = tid // n
         i = tid - copy * n
+        first = tid - i  # the copy's vertices: first .. first + n - 1
         p = x_in[tid]
         count = int(0)
         if pinned[i] == 0:
             query = wp.hash_grid_query(grid, x_query[tid], float(radius) * float(1.001) + float(1.0e-7))
             j = int(0)
             while wp.hash_grid_query_next(query, j):
-                if j != tid and j // n == copy:
-                    if wp.length(p - x_in[j]) < radius:
-                        if not is_excluded(excluded_start, excluded, i, j - copy * n):
-                            if count < max_pairs:
-                                pairs[tid, count] = j
-                            count += 1
+                if j != tid and j >= first and j < first + n:
+                    e = p - x_in[j]
+                    if near(e, radius):  # Warp evaluates both sides of an `and`: the root only behind this
+                        if wp.length(e) < radius:
+                            if not is_excluded(excluded_start, excluded, i, j - first):
+                                if count < max_pairs:
+                                    pairs[tid, count] = j
+                                count += 1
         found[tid] = count
         wp.atomic_max(most_found, 0, count)
 
@@ -262,6 +280,7 @@ def listed_pushes_kernel(dtype, capacity: int):
     add_push = add_push_func(dtype)
     queried_pushes = queried_pushes_func(dtype)
     apply_pushes = apply_pushes_func(dtype)
+    near = near_func(dtype)
 
     @wp.kernel(module="unique", enable_backward=False)
     def mesh_listed_pushes(
@@ -293,7 +312,9 @@ def listed_pushes_kernel(dtype, capacity: int):
         if listed <= capacity:
             k = int(0)
             while k < listed:
-                total, pushes = add_push(total, pushes, p, x_in[neighbours[tid, k]], reach)
+                q = x_in[neighbours[tid, k]]
+                if near(p - q, reach):  # most listed neighbours are beyond reach: no square root for them
+                    total, pushes = add_push(total, pushes, p, q, reach)
                 k += 1
         else:
             total, pushes = queried_pushes(grid, x_query[tid], radius, n, tid, p, x_in, reach, excluded_start,
