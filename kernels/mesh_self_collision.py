@@ -19,6 +19,7 @@ import functools
 
 import warp as wp
 
+from .collide import colliders_func, colliders_struct
 from .self_collision import add_push_func, apply_pushes_func
 from .stencil import box_funcs, vector_type
 
@@ -272,55 +273,72 @@ def lead_kernel(dtype):
 
 
 @functools.cache
-def listed_pushes_kernel(dtype, capacity: int):
+def listed_pushes_kernel(dtype, capacity: int, *, plane: bool = False, sphere: bool = False):
     """Kernel: every free vertex moved by the mean push of its listed neighbours within reach; a vertex with more
     neighbours than the list holds finds them again in the build's hash grid (around its build position, within
-    reach + skin: where every vertex now within reach was then)."""
+    reach + skin: where every vertex now within reach was then). Then, where ``plane``/``sphere`` are set, each free
+    vertex's contact with them (kernels/collide.py ``colliders_func``: the stages CS184 runs next, each vertex's
+    own, so they need no pass of their own). One thread walks a copy's vertices (``dim = copies``; the CPU runs a
+    launch's threads one after the other, and a thread's start would otherwise be paid once a vertex)."""
     vec3 = vector_type(dtype)
     add_push = add_push_func(dtype)
     queried_pushes = queried_pushes_func(dtype)
     apply_pushes = apply_pushes_func(dtype)
     near = near_func(dtype)
+    resolve_colliders = colliders_func(dtype, plane=plane, sphere=sphere)
 
     @wp.kernel(module="unique", enable_backward=False)
     def mesh_listed_pushes(
         # Model:
         n: int,
         grid: wp.uint64,
+        pinned: wp.array(dtype=wp.int32),
         thickness: dtype,
         radius: dtype,
         inv_substeps: dtype,
         excluded_start: wp.array(dtype=wp.int32),
         excluded: wp.array(dtype=wp.int32),
+        colliders: colliders_struct(dtype),
+        # Material, per copy (read for the colliders present):
+        plane_friction: wp.array(dtype=dtype),
+        sphere_friction: wp.array(dtype=dtype),
         # The list (pinned vertices list none):
         neighbours: wp.array2d(dtype=wp.int32),
         count: wp.array(dtype=wp.int32),
         x_query: wp.array(dtype=wp.vec3),  # the build's float32 positions, which the grid holds
         # State in:
+        x_last: wp.array(dtype=vec3),  # the step's start (read for the colliders)
         x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
         # Out:
         x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
     ):
-        tid = wp.tid()
-        p = x_in[tid]
+        copy = wp.tid()
         reach = dtype(2.0) * thickness
-        total = vec3(dtype(0.0))
-        pushes = int(0)
-        listed = count[tid]
-        if listed <= capacity:
-            k = int(0)
-            while k < listed:
-                q = x_in[neighbours[tid, k]]
-                if near(p - q, reach):  # most listed neighbours are beyond reach: no square root for them
-                    total, pushes = add_push(total, pushes, p, q, reach)
-                k += 1
-        else:
-            total, pushes = queried_pushes(grid, x_query[tid], radius, n, tid, p, x_in, reach, excluded_start,
-                                           excluded)
-        x, v = apply_pushes(p, v_in[tid], total, pushes, inv_substeps)
-        x_out[tid] = x
-        v_out[tid] = v
+        i = int(0)
+        while i < n:
+            tid = copy * n + i
+            p = x_in[tid]
+            total = vec3(dtype(0.0))
+            pushes = int(0)
+            listed = count[tid]
+            if listed <= capacity:
+                k = int(0)
+                while k < listed:
+                    q = x_in[neighbours[tid, k]]
+                    if near(p - q, reach):  # most listed neighbours are beyond reach: no square root for them
+                        total, pushes = add_push(total, pushes, p, q, reach)
+                    k += 1
+            else:
+                total, pushes = queried_pushes(grid, x_query[tid], radius, n, tid, p, x_in, reach, excluded_start,
+                                               excluded)
+            x, v = apply_pushes(p, v_in[tid], total, pushes, inv_substeps)
+            if wp.static(plane or sphere):
+                if pinned[i] == 0:
+                    x, v = resolve_colliders(x, v, x_last[tid], copy, colliders, plane_friction, sphere_friction)
+            x_out[tid] = x
+            v_out[tid] = v
+            i += 1
 
     return mesh_listed_pushes

@@ -28,7 +28,7 @@ from .options import SolverOptions
 from .self_collision import LEAD_SHARE, SKIN, HashGridStage, hash_grid_cells
 
 __all__ = ["MeshHashGridStage", "MeshNeighbourListStage", "MeshPairStage", "excluded_pairs",
-           "make_mesh_self_collision_stage"]
+           "make_mesh_self_collision_stage", "resolves_colliders"]
 
 
 def excluded_pairs(mesh, reach: float) -> tuple[np.ndarray, np.ndarray]:
@@ -49,13 +49,20 @@ def excluded_pairs(mesh, reach: float) -> tuple[np.ndarray, np.ndarray]:
 def make_mesh_self_collision_stage(model, options: SolverOptions, *, differentiable: bool = False):
     """``run(material, last, src, dst)`` of the self-collision stage of a mesh ``model`` (a
     :class:`~warpcloth.solver.DeviceModel` with a mesh): candidate pairs and pushes on the tape where
-    ``differentiable``, else on CUDA the hash grid stage, on the CPU a neighbour list kept over steps."""
+    ``differentiable``, else on CUDA the hash grid stage, on the CPU a neighbour list kept over steps, which also
+    resolves the scene's plane and sphere (:func:`resolves_colliders`)."""
     start, excluded = excluded_pairs(model.mesh, 2.0 * model.scene.cloth.thickness)
     if differentiable:
         return MeshPairStage(model, start, excluded) if excluded.size else PairStage(model)
     if model.device.is_cuda:
         return MeshHashGridStage(model, start, excluded, options.hash_grid_cells)
-    return MeshNeighbourListStage(model, start, excluded, options)
+    return MeshNeighbourListStage(model, start, excluded, options, collide=True)
+
+
+def resolves_colliders(model, *, differentiable: bool = False) -> bool:
+    """Whether :func:`make_mesh_self_collision_stage`'s stage for ``model`` resolves the plane and the sphere itself
+    (the CPU's forward stage, as the grid's does), so that the step launches no passes of their own for them."""
+    return not differentiable and not model.device.is_cuda
 
 
 def rest_span(model) -> float:
@@ -102,13 +109,15 @@ class MeshNeighbourListStage:
     pairs where the vertices will be some steps on (``SolverOptions.neighbour_list_lead`` at most), as the grid's
     does (warpcloth/self_collision.py), so that a list lasts longer while the cloth keeps its motion. The list leaves
     out the excluded pairs (:func:`excluded_pairs`); a vertex with more neighbours than
-    ``SolverOptions.neighbour_list_capacity`` finds them in the build's hash grid each step.
+    ``SolverOptions.neighbour_list_capacity`` finds them in the build's hash grid each step. ``collide``: the same
+    pass then resolves the scene's plane and sphere (the stages CS184 runs next), as the grid's CPU stage does.
 
     Attributes:
         builds: list builds so far, counted on the host (launches made directly; graph replays are not counted).
     """
 
-    def __init__(self, model, start: np.ndarray, excluded: np.ndarray, options: SolverOptions):
+    def __init__(self, model, start: np.ndarray, excluded: np.ndarray, options: SolverOptions, *,
+                 collide: bool = False):
         scene, dtype, dev = model.scene, model.dtype, model.device
         self.model = model
         self.n = model.num_points
@@ -142,7 +151,8 @@ class MeshNeighbourListStage:
         self._steps_ahead, self._lead_limit = dtype(options.neighbour_list_lead), dtype(LEAD_SHARE * skin)
         self._lead = CachedLaunch(lead_kernel(dtype), 1, dev)
         self._list = CachedLaunch(mesh_candidate_pairs_kernel(dtype, self.capacity), dim, dev)
-        self._push = CachedLaunch(listed_pushes_kernel(dtype, self.capacity), dim, dev)
+        self._push = CachedLaunch(listed_pushes_kernel(dtype, self.capacity, plane=collide and scene.plane is not None,
+                                                       sphere=collide and scene.sphere is not None), model.copies, dev)
 
     def build(self, x: wp.array, v: wp.array) -> None:
         """Lists each free vertex's neighbours within reach + skin where the vertices will be some steps on at
@@ -156,5 +166,6 @@ class MeshNeighbourListStage:
     def __call__(self, mat, last, src, dst) -> None:
         self._check(self._skin, self.x_built, src.x, self.stale)
         wp.capture_if(self.stale, on_true=self.build, x=src.x, v=src.v)
-        self._push(self.n, self.grid.id, self._thickness, self._radius, self._inv_substeps, *self._excluded,
-                   self.neighbours, self.count, self.points32, src.x, src.v, dst.x, dst.v)
+        self._push(self.n, self.grid.id, self.model.pinned, self._thickness, self._radius, self._inv_substeps,
+                   *self._excluded, self.model.colliders, mat.plane_friction, mat.sphere_friction, self.neighbours,
+                   self.count, self.points32, last.x, src.x, src.v, dst.x, dst.v)

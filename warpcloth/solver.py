@@ -31,6 +31,7 @@ from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot import provot_scatter_kernel
 from .kernels.stencil import vector_type
 from .mesh_colliders import MeshColliders
+from .mesh_model import build_cloth_mesh
 from .mesh_passes import (
     MESH_SLICE,
     DeviceAdjacency,
@@ -40,8 +41,7 @@ from .mesh_passes import (
     mesh_adjacency,
     upload_adjacency,
 )
-from .mesh_model import build_cloth_mesh
-from .mesh_self_collision import make_mesh_self_collision_stage
+from .mesh_self_collision import make_mesh_self_collision_stage, resolves_colliders
 from .model import ClothGrid, build_grid, surface_offset
 from .options import SolverOptions
 from .scene import MeshCloth, Scene, SceneError
@@ -465,6 +465,9 @@ class Solver:
         if s.self_collision_active:
             self.self_collision = make_mesh_self_collision_stage(self.model, self.options,
                                                                  differentiable=self.differentiable)
+            if resolves_colliders(self.model, differentiable=self.differentiable):  # the CPU's, as the grid's does
+                return [*passes, Pass(("self_collision", *colliders), self.self_collision),
+                        Pass(("provot",), mesh.run_provot)]
             passes.append(Pass(("self_collision",), self.self_collision))
         launcher = PlainLaunch if self.differentiable else CachedLaunch
         return [*passes, *self._collider_passes(launcher, True), Pass(("provot",), mesh.run_provot)]
