@@ -170,9 +170,11 @@ def mesh_inside_func(dtype):
     @wp.func
     def push_out(x: vec3, mesh: wp.uint64, points: wp.array(dtype=vec3), indices: wp.array(dtype=wp.int32),
                  offset: dtype, max_dist: float):
-        query = wp.mesh_query_point_sign_winding_number(mesh, wp.vec3(x), max_dist)
+        # The closest point first (the winding number's query finds the same one, by the same search), and the
+        # winding number, which costs several times more, only for a mass behind its closest face.
+        query = wp.mesh_query_point_no_sign(mesh, wp.vec3(x), max_dist)
         out = x
-        if query.result and query.sign < 0.0:
+        if query.result:
             k = 3 * query.face
             a = points[indices[k]]
             b = points[indices[k + 1]]
@@ -181,8 +183,9 @@ def mesh_inside_func(dtype):
             w = dtype(query.v)
             closest = a * u + b * w + c * (dtype(1.0) - u - w)
             normal = wp.normalize(wp.cross(b - a, c - a))
-            if wp.dot(x - closest, normal) < dtype(0.0):
-                out = closest + normal * offset
+            if wp.dot(x - closest, normal) < dtype(0.0):  # noqa: SIM102 (Warp's `and` evaluates both sides)
+                if wp.mesh_query_point_sign_winding_number(mesh, wp.vec3(x), max_dist).sign < 0.0:
+                    out = closest + normal * offset
         return out
 
     return push_out
