@@ -115,6 +115,7 @@ def self_collision_sequential_kernel(dtype, *, has_pins: bool = True):
         heads = copy * table
         # 1%: a margin for the rounding of the positions the two distances are taken from.
         near_reach = reach * (dtype(1.0) + dtype(1.0) / substeps) * dtype(1.01)
+        near2 = near_reach * near_reach
         for t in range(table):
             bucket_head[heads + t] = -1
         for k in range(n):
@@ -135,19 +136,21 @@ def self_collision_sequential_kernel(dtype, *, has_pins: bool = True):
             # The later masses, where they start; a near one gets this mass in its list (a pinned mass pushes too).
             j = bucket_head[heads + box_hash(c, table)]
             while j > i:
-                cj = boxes[j]
-                if cj[0] == c[0] and cj[1] == c[1] and cj[2] == c[2]:
-                    r = xi - x_in[j]
-                    if wp.dot(r, r) < near_reach * near_reach:
+                r = xi - x_in[j]
+                # Most of a chain's masses are far: the distance rules them out before their box is read (the
+                # box tells the rare other box of the same bucket apart), and a mass in reach is near too.
+                if wp.dot(r, r) < near2:
+                    cj = boxes[j]
+                    if cj[0] == c[0] and cj[1] == c[1] and cj[2] == c[2]:
                         listed = near_count[j]
                         if listed < NEAR_CAPACITY:
                             near[j * NEAR_CAPACITY + listed] = i
                         near_count[j] = listed + 1
-                    if free:
-                        push, hit = push_of(r, reach)
-                        if hit:
-                            total += push
-                            count += 1
+                        if free:
+                            push, hit = push_of(r, reach)
+                            if hit:
+                                total += push
+                                count += 1
                 j = bucket_next[j]
             if free:
                 listed = near_count[i]
