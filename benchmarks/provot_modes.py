@@ -46,7 +46,7 @@ from warpcloth.cs184 import CS184Reference
 from warpcloth.diff import fit, scene_with
 from warpcloth.model import build_grid
 
-from .common import cpu_name, shipped_scene
+from .common import commit, cpu_name, shipped_scene
 from .cpu_speed import stage_ms
 
 SCENES = ("pinned2", "pinned4", "plane", "selfCollision", "sphere")
@@ -58,8 +58,14 @@ NUDGE = 1e-14  # the yardstick's change of the reference's start, scene units
 
 def header(precision: str) -> None:
     print(f"machine: {cpu_name()}, {os.cpu_count()} logical CPUs (Warp CPU kernels run on one thread)")
-    print(f"warp {wp.__version__}, numpy {np.__version__}, python {platform.python_version()}, {precision}")
+    print(f"warp {wp.__version__}, numpy {np.__version__}, python {platform.python_version()}, {precision}, "
+          f"commit {commit()}, {time.strftime('%Y-%m-%d')}")
     print()
+
+
+def load_average() -> str:
+    """The machine's load averages over 1, 5 and 15 minutes: others' work on a shared machine moves the timings."""
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def timed_frame(sim) -> float:
@@ -72,6 +78,7 @@ def timed_frame(sim) -> float:
 def speed(args) -> None:
     print(f"{args.frames} frames, graph replay; ms/step: median over frames of a frame's thread CPU time / substeps, "
           "the two modes' frames alternating")
+    print(f"load average at the start: {load_average()}")
     print()
     print(f"{'scene':<14} {'mean':>7} {'sequential':>10} {'ratio':>6}  stages, ms/step (launched one by one): "
           "mean | sequential")
@@ -92,6 +99,7 @@ def speed(args) -> None:
         print(f"{name:<14} {mean:>7.3f} {sequential:>10.3f} {sequential / mean:>5.2f}x  {columns}", flush=True)
     print()
     print(f"ratio sequential / mean: {min(ratios):.2f}-{max(ratios):.2f}x (target at most {TARGET_RATIO}x)")
+    print(f"load average at the end: {load_average()}")
 
 
 def distances(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
