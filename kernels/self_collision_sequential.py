@@ -69,7 +69,7 @@ def _map_funcs(dtype):
 
 
 @functools.cache
-def self_collision_sequential_kernel(dtype, *, has_pins: bool = True, listed: bool = False):
+def self_collision_sequential_kernel(dtype, *, has_pins: bool = True):
     """The map and the pushes, one cloth copy a thread (``dim = copies``).
 
     Writes the map: ``boxes`` (each mass's box), ``bucket_head`` (``copies * table``: the last mass of each bucket,
@@ -79,60 +79,24 @@ def self_collision_sequential_kernel(dtype, *, has_pins: bool = True, listed: bo
     A bucket's chain lists its masses last first, so a mass meets the later masses of its box first, down to
     itself. Those it measures from where they start; the earlier ones have moved at their turns, each by less than
     ``reach / substeps`` (the mean of pushes shorter than the reach, over the substeps). So an earlier mass that was
-    farther than ``near = reach * (1 + 1 / substeps)`` from this one at its own turn is out of reach now, and one
-    nearer listed itself then, in this mass's ``near`` slots: the mass walks its chain down to itself and then its
-    list, not the rest of the chain (about half of it), unless more listed themselves than it holds. The pushes
-    found are the same, and summed in the same order, as over the whole chain.
-
-    ``listed``: the later masses come from a neighbour list instead of the chain (``neighbours``, ``counts``: each
-    mass's later masses within the list's radius of it at its build, grid neighbours (x + 1, y) and (x, y + 1) left
-    out, warpcloth/self_collision.py ``NeighbourList``), which the caller keeps holding every pair within ``near``
-    (the list's check, with the radius ``near`` plus its skin). The later masses of a box within ``near`` of a mass
-    are then among its listed masses and its two grid neighbours, which the walk visits in decreasing order, as the
-    chain gives them: the pushes, the ``near`` slots and their order are the chain's, bit for bit. ``stale`` (1
-    where the list was built for this call) has the rows sorted first, in place. A mass with more masses near it
-    than its row holds walks its chain. Without ``listed``, ``nw``, ``nh``, ``neighbours``, ``counts`` and
-    ``stale`` are not read.
+    farther than ``reach * (1 + 1 / substeps)`` from this one at its own turn is out of reach now, and one nearer
+    listed itself then, in this mass's ``near`` slots: the mass walks its chain down to itself and then its list,
+    not the rest of the chain (about half of it), unless more listed themselves than it holds. The pushes found
+    are the same, and summed in the same order, as over the whole chain.
     """
     vec3 = vector_type(dtype)
     is_pinned = pinned_func(has_pins)
     box_of, _, push_of = _map_funcs(dtype)
 
-    @wp.func
-    def same_box(a: wp.vec3i, b: wp.vec3i):
-        return a[0] == b[0] and a[1] == b[1] and a[2] == b[2]
-
-    @wp.func
-    def visit(i: int, j: int, xi: vec3, free: bool, reach: dtype, near2: dtype, x_in: wp.array(dtype=vec3),
-              near_count: wp.array(dtype=int), near: wp.array(dtype=int), total: vec3, count: int):
-        # A later mass j of i's box: i goes into j's near slots if j is near, and j pushes i if within reach.
-        r = xi - x_in[j]
-        if wp.dot(r, r) < near2:
-            slots = near_count[j]
-            if slots < NEAR_CAPACITY:
-                near[j * NEAR_CAPACITY + slots] = i
-            near_count[j] = slots + 1
-            if free:
-                push, hit = push_of(r, reach)
-                if hit:
-                    return total + push, count + 1
-        return total, count
-
     @wp.kernel(module="unique", enable_backward=False)
     def self_collision_sequential(
         # Model:
         n: int,  # masses a copy
-        nw: int,
-        nh: int,
         table: int,  # buckets a copy, a power of two
         pinned: wp.array(dtype=wp.int32),
         reach: dtype,  # 2 * thickness
         substeps: dtype,
         box: vec3,  # the map's box, scene units
-        # The neighbour list:
-        neighbours: wp.array2d(dtype=int),  # (copies * n, capacity) sorted here
-        counts: wp.array(dtype=int),  # (copies * n,)
-        stale: wp.array(dtype=wp.int32),  # (1,)
         # State in:
         x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
@@ -152,7 +116,6 @@ def self_collision_sequential_kernel(dtype, *, has_pins: bool = True, listed: bo
         # 1%: a margin for the rounding of the positions the two distances are taken from.
         near_reach = reach * (dtype(1.0) + dtype(1.0) / substeps) * dtype(1.01)
         near2 = near_reach * near_reach
-        capacity = neighbours.shape[1]
         for t in range(table):
             bucket_head[heads + t] = -1
         for k in range(n):
@@ -163,80 +126,57 @@ def self_collision_sequential_kernel(dtype, *, has_pins: bool = True, listed: bo
             bucket_next[i] = bucket_head[h]
             bucket_head[h] = i
             near_count[i] = 0
-            if wp.static(listed) and stale[0] != 0:
-                # The row in decreasing order (an insertion sort: a row holds a few masses).
-                m = wp.min(counts[i], capacity)
-                for a in range(1, m):
-                    j = neighbours[i, a]
-                    b = a
-                    while b > 0 and neighbours[i, b - 1] < j:
-                        neighbours[i, b] = neighbours[i, b - 1]
-                        b -= 1
-                    neighbours[i, b] = j
-        for py in range(nh):
-            for px in range(nw):
-                k = py * nw + px
-                i = first + k
-                xi = x_in[i]
-                free = is_pinned(pinned, k) == 0
-                c = boxes[i]
-                total = vec3(dtype(0.0))
-                count = wp.int32(0)
-                # The later masses, where they start; a near one gets this mass in its slots (a pinned mass pushes
-                # too).
-                chain = True
-                if wp.static(listed):
-                    m = counts[i]
-                    if m <= capacity:
-                        chain = False
-                        up = wp.int32(-1)  # (x, y + 1), in its place among the listed masses
-                        if py + 1 < nh:
-                            up = i + nw
-                        for a in range(m):
-                            j = neighbours[i, a]
-                            if j < up:
-                                if same_box(boxes[up], c):
-                                    total, count = visit(i, up, xi, free, reach, near2, x_in, near_count, near, total,
-                                                         count)
-                                up = -1
-                            if same_box(boxes[j], c):
-                                total, count = visit(i, j, xi, free, reach, near2, x_in, near_count, near, total,
-                                                     count)
-                        if up >= 0 and same_box(boxes[up], c):
-                            total, count = visit(i, up, xi, free, reach, near2, x_in, near_count, near, total, count)
-                        if px + 1 < nw and same_box(boxes[i + 1], c):
-                            total, count = visit(i, i + 1, xi, free, reach, near2, x_in, near_count, near, total,
-                                                 count)
-                if chain:
-                    j = bucket_head[heads + box_hash(c, table)]
-                    while j > i:
-                        if same_box(boxes[j], c):
-                            total, count = visit(i, j, xi, free, reach, near2, x_in, near_count, near, total, count)
-                        j = bucket_next[j]
-                if free:
-                    slots = near_count[i]
-                    if slots <= NEAR_CAPACITY:
-                        # The earlier masses that listed themselves, where their turns left them, last first as in
-                        # the chain.
-                        for m in range(slots):
-                            push, hit = push_of(xi - x_out[near[i * NEAR_CAPACITY + slots - 1 - m]], reach)
+        for k in range(n):
+            i = first + k
+            xi = x_in[i]
+            free = is_pinned(pinned, k) == 0
+            c = boxes[i]
+            total = vec3(dtype(0.0))
+            count = wp.int32(0)
+            # The later masses, where they start; a near one gets this mass in its list (a pinned mass pushes too).
+            j = bucket_head[heads + box_hash(c, table)]
+            while j > i:
+                r = xi - x_in[j]
+                # Most of a chain's masses are far: the distance rules them out before their box is read (the
+                # box tells the rare other box of the same bucket apart), and a mass in reach is near too.
+                if wp.dot(r, r) < near2:
+                    cj = boxes[j]
+                    if cj[0] == c[0] and cj[1] == c[1] and cj[2] == c[2]:
+                        listed = near_count[j]
+                        if listed < NEAR_CAPACITY:
+                            near[j * NEAR_CAPACITY + listed] = i
+                        near_count[j] = listed + 1
+                        if free:
+                            push, hit = push_of(r, reach)
                             if hit:
                                 total += push
                                 count += 1
-                    else:
-                        j = bucket_next[i]  # the rest of the chain: the earlier masses
-                        while j >= 0:
-                            if same_box(boxes[j], c):
-                                push, hit = push_of(xi - x_out[j], reach)
-                                if hit:
-                                    total += push
-                                    count += 1
-                            j = bucket_next[j]
-                x_new = xi
-                if count > 0:
-                    x_new = xi + total / (dtype(count) * substeps)
-                x_out[i] = x_new
-                v_out[i] = v_in[i] + (x_new - xi)
+                j = bucket_next[j]
+            if free:
+                listed = near_count[i]
+                if listed <= NEAR_CAPACITY:
+                    # The earlier masses that listed themselves, where their turns left them, last first as in the
+                    # chain.
+                    for m in range(listed):
+                        push, hit = push_of(xi - x_out[near[i * NEAR_CAPACITY + listed - 1 - m]], reach)
+                        if hit:
+                            total += push
+                            count += 1
+                else:
+                    j = bucket_next[i]  # the rest of the chain: the earlier masses
+                    while j >= 0:
+                        cj = boxes[j]
+                        if cj[0] == c[0] and cj[1] == c[1] and cj[2] == c[2]:
+                            push, hit = push_of(xi - x_out[j], reach)
+                            if hit:
+                                total += push
+                                count += 1
+                        j = bucket_next[j]
+            x_new = xi
+            if count > 0:
+                x_new = xi + total / (dtype(count) * substeps)
+            x_out[i] = x_new
+            v_out[i] = v_in[i] + (x_new - xi)
 
     return self_collision_sequential
 

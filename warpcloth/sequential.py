@@ -22,22 +22,13 @@ import warp as wp
 from .kernels.integrate import rest_lengths_type
 from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.provot_sequential import DIRECTIONS, provot_sequential_adjoint_kernel, provot_sequential_kernel
-from .kernels.self_collision import stale_list_kernel
 from .kernels.self_collision_sequential import (
     NEAR_CAPACITY,
     self_collision_sequential_adjoint_kernel,
     self_collision_sequential_kernel,
 )
-from .self_collision import NeighbourList
 
 __all__ = ["SequentialProvot", "SequentialSelfCollision", "record_bytes"]
-
-# The neighbour list of the CPU's self-collision: its skin, as a share of the reach (the default mode's, at which
-# flat cloths keep their diagonal grid neighbours out of the list), the pairs a mass's row holds and how many steps
-# ahead a build may look (the default mode's, warpcloth/options.py).
-LIST_SKIN = 0.45
-LIST_CAPACITY = 16
-LIST_LEAD = 8.0
 
 # The spatial map's buckets: a power of two, at least one per this many masses. A box holds about nine masses of a
 # flat cloth (three grid cells across), so chains still hold about one box each, and the table is cheap to clear.
@@ -144,11 +135,6 @@ class SequentialSelfCollision(_TapedStage):
     """``run(material, last, src, dst)``: CS184's self-collision, its spatial map and in-place pushes
     (kernels/self_collision_sequential.py).
 
-    On the CPU, each mass takes the later masses of its box from a neighbour list kept across steps (the default
-    mode's :class:`~warpcloth.self_collision.NeighbourList`, with the radius of a push and an earlier mass's move
-    plus ``LIST_SKIN`` of the reach), checked and rebuilt before each step as the default mode does it, but with no
-    mass exempted from the check; on CUDA from its box's chain, as everywhere the list may miss a pair.
-
     Args:
         model: the solver's :class:`~warpcloth.solver.DeviceModel`.
         differentiable: put the hand-written adjoint on the tape when one is recording.
@@ -156,58 +142,27 @@ class SequentialSelfCollision(_TapedStage):
 
     def __init__(self, model, *, differentiable: bool = False):
         dtype, has_pins = model.dtype, model.has_pins
-        listed = model.device.is_cpu
-        forward = self_collision_sequential_kernel(dtype, has_pins=has_pins, listed=listed)
-        super().__init__(model, forward, forward, self_collision_sequential_adjoint_kernel(dtype, has_pins=has_pins),
-                         differentiable)
+        super().__init__(model, self_collision_sequential_kernel(dtype, has_pins=has_pins),
+                         self_collision_sequential_kernel(dtype, has_pins=has_pins),
+                         self_collision_sequential_adjoint_kernel(dtype, has_pins=has_pins), differentiable)
         c, s = model.scene.cloth, model.scene.simulation
-        n, dev = model.num_points, model.device
+        n = model.num_points
         self._table = _table_size(n)
         # CS184's box: 3 grid cells (its width / points, not / (points - 1)) across, as deep as the larger side.
         w, h = 3.0 * c.width / c.num_width_points, 3.0 * c.height / c.num_height_points
         self._box = model.vec3(w, h, max(w, h))
-        reach = 2.0 * c.thickness
-        self._reach, self._substeps = dtype(reach), dtype(float(s.simulation_steps))
+        self._reach, self._substeps = dtype(2.0 * c.thickness), dtype(float(s.simulation_steps))
         self._map = self._record()  # the map of an untaped step, rebuilt every step
         dim = model.copies * n
-        self._near = (wp.empty(dim, dtype=int, device=dev), wp.empty(dim * NEAR_CAPACITY, dtype=int, device=dev))
-        self._stale = wp.zeros(1, dtype=wp.int32, device=dev)
-        self._list = None
-        if listed:
-            # The reach of a push and of an earlier mass's move, with the kernel's 1% margin for rounding, and a hair
-            # more, so that rounding never loses a pair the check promises (as the default mode's list).
-            near = reach * (1.0 + 1.0 / s.simulation_steps) * 1.01
-            skin = LIST_SKIN * reach
-            self._list = NeighbourList(model, (near + skin) * (1.0 + 1e-5), LIST_CAPACITY, skin, LIST_LEAD)
-            self._skin = dtype(skin)
-            self._check = CachedLaunch(stale_list_kernel(dtype, 0), 1, dev)
-            # No mass is exempted from the check: room for none.
-            self._fast = (wp.zeros(1, dtype=wp.int32, device=dev), wp.zeros(1, dtype=wp.int32, device=dev),
-                          wp.zeros(dim, dtype=wp.int32, device=dev))
-            self._rows = (self._list.neighbours, self._list.neighbour_count)
-        else:
-            self._rows = (wp.zeros((1, 1), dtype=int, device=dev), wp.zeros(1, dtype=int, device=dev))
-
-    @property
-    def builds(self) -> int:
-        """Neighbour list builds so far (host side: launches made directly; graph replays are not counted)."""
-        return self._list.builds if self._list is not None else 0
-
-    def __call__(self, material, last, src, dst) -> None:
-        nl = self._list
-        if nl is not None:
-            self._check(self._skin, nl.x_built, src.x, nl.centre, *self._fast, self._stale)
-            wp.capture_if(self._stale, on_true=nl.build, x=src.x, v=src.v)
-        super().__call__(material, last, src, dst)
+        self._near = (wp.empty(dim, dtype=int, device=model.device),
+                      wp.empty(dim * NEAR_CAPACITY, dtype=int, device=model.device))
 
     def _adjoint_model(self) -> tuple:
         m = self._model
         return m.num_points, self._table, m.pinned, self._reach, self._substeps
 
     def _forward_model(self, material, last) -> tuple:
-        m, g = self._model, self._model.grid
-        return (m.num_points, g.nw, g.nh, self._table, m.pinned, self._reach, self._substeps, self._box, *self._rows,
-                self._stale)
+        return (*self._adjoint_model(), self._box)
 
     def _record(self) -> tuple:
         # The map (kernels/self_collision_sequential.py): each mass's box, the buckets' heads, the chains.
