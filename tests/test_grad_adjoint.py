@@ -265,3 +265,41 @@ def test_loss_and_grad_and_fit_take_the_adjoint_they_are_given():
     assert result.settings["adjoint"] == "tape"
     with pytest.raises(ValueError, match="adjoint must be"):
         warpcloth.loss_and_grad(scene, target, ["ks"], adjoint="generated")
+
+
+def test_replayed_passes_read_the_material_and_state_they_are_given(device):
+    # The passes' graphs (on the CPU the forward runs without records, on CUDA every pass from its second run) replay
+    # the arrays they were captured with: three materials and a second velocity array through the same buffers
+    # must each give what the passes launched one by one give, not a replay of an earlier material's run.
+    scene, x, v = substep_case("pinned2", np.random.default_rng(3))  # springs stretched: ks matters at once
+    solver = Solver(scene, device=device, precision="float64", differentiable=True)
+    vec3 = solver.vec3
+    target = wp.array(grid_positions(scene) - 0.01, dtype=vec3, device=device)
+    targets = [target if i in (1, 3) else None for i in range(4)]
+    runs = [(5000.0, 0.01, 0), (3000.0, 0.02, 0), (2000.0, 0.03, 0), (2000.0, 0.03, 1)]  # (ks, damping, which v)
+    results = {}
+    for graph in (False, True):
+        hand = SubstepAdjoint(solver, graph=graph)
+        hand.ensure(4)
+        state = State(wp.empty(len(x), dtype=vec3, device=device), wp.empty(len(x), dtype=vec3, device=device))
+        velocities = [state.v, wp.empty(len(x), dtype=vec3, device=device)]
+        out = []
+        materials = {}  # the last run reuses the material of the one before, with another v array
+        for ks, damping, which in runs:
+            material = materials.setdefault((ks, damping), solver.material(ks=ks, damping=damping, requires_grad=True))
+            moved = State(state.x, velocities[which])
+            moved.x.assign(x)
+            moved.v.assign(v)
+            loss = wp.zeros(1, dtype=wp.float64, device=device)
+            hand.advance(material, moved, 3, targets[:3], 1e-3, loss)
+            hand.forward(material, moved, 4, targets, 1e-3, loss)
+            hand.backward(material, 4, targets, 1e-3, carry=False)
+            out.append((moved.x.numpy().copy(), loss.numpy()[0], material.ks.grad.numpy()[0],
+                        material.damping.grad.numpy()[0], hand.adjoint.x.numpy().copy()))
+        results[graph] = out
+    for k, (plain, graphed) in enumerate(zip(results[False], results[True])):
+        for a, b in zip(plain, graphed):
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=0, err_msg=f"run {k}")
+    first, second = results[False][0], results[False][1]
+    assert np.abs(first[0] - second[0]).max() > 1e-6 and first[2] != second[2]  # the materials differ in effect
+    np.testing.assert_allclose(results[False][3][0], results[False][2][0], rtol=1e-12)  # same values, other v array

@@ -77,6 +77,13 @@ class _Record:
     sums: wp.array | None
 
 
+def _material_key(mat: Material, grads: bool = False) -> tuple:
+    """The arrays of ``mat`` that a captured pass reads (with ``grads``, also the gradient arrays it writes): part of
+    every graph's key, since a graph replays the arrays it was captured with, whatever material the caller passes."""
+    arrays = (mat.ks, mat.damping, mat.mass, mat.sphere_friction, mat.plane_friction)
+    return arrays + tuple(a.grad for a in arrays) if grads else arrays
+
+
 class SubstepAdjoint:
     """Forward and backward passes over substeps of a grid cloth, for :class:`~warpcloth.diff.rollout.Rollout`.
 
@@ -292,7 +299,7 @@ class SubstepAdjoint:
             for _ in range(count):
                 self._substep(mat, state, state, self._scratch, "scratch", 0)
 
-        key = ("advance", state.x, count)
+        key = ("advance", state.x, state.v, count, _material_key(mat))
         if not self._cpu_capture:
             self._graphs.run(key, body)
             return
@@ -325,7 +332,7 @@ class SubstepAdjoint:
                 if targets[i] is not None:
                     self._loss.at(i, weight, targets[i], chain[i + 1].x, loss)
 
-        self._graphs.run(("forward", source.x, source.v, length, targets, weight, loss), body)
+        self._graphs.run(("forward", source.x, source.v, length, targets, weight, loss, _material_key(mat)), body)
 
     # --- backward ---------------------------------------------------------------------------------------------
 
@@ -348,7 +355,7 @@ class SubstepAdjoint:
             self._gradient(self.n, self._grads, mat.ks, mat.mass, mat.ks.grad, mat.damping.grad, mat.mass.grad,
                            mat.plane_friction.grad, mat.sphere_friction.grad)
 
-        self._graphs.run(("backward", length, targets, weight, carry), body)
+        self._graphs.run(("backward", length, targets, weight, carry, _material_key(mat, grads=True)), body)
 
     def _substep_adjoint(self, mat: Material, i: int, target: wp.array | None, weight: float, pairs: bool) -> None:
         m, src, dst, rec = self.model, self.chain[i], self.chain[i + 1], self._records[i]
