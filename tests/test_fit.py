@@ -104,6 +104,12 @@ def test_fit_command_writes_the_fitted_scene_and_a_report(tmp_path, capsys):
     assert data["target_scene_values"] == TRUTH
     assert max(abs(e) for e in data["relative_error"].values()) < 0.01
     assert data["history"][0]["params"] == {"ks": 5000.0, "damping": 0.2} and data["stop_reason"]
+    assert "short of the minimum" not in printed and set(data["remaining"]) == {"ks", "damping"}
+    # Cut short after one step: the command says how far off the values still are.
+    args = parser.parse_args(["fit", str(scene_path), "--target", str(target_path), "--params", "ks,damping",
+                              "--max-iterations", "1", "--no-curriculum"])
+    assert args.run(args) == 0
+    assert "short of the minimum: the Gauss-Newton step left is" in capsys.readouterr().out
     # Bad input: exit code 2 and a message, nothing written.
     args = parser.parse_args(["fit", str(scene_path), "--target", str(target_path), "--params", "ks,sphere_friction"])
     assert args.run(args) == 2

@@ -207,3 +207,22 @@ def test_a_gradient_that_is_not_finite_is_backed_off_from(monkeypatch):
     assert poisoned, "the search never reached the poisoned region: the case tests nothing"
     assert all(math.isfinite(v) for v in result.params.values()), result.stop_reason
     assert abs(result.params["ks"] / truth["ks"] - 1.0) < 0.01, result.params
+
+
+def test_remaining_says_how_far_a_stopped_search_is_from_the_minimum():
+    """A fit cut short by its iteration limit is off by far more than its noise-based uncertainty; ``remaining``
+    (the Gauss-Newton step left) must say by about how much, and be small once the fit has converged."""
+    scene = small("pinned2")
+    truth = {"ks": 2000.0, "damping": 0.5}
+    target = warpcloth.Simulator(scene_with(scene, truth)).rollout(12)
+    start = {"ks": 3000.0, "damping": 0.4}
+    stopped = fit(scene, target, ["ks", "damping"], frames=12, initial=start, curriculum=None, max_iterations=1)
+    assert stopped.stop_reason.startswith("stopped")
+    for name, value in truth.items():
+        error = abs(stopped.params[name] - value)
+        assert error > 10 * stopped.uncertainty[name]  # the case: the uncertainty alone would mislead
+        assert stopped.remaining[name] == pytest.approx(error, rel=0.25), (name, error, stopped.remaining)
+    assert stopped.to_dict()["remaining"] == stopped.remaining
+    converged = fit(scene, target, ["ks", "damping"], frames=12, initial=start, curriculum=None)
+    for name, value in truth.items():
+        assert converged.remaining[name] < 1e-4 * value, converged.remaining

@@ -10,6 +10,7 @@ report also gives the relative error of every fitted value against it.
 from __future__ import annotations
 
 import json
+import math
 import os
 
 from .errors import MAX_FRAMES, Activity, BadInput, check_outputs, error_message, fail, integer, number
@@ -124,6 +125,13 @@ def run_fit(args) -> int:
         if truth_scene is not None:
             line += f"; the target's scene has {truth[p.name]:.6g}"
         print(line + ")")
+        left, sigma = result.remaining.get(p.name, 0.0), result.uncertainty.get(p.name, 0.0)
+        if math.isfinite(left) and left > max(3.0 * sigma, 1e-3 * abs(result.params[p.name])):
+            # The noise-based uncertainty would understate the error of a search that stopped short (by more than
+            # 0.1%: against a noise-free target a converged fit's residual, and so its uncertainty, is rounding).
+            unit = f" {p.unit}" if p.unit else ""
+            print(f"    short of the minimum: the Gauss-Newton step left is {left:.3g}{unit}, beyond the "
+                  f"uncertainty from the residual ({sigma:.3g}{unit})")
     for path, data in ((args.out, result.scene.to_dict()), (args.report, report)):
         if path is not None:
             activity.at(f"writing {path}")

@@ -113,6 +113,11 @@ class FitResult:
             points, p determined parameters), and the loss quadratic within that range; a log-scaled parameter's
             deviation is carried to its units to first order. Against a noise-free target the residual is the
             fit's own rounding and model error, and so is the uncertainty.
+        remaining: the Gauss-Newton step left at ``params`` (in each parameter's units, ``inf`` where not
+            determined): how far, by the motion's Jacobian over the full horizon, the loss's least-squares minimum
+            still lies. ``uncertainty`` measures the target's noise around that minimum; ``remaining`` how far the
+            search stopped from it. Where it is the larger (a time or iteration limit, or a float32 loss too rough
+            at that scale for the search to go on), the fitted values are off by about it.
         sensitivity: each parameter's relative sensitivity at ``params`` over the full horizon.
         onset: the first target frame at which each parameter is informative at ``params`` (``None``: not within
             the full horizon).
@@ -140,6 +145,7 @@ class FitResult:
     gradient: dict[str, float] = field(default_factory=dict)
     determined: dict[str, bool] = field(default_factory=dict)
     uncertainty: dict[str, float] = field(default_factory=dict)
+    remaining: dict[str, float] = field(default_factory=dict)
     sensitivity: dict[str, float] = field(default_factory=dict)
     onset: dict[str, int | None] = field(default_factory=dict)
     hessian: list[list[float]] = field(default_factory=list)
@@ -170,6 +176,7 @@ class FitResult:
             "determined": self.determined,
             "undetermined": self.undetermined,
             "uncertainty": {n: _finite(v) for n, v in self.uncertainty.items()},
+            "remaining": {n: _finite(v) for n, v in self.remaining.items()},
             "sensitivity": self.sensitivity,
             "onset": self.onset,
             "evaluations": self.evaluations,
@@ -821,15 +828,25 @@ def _describe(result: FitResult, info: Information | None, space: _Space, frames
     if info is None:
         result.determined = {n: False for n in names}
         result.uncertainty = {n: math.inf for n in names}
+        result.remaining = {n: math.inf for n in names}
         return
     sens = info.sensitivity(frames)
     determined = info.determined(frames)
     which = np.flatnonzero(determined)
     sigma_u = np.full(len(names), np.inf)
     sigma_u[which] = _deviations(info, frames, result.loss, which)
-    sigma = sigma_u * space.scale(result.params)
+    scale = space.scale(result.params)
+    sigma = sigma_u * scale
+    step_u = np.full(len(names), np.inf)
+    step_u[which] = info.gauss_newton_step(frames, which)
     result.determined = {n: bool(d) for n, d in zip(names, determined)}
     result.uncertainty = {n: float(s) for n, s in zip(names, sigma)}
+    # The step in the search space carried to each parameter's units exactly (a log-scaled value v moves to
+    # v exp(step)): a search stopped far off takes a step of tens of percent, beyond first order.
+    values = np.array([result.params[n] for n in names], dtype=float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        moved = np.where(space.is_log, values * np.expm1(step_u), step_u)
+    result.remaining = {n: float(abs(m)) if math.isfinite(m) else math.inf for n, m in zip(names, moved)}
     result.sensitivity = {n: float(s) for n, s in zip(names, sens)}
     result.onset = {n: info.onset(i) for i, n in enumerate(names)}
     result.hessian = info.hessian(frames).tolist()
