@@ -20,7 +20,7 @@ import functools
 import warp as wp
 
 from .collide import colliders_func, colliders_struct
-from .self_collision import add_push_func, apply_pushes_func
+from .self_collision import add_push_func, apply_pushes_func, near_func
 from .stencil import box_funcs, vector_type
 
 
@@ -35,20 +35,6 @@ def is_excluded(excluded_start: wp.array(dtype=wp.int32), excluded: wp.array(dty
             return k == j
         e += 1
     return False
-
-
-@functools.cache
-def near_func(dtype):
-    """``near(e, r)``: whether ``wp.length(e) < r`` may hold, without a square root: true for every such vector
-    (the bound's 1% is far above the rounding of either side), false for most others, so that a test of the length
-    behind it decides as the length alone would."""
-    vec3 = vector_type(dtype)
-
-    @wp.func
-    def near(e: vec3, r: dtype):
-        return wp.dot(e, e) < dtype(1.01) * r * r
-
-    return near
 
 
 @functools.cache
@@ -156,9 +142,9 @@ def mesh_candidate_pairs_kernel(dtype, max_pairs: int):
             j = int(0)
             while wp.hash_grid_query_next(query, j):
                 if j != tid and j >= first and j < first + n:
-                    e = p - x_in[j]
-                    if near(e, radius):  # Warp evaluates both sides of an `and`: the root only behind this
-                        if wp.length(e) < radius:
+                    q = x_in[j]
+                    if near(p, q, radius):  # Warp evaluates both sides of an `and`: the root only behind this
+                        if wp.length(p - q) < radius:
                             if not is_excluded(excluded_start, excluded, i, j - first):
                                 if count < max_pairs:
                                     pairs[tid, count] = j
@@ -327,7 +313,7 @@ def listed_pushes_kernel(dtype, capacity: int, *, plane: bool = False, sphere: b
                 k = int(0)
                 while k < listed:
                     q = x_in[neighbours[tid, k]]
-                    if near(p - q, reach):  # most listed neighbours are beyond reach: no square root for them
+                    if near(p, q, reach):  # most listed neighbours are beyond reach: no square root for them
                         total, pushes = add_push(total, pushes, p, q, reach)
                     k += 1
             else:

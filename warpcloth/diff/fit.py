@@ -589,7 +589,7 @@ def _fit_one(result: FitResult, start: dict[str, float], space: _Space, schedule
     info = None
     late: dict[int, list[int]] = {}  # the horizons of each parameter that the first stage cannot see
     fitted: set[int] = set()  # the parameters fitted by some stage so far
-    nonfinite: list[dict[str, float]] = []  # points whose loss was finite and gradient not
+    nonfinite = [0]  # evaluations whose loss was finite and gradient not
     while True:
         if info is None or np.max(np.abs(info.u - space.u(current)), initial=0.0) > REUSE:
             info = yield from _probe(space, current, target, frames, result)
@@ -629,7 +629,7 @@ def _fit_one(result: FitResult, start: dict[str, float], space: _Space, schedule
                 # A gradient that overflowed where the loss did not (float32 over a long horizon) would send the
                 # search to NaN parameters; it is taken as a diverged point, which the search backs off from.
                 if math.isfinite(loss):
-                    nonfinite.append(dict(values))
+                    nonfinite[0] += 1
                 return math.inf, np.zeros(len(names))
             result.evaluations += 1
             if len(evaluated) > 32:
@@ -651,10 +651,10 @@ def _fit_one(result: FitResult, start: dict[str, float], space: _Space, schedule
                         "frames": horizon, "iteration": len(result.loss_history) - 1, "loss": f * box[0],
                         "params": values, "elapsed_s": time.perf_counter() - start_time})
 
-        seen = len(nonfinite)
+        seen = nonfinite[0]
         f0, g0 = yield from fg(u)
         if not math.isfinite(f0):
-            what = "its gradient is not finite" if len(nonfinite) > seen else "the rollout diverges"
+            what = "its gradient is not finite" if nonfinite[0] > seen else "the rollout diverges"
             reason = f"failed: {what} over {horizon} frames at {current}"
             break
         if result.stages[:-1] and not np.array_equal(stage_start, u):
