@@ -53,23 +53,15 @@ from warpcloth import Simulator, parse_scene, stable_timestep
 from warpcloth.mesh_io import PolygonMesh, edge_faces, polygon_mesh, read_mesh, write_obj
 from warpcloth.model import grid_triangles
 
+from . import newton_cloth
 from .common import commit, cpu_name, gpu_name
 
 MESHES = ("grid", "tablecloth")
 SOLVERS = ("xpbd", "vbd")
 FPS = 60.0  # Newton's example's frame rate; warpcloth's scenes here use it too
-NEWTON_SUBSTEPS = 10
-NEWTON_ITERATIONS = 10
 STABILITY_SAFETY = 0.9  # the accuracy sweep's margin below the predicted stability limit
 MATERIAL = {"ks": 5000.0, "density": 150.0, "damping": 0.2, "thickness": 0.0095}  # CS184's shipped scenes
 PLANE = {"point": [0.0, 0.0, 0.0], "normal": [0.0, 1.0, 0.0], "friction": 0.5}
-# Newton's cloth_hanging example's settings per solver (benchmarks/newton_cloth.py): the cloth's, the contact's
-# (Model attributes) and the solver's.
-NEWTON_CLOTH = {"xpbd": {"add_springs": True, "spring_ke": 1.0e3, "spring_kd": 1.0e0},
-                "vbd": {"tri_ke": 1.0e3, "tri_ka": 1.0e3, "tri_kd": 1.0e2}}
-NEWTON_CONTACT = {"xpbd": {"soft_contact_ke": 1.0e2, "soft_contact_kd": 1.0e0, "soft_contact_mu": 1.0},
-                  "vbd": {"soft_contact_ke": 1.0e2, "soft_contact_kd": 1.0e2, "soft_contact_mu": 1.0}}
-NEWTON_SOLVER = {"xpbd": {}, "vbd": {"particle_enable_self_contact": False}}
 GRID_HEIGHT = 1.0  # m, CS184's horizontal cloth height
 TABLECLOTH_HEIGHT = 0.85  # m, scenes/examples/tablecloth.json's translate
 
@@ -143,9 +135,10 @@ class WarpclothRun:
 
 
 class NewtonRun:
-    """One of Newton's cloth solvers on the mesh, with the settings of its cloth_hanging example."""
+    """One of Newton's cloth solvers on the mesh, with the settings of its cloth_hanging example
+    (benchmarks/newton_cloth.py)."""
 
-    substeps = NEWTON_SUBSTEPS
+    substeps = newton_cloth.SUBSTEPS
 
     def __init__(self, newton, solver_name: str, mesh: PolygonMesh, pinned: list[int], device: str):
         self.name = f"newton {solver_name}"
@@ -160,52 +153,21 @@ class NewtonRun:
             "vertices": np.asarray(mesh.points, dtype=np.float64),
             "indices": triangles_of(mesh).ravel().tolist(),
             "density": MATERIAL["density"],
-            "edge_ke": 1.0e1,
-            "edge_kd": 0.0,
             "particle_radius": 0.5 * median_edge(mesh),  # the example's: half its 0.1 m cell
-            **NEWTON_CLOTH[solver_name],
+            **newton_cloth.EDGE,
+            **newton_cloth.CLOTH[solver_name],
         }
         start = len(builder.particle_q)
         builder.add_cloth_mesh(**params)
         for i in pinned:  # as add_cloth_grid's fix_left: inactive and massless
             builder.particle_flags[start + i] = builder.particle_flags[start + i] & ~newton.ParticleFlags.ACTIVE
             builder.particle_mass[start + i] = 0.0
-        if solver_name == "vbd":
-            builder.color(include_bending=True)
-        model = builder.finalize(device=device)
-        for key, value in NEWTON_CONTACT[solver_name].items():
-            setattr(model, key, value)
-        solver_class = newton.solvers.SolverXPBD if solver_name == "xpbd" else newton.solvers.SolverVBD
-        self.solver = solver_class(model=model, iterations=NEWTON_ITERATIONS, **NEWTON_SOLVER[solver_name])
-        self.model = model
+        self.model, solver = newton_cloth.make_solver(newton, builder, solver_name, device)
         self.device = wp.get_device(device)
-        self.state_0, self.state_1 = model.state(), model.state()
-        self.control = model.control()
-        self.pipeline = newton.CollisionPipeline(model)
-        self.contacts = self.pipeline.contacts()
-        self.dt = 1.0 / FPS / NEWTON_SUBSTEPS
-        self.graph = None
-        if self.device.is_cuda:
-            with wp.ScopedCapture(device=self.device) as capture:
-                self._substeps()
-            self.graph = capture.graph
-
-    def _substeps(self) -> None:
-        # An even count: the captured frame ends with the states where it found them.
-        for _ in range(NEWTON_SUBSTEPS):
-            self.state_0.clear_forces()
-            self.pipeline.collide(self.state_0, self.contacts)
-            self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.dt)
-            self.state_0, self.state_1 = self.state_1, self.state_0
-
-    def frame(self) -> None:
-        if self.graph is not None:
-            wp.capture_launch(self.graph)
-        else:
-            self._substeps()
+        self.frame = newton_cloth.Frames(newton, self.model, solver, device)
 
     def positions(self) -> np.ndarray:
-        return self.state_0.particle_q.numpy()
+        return self.frame.state.particle_q.numpy()
 
 
 # -- timing -------------------------------------------------------------------------------------------------------
