@@ -125,7 +125,7 @@ def run_fit(args) -> int:
         if truth_scene is not None:
             line += f"; the target's scene has {truth[p.name]:.6g}"
         print(line + ")")
-        left, sigma = result.remaining.get(p.name, 0.0), result.uncertainty.get(p.name, 0.0)
+        left, sigma = result.remaining[p.name], result.uncertainty[p.name]
         if math.isfinite(left) and left > max(3.0 * sigma, 1e-3 * abs(result.params[p.name])):
             # The noise-based uncertainty would understate the error of a search that stopped short (by more than
             # 0.1%: against a noise-free target a converged fit's residual, and so its uncertainty, is rounding).
