@@ -572,6 +572,29 @@ def spring_adjoint_kernel(dtype, directions: tuple[int, ...]):
 
 
 @functools.cache
+def material_partials_kernel():
+    """Kernel: the first of two passes of :func:`material_gradient_kernel`'s sums on CUDA, where one thread a copy
+    summing a large cloth's masses would take longer than the substeps' adjoint: thread ``c`` of a copy's ``chunks``
+    sums the masses ``c, c + chunks, ...`` of ``grads`` (neighbouring threads read neighbouring entries) into column
+    ``copy * chunks + c`` of ``partials``, which the gradient kernel then sums as it sums masses. A fixed order, as
+    there."""
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def material_partials(n: int, chunks: int, grads: wp.array2d(dtype=wp.float64),
+                          partials: wp.array2d(dtype=wp.float64)):
+        t = wp.tid()
+        copy = t // chunks
+        sums = wp.vector(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+        for tid in range(copy * n + t - copy * chunks, (copy + 1) * n, chunks):
+            for row in range(4):
+                sums[row] += grads[row, tid]
+        for row in range(4):
+            partials[row, t] = sums[row]
+
+    return material_partials
+
+
+@functools.cache
 def material_gradient_kernel(dtype):
     """Kernel: one thread a copy sums its masses' accumulated derivatives (``grads``) into the material's gradient
     arrays, the mass's from that of ks (see the module's docstring)."""

@@ -214,6 +214,33 @@ def test_cpu_and_cuda_layouts_agree_over_a_segment(name):
         assert grad_gather[f] == pytest.approx(grad_scatter[f], rel=1e-9, abs=1e-12 * abs(grad_scatter["damping"])), f
 
 
+def test_cuda_layout_sums_each_copys_gradient_on_its_own():
+    # CUDA's layout sums the masses' derivatives in two passes, by chunks of each copy's masses: two copies with
+    # different materials over a segment each get the gradient of the copy simulated alone.
+    scene, x, v = substep_case("sphere", np.random.default_rng(7))
+    target = grid_positions(scene) - 0.01
+    ks, damping = (5000.0, 3000.0), (0.01, 0.02)
+
+    def segment(copies: int, k: slice) -> dict[str, np.ndarray]:
+        solver = Solver(scene, precision="float64", differentiable=True, copies=copies)
+        hand = SubstepAdjoint(solver, graph=False, gather=True)
+        hand.ensure(5)
+        start = State(wp.array(np.tile(x, (copies, 1)), dtype=solver.vec3),
+                      wp.array(np.tile(v, (copies, 1)), dtype=solver.vec3))
+        material = solver.material(**dict(MATERIAL, ks=ks[k], damping=damping[k]), requires_grad=True)
+        targets = [None, None, wp.array(target, dtype=solver.vec3), None, None]
+        hand.forward(material, start, 5, targets, 1e-3, wp.zeros(copies, dtype=wp.float64))
+        hand.backward(material, 5, targets, 1e-3, carry=False)
+        return {f: getattr(material, f).grad.numpy() for f in FIELDS}
+
+    both = segment(2, slice(0, 2))
+    for k in range(2):
+        alone = segment(1, slice(k, k + 1))
+        for f in FIELDS:
+            assert both[f][k] != 0.0 or f == "plane_friction", f  # the sphere scene has no plane
+            assert both[f][k] == pytest.approx(alone[f][0], rel=1e-12), f
+
+
 def test_copies_have_the_gradients_of_their_own_rollouts():
     # Two materials as copies of one rollout (the fit's batched starts): each copy's loss and gradient are those of
     # its own rollout alone.

@@ -38,6 +38,7 @@ from ..kernels.diff_self_collision import push_collide_kernel
 from ..kernels.grid_adjoint import (
     GRAD_ROWS,
     material_gradient_kernel,
+    material_partials_kernel,
     provot_adjoint_kernel,
     provot_spring_adjoint_kernel,
     push_collide_adjoint_kernel,
@@ -55,6 +56,7 @@ from .self_collision_pairs import ListedPairs, PairLists, PairStage
 __all__ = ["SubstepAdjoint"]
 
 MAX_CPU_GRAPHS = 8  # captured runs of forward substeps kept on the CPU (a frame's, a checkpointed segment's)
+GRADIENT_CHUNKS = 1024  # threads a copy in the first pass of the material gradient's sums on CUDA
 STAGES = frozenset({"verlet", "self_collision", "plane", "sphere", "provot"})  # the stages these passes run
 
 
@@ -167,6 +169,12 @@ class SubstepAdjoint:
                                             dim, dev)
         self._springs = CachedLaunch(spring_adjoint_kernel(dtype, directions), dim, dev)
         self._gradient = CachedLaunch(material_gradient_kernel(dtype), solver.copies, dev)
+        # CUDA's layout sums the masses' derivatives in two passes (kernels/grid_adjoint.py material_partials_kernel).
+        self._chunks = 1 if self._scatter else min(GRADIENT_CHUNKS, self.n)
+        self._partials = None
+        if not self._scatter:
+            self._partials_launch = CachedLaunch(material_partials_kernel(), solver.copies * self._chunks, dev)
+            self._partials = wp.zeros((len(GRAD_ROWS), solver.copies * self._chunks), dtype=wp.float64, device=dev)
         self.dtype = dtype
         self._thickness = dtype(c.thickness)
         self._inv_substeps = dtype(1.0 / scene.simulation.simulation_steps)
@@ -352,7 +360,11 @@ class SubstepAdjoint:
             self._grads.zero_()
             for i in reversed(range(length)):
                 self._substep_adjoint(mat, i, targets[i], weight, bool(seen[i]))
-            self._gradient(self.n, self._grads, mat.ks, mat.mass, mat.ks.grad, mat.damping.grad, mat.mass.grad,
+            sums, per_copy = self._grads, self.n
+            if self._partials is not None:
+                self._partials_launch(self.n, self._chunks, self._grads, self._partials)
+                sums, per_copy = self._partials, self._chunks
+            self._gradient(per_copy, sums, mat.ks, mat.mass, mat.ks.grad, mat.damping.grad, mat.mass.grad,
                            mat.plane_friction.grad, mat.sphere_friction.grad)
 
         self._graphs.run(("backward", length, targets, weight, carry, _material_key(mat, grads=True)), body)
