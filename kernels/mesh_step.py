@@ -67,6 +67,12 @@ class MeshLayout:
             (``SolverOptions.fast_math``); float64 and the CPU are never affected.
         short_offsets: the other ends as int16 offsets (every spring joins vertices less than ``SHORT_OFFSET``
             apart in the mesh's order), else int32.
+        rest_shape: the kernels' ``rest`` is the rest shape's positions (one vec3 a vertex), from which each
+            spring's rest length is measured, instead of one length an entry. The passes are bound by the bytes
+            they read, and a vertex's rest position is read once where its springs' lengths were read one each
+            (the far ends' come from the cache, as their positions do). Measured in float32 from the float32
+            positions, a spring's rest length is exactly its length in the rest shape, as the solver measures it;
+            CUDA's float32 forward passes take it (warpcloth/mesh_passes.py).
     """
 
     stride: int = 1
@@ -74,6 +80,7 @@ class MeshLayout:
     differentiable: bool = False
     fast_math: bool = False
     short_offsets: bool = False
+    rest_shape: bool = False
 
     @property
     def offset_type(self):
@@ -121,6 +128,37 @@ def model_reads(dtype, offset_type, *, direct: bool):
 
 
 @functools.cache
+def rest_length_funcs(dtype, layout: MeshLayout):
+    """``(rest_type, own, length)``: the element type of the kernels' ``rest`` array, ``own(rest, i)`` (vertex i's
+    rest position, or nothing, read once) and ``length(rest, own, i, d, e)``: the rest length of entry ``e``, whose
+    other end is vertex ``i + d`` (:attr:`MeshLayout.rest_shape`)."""
+    vec3 = vector_type(dtype)
+    position = position_func(dtype, direct=not layout.differentiable)
+    _, _, scalar = model_reads(dtype, layout.offset_type, direct=not layout.differentiable)
+    if layout.rest_shape:
+
+        @wp.func
+        def own_shape(rest: wp.array(dtype=vec3), i: int):
+            return position(rest, i)
+
+        @wp.func
+        def length_in_shape(rest: wp.array(dtype=vec3), own: vec3, i: int, d: int, e: int):
+            return wp.length(position(rest, i + d) - own)
+
+        return vec3, own_shape, length_in_shape
+
+    @wp.func
+    def own_entry(rest: wp.array(dtype=dtype), i: int):
+        return vec3(dtype(0.0))
+
+    @wp.func
+    def length_of_entry(rest: wp.array(dtype=dtype), own: vec3, i: int, d: int, e: int):
+        return scalar(rest, e)
+
+    return dtype, own_entry, length_of_entry
+
+
+@functools.cache
 def springs_of_func(layout: MeshLayout):
     """``springs_of(slice_start, counts, i) -> (first, pulling, bending, total)``: where vertex i's springs begin,
     how many of them pull with ks, where the bending ones end, and how many there are."""
@@ -158,38 +196,44 @@ def vertex_of_thread_func(batched: bool):
 
 @functools.cache
 def spring_forces_func(dtype, layout: MeshLayout):
-    """``forces(f, xi, xs, c, offset, rest, first, pulling, end, k, k_bending) -> f``: ``f`` plus the Hooke forces
-    on the vertex at ``c`` in ``xs`` (position ``xi``) of its springs ``0 <= s < end`` (entry ``first + s *
-    stride``; stiffness ``k`` below ``pulling``, ``k_bending`` from there), the other ends at ``c + offset[e]``."""
+    """``forces(f, xi, xs, c, i, offset, rest, first, pulling, end, k, k_bending) -> f``: ``f`` plus the Hooke
+    forces on vertex i of its copy, at ``c`` in ``xs`` (position ``xi``), of its springs ``0 <= s < end`` (entry
+    ``first + s * stride``; stiffness ``k`` below ``pulling``, ``k_bending`` from there), the other ends at
+    ``c + offset[e]``; ``rest`` as :func:`rest_length_funcs` reads it."""
     vec3 = vector_type(dtype)
     direct = not layout.differentiable
     hooke = hooke_func(dtype, reciprocal_root=layout.fast_math and dtype == wp.float32)
     position = position_func(dtype, direct=direct)
-    _, offset_of, scalar = model_reads(dtype, layout.offset_type, direct=direct)
+    _, offset_of, _ = model_reads(dtype, layout.offset_type, direct=direct)
+    rest_type, own_rest, rest_length = rest_length_funcs(dtype, layout)
     stride, unroll, offsets = layout.stride, layout.unroll, layout.offset_type
 
     @wp.func
-    def spring_force(xi: vec3, xs: wp.array(dtype=vec3), c: int, offset: wp.array(dtype=offsets),
-                     rest: wp.array(dtype=dtype), e: int, k: dtype):
-        return hooke(xi, position(xs, c + offset_of(offset, e)), scalar(rest, e), k)
+    def spring_force(xi: vec3, xs: wp.array(dtype=vec3), c: int, i: int, offset: wp.array(dtype=offsets),
+                     rest: wp.array(dtype=rest_type), own: vec3, e: int, k: dtype):
+        d = offset_of(offset, e)
+        return hooke(xi, position(xs, c + d), rest_length(rest, own, i, d, e), k)
 
     @wp.func
-    def forces_loop(f: vec3, xi: vec3, xs: wp.array(dtype=vec3), c: int, offset: wp.array(dtype=offsets),
-                    rest: wp.array(dtype=dtype), first: int, pulling: int, end: int, k: dtype, k_bending: dtype):
+    def forces_loop(f: vec3, xi: vec3, xs: wp.array(dtype=vec3), c: int, i: int, offset: wp.array(dtype=offsets),
+                    rest: wp.array(dtype=rest_type), first: int, pulling: int, end: int, k: dtype,
+                    k_bending: dtype):
+        own = own_rest(rest, i)
         s = int(0)
         while s < end:
-            f += spring_force(xi, xs, c, offset, rest, first + s * wp.static(stride), wp.where(s < pulling, k,
-                                                                                               k_bending))
+            f += spring_force(xi, xs, c, i, offset, rest, own, first + s * wp.static(stride),
+                              wp.where(s < pulling, k, k_bending))
             s += 1
         return f
 
     @wp.func
-    def forces_unrolled(f: vec3, xi: vec3, xs: wp.array(dtype=vec3), c: int, offset: wp.array(dtype=offsets),
-                        rest: wp.array(dtype=dtype), first: int, pulling: int, end: int, k: dtype,
-                        k_bending: dtype):
+    def forces_unrolled(f: vec3, xi: vec3, xs: wp.array(dtype=vec3), c: int, i: int,
+                        offset: wp.array(dtype=offsets), rest: wp.array(dtype=rest_type), first: int, pulling: int,
+                        end: int, k: dtype, k_bending: dtype):
+        own = own_rest(rest, i)
         for s in range(wp.static(unroll)):
             if s < end:
-                f += spring_force(xi, xs, c, offset, rest, first + s * wp.static(stride),
+                f += spring_force(xi, xs, c, i, offset, rest, own, first + s * wp.static(stride),
                                   wp.where(s < pulling, k, k_bending))
         return f
 
@@ -206,23 +250,26 @@ def provot_mean_func(dtype, layout: MeshLayout, *, has_pins: bool):
     direct = not layout.differentiable
     correction = spring_correction_func(dtype, has_pins=has_pins)
     position = position_func(dtype, direct=direct)
-    _, offset_of, scalar = model_reads(dtype, layout.offset_type, direct=direct)
+    _, offset_of, _ = model_reads(dtype, layout.offset_type, direct=direct)
+    rest_type, own_rest, rest_length = rest_length_funcs(dtype, layout)
     stride, unroll, offsets = layout.stride, layout.unroll, layout.offset_type
 
     @wp.func
     def spring_correction(xs: wp.array(dtype=vec3), c: int, i: int, xi: vec3, offset: wp.array(dtype=offsets),
-                          rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32), e: int):
+                          rest: wp.array(dtype=rest_type), own: vec3, pinned: wp.array(dtype=wp.int32), e: int):
         d = offset_of(offset, e)
-        return correction(position(xs, c + d) - xi, dtype(MAX_STRETCH) * scalar(rest, e), pinned, i + d)
+        return correction(position(xs, c + d) - xi, dtype(MAX_STRETCH) * rest_length(rest, own, i, d, e), pinned,
+                          i + d)
 
     @wp.func
     def provot_loop(xs: wp.array(dtype=vec3), c: int, i: int, xi: vec3, offset: wp.array(dtype=offsets),
-                    rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32), first: int, end: int):
+                    rest: wp.array(dtype=rest_type), pinned: wp.array(dtype=wp.int32), first: int, end: int):
+        own = own_rest(rest, i)
         total = vec3(dtype(0.0))
         weights = dtype(0.0)
         s = int(0)
         while s < end:
-            delta, w = spring_correction(xs, c, i, xi, offset, rest, pinned, first + s * wp.static(stride))
+            delta, w = spring_correction(xs, c, i, xi, offset, rest, own, pinned, first + s * wp.static(stride))
             total += delta
             weights += dtype(w)
             s += 1
@@ -231,12 +278,14 @@ def provot_mean_func(dtype, layout: MeshLayout, *, has_pins: bool):
 
     @wp.func
     def provot_unrolled(xs: wp.array(dtype=vec3), c: int, i: int, xi: vec3, offset: wp.array(dtype=offsets),
-                        rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32), first: int, end: int):
+                        rest: wp.array(dtype=rest_type), pinned: wp.array(dtype=wp.int32), first: int, end: int):
+        own = own_rest(rest, i)
         total = vec3(dtype(0.0))
         weights = dtype(0.0)
         for s in range(wp.static(unroll)):
             if s < end:
-                delta, w = spring_correction(xs, c, i, xi, offset, rest, pinned, first + s * wp.static(stride))
+                delta, w = spring_correction(xs, c, i, xi, offset, rest, own, pinned,
+                                             first + s * wp.static(stride))
                 total += delta
                 weights += dtype(w)
         return total / wp.max(weights, dtype(1.0))
@@ -302,10 +351,11 @@ def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool
     _, _, scalar = model_reads(dtype, layout.offset_type, direct=direct)
     integrate = integrate_func(dtype, plane=plane, sphere=sphere)
     offsets = layout.offset_type
+    rest_type = rest_length_funcs(dtype, layout)[0]
 
     @wp.func
     def verlet_vertex(c: int, i: int, copy: int, slice_start: wp.array(dtype=wp.int32),
-                      counts: wp.array(dtype=wp.int32), offset: wp.array(dtype=offsets), rest: wp.array(dtype=dtype),
+                      counts: wp.array(dtype=wp.int32), offset: wp.array(dtype=offsets), rest: wp.array(dtype=rest_type),
                       mass_weight: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32), gravity: vec3, dt: dtype,
                       colliders: colliders_struct(dtype), ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype),
                       mass: wp.array(dtype=dtype), plane_friction: wp.array(dtype=dtype),
@@ -320,7 +370,7 @@ def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool
             k = ks[copy]
             first, pulling, bending, _ = springs_of(slice_start, counts, i)
             f = gravity * m
-            f = forces(f, x, x_in, c, offset, rest, first, pulling, bending, k,
+            f = forces(f, x, x_in, c, i, offset, rest, first, pulling, bending, k,
                        k * dtype(wp.static(BENDING_KS_SCALE)))
             x, v = integrate(x, read(v_in, c), f, m, dtype(1.0) - damping[copy], dt, copy, colliders,
                              plane_friction, sphere_friction)
@@ -334,7 +384,7 @@ def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool
         slice_start: wp.array(dtype=wp.int32),
         counts: wp.array(dtype=wp.int32),
         offset: wp.array(dtype=offsets),
-        rest: wp.array(dtype=dtype),
+        rest: wp.array(dtype=rest_type),
         mass_weight: wp.array(dtype=dtype),
         pinned: wp.array(dtype=wp.int32),
         gravity: vec3,
@@ -380,10 +430,11 @@ def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_
     moved = provot_write_func(dtype, direct=direct, v_in_place=v_in_place)
     hold = sphere_hold_func(dtype)
     offsets = layout.offset_type
+    rest_type = rest_length_funcs(dtype, layout)[0]
 
     @wp.func
     def provot_vertex(c: int, i: int, slice_start: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
-                      offset: wp.array(dtype=offsets), rest: wp.array(dtype=dtype), pinned: wp.array(dtype=wp.int32),
+                      offset: wp.array(dtype=offsets), rest: wp.array(dtype=rest_type), pinned: wp.array(dtype=wp.int32),
                       colliders: colliders_struct(dtype), x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
                       x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
         x = read(x_in, c)
@@ -402,7 +453,7 @@ def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_
         slice_start: wp.array(dtype=wp.int32),
         counts: wp.array(dtype=wp.int32),
         offset: wp.array(dtype=offsets),
-        rest: wp.array(dtype=dtype),
+        rest: wp.array(dtype=rest_type),
         pinned: wp.array(dtype=wp.int32),
         colliders: colliders_struct(dtype),
         # State in:

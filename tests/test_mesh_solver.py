@@ -150,6 +150,20 @@ def irregular_mesh(scene: Scene, seed: int = 5) -> ClothMesh:
                                mass=mesh.mass * rng.uniform(0.5, 1.5, size=mesh.num_points))
 
 
+def pinned_mesh_case() -> tuple[Scene, ClothMesh, np.ndarray, np.ndarray]:
+    """The sphere scene without self-collision on a general mesh with three pins, and a perturbed start
+    ``(x, x_last)`` with the pins in place."""
+    scene = scene_of("sphere").with_simulation(self_collision=False)
+    mesh = irregular_mesh(scene)
+    pinned = np.zeros(mesh.num_points, dtype=bool)
+    pinned[[0, 5, 77]] = True
+    mesh = dataclasses.replace(mesh, pinned=pinned)
+    x, x_last = perturbed_start(scene)
+    x[pinned] = mesh.rest_positions[pinned]
+    x_last[pinned] = x[pinned]
+    return scene, mesh, x, x_last
+
+
 def numpy_verlet(scene: Scene, mesh: ClothMesh, x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The Verlet stage by hand: gravity and Hooke springs of the enabled kinds on per-vertex masses."""
     c, dt = scene.cloth, scene.simulation.dt
@@ -191,14 +205,7 @@ def test_mesh_layouts_agree_bit_for_bit(device):
     # sliced layout, and the differentiable solver's unrolled kernels make the same sums in the same order: the
     # same states, bit for bit, on a general mesh with pins, per-vertex masses and two copies of different
     # materials.
-    scene = scene_of("sphere").with_simulation(self_collision=False)
-    mesh = irregular_mesh(scene)
-    pinned = np.zeros(mesh.num_points, dtype=bool)
-    pinned[[0, 5, 77]] = True
-    mesh = dataclasses.replace(mesh, pinned=pinned)
-    x, x_last = perturbed_start(scene)
-    x[pinned] = mesh.rest_positions[pinned]
-    x_last[pinned] = x[pinned]
+    scene, mesh, x, x_last = pinned_mesh_case()
     out = []
     for layout in ({}, {"options": SolverOptions(grid_passes=True)}, {"differentiable": True}, "sliced"):
         solver = Solver(scene, device=device, precision="float64", copies=2, mesh=mesh,
@@ -221,6 +228,45 @@ def test_mesh_layouts_agree_bit_for_bit(device):
     assert np.abs(out[0] - np.tile(x, (2, 1))).max() > 1e-3
     for other in out[1:]:
         np.testing.assert_array_equal(other, out[0])
+
+
+def sliced_passes(solver: Solver, mesh: ClothMesh, dtype, **options) -> MeshPasses:
+    """CUDA's sliced layout of ``mesh``'s passes on ``solver``'s device."""
+    with wp.ScopedDevice(solver.device):
+        arrays = upload_adjacency(mesh, solver.model.adjacency, dtype, MESH_SLICE)
+    return MeshPasses(dataclasses.replace(solver.model, adjacency_arrays=arrays), collide=True, **options)
+
+
+def test_rest_lengths_measured_in_the_rest_shape_follow_the_listed_ones(device):
+    # CUDA's float32 forward passes measure each spring's rest length in the rest shape instead of reading it: over
+    # 20 substeps of a general mesh with pins and contact the motion is the listed lengths' to float32 rounding,
+    # and a cloth at rest in its rest shape, without gravity, stays where it is exactly (its springs measure their
+    # own rest lengths), where listed lengths rounded to float32 leave small forces.
+    scene, mesh, x, x_last = pinned_mesh_case()
+    solver = Solver(scene, device=device, precision="float32", mesh=mesh)
+    mat = solver.material()
+    out = []
+    for in_shape in (False, True):
+        passes = sliced_passes(solver, mesh, wp.float32, rest_shape=in_shape)
+        state = state_of(solver, x, x - x_last)
+        for _ in range(20):
+            passes.run_fused(mat, state, state, state)
+        out.append(state.x.numpy())
+    assert np.abs(out[0] - x).max() > 1e-3
+    assert 0.0 < np.abs(out[1] - out[0]).max() < 1e-5
+
+    weightless = scene.with_simulation(gravity=[0.0, 0.0, 0.0])
+    solver = Solver(weightless, device=device, precision="float32", mesh=mesh)
+    rest = mesh.rest_positions.astype(np.float32)
+    moved = []
+    for in_shape in (False, True):
+        passes = sliced_passes(solver, mesh, wp.float32, rest_shape=in_shape)
+        state = state_of(solver, rest, np.zeros_like(rest))
+        passes.run_fused(solver.material(), state, state, state)
+        moved.append(np.abs(state.x.numpy() - rest).max())
+    assert moved[1] == 0.0 and moved[0] > 0.0, moved
+    with pytest.raises(ValueError, match="holds no rest shape"):
+        MeshPasses(solver.model, collide=True, rest_shape=True)  # the CPU's CSR keeps none
 
 
 @pytest.mark.parametrize("differentiable", [False, True], ids=["forward", "differentiable"])

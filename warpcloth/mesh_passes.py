@@ -123,6 +123,8 @@ class DeviceAdjacency:
             otherwise.
         entry_spring: (E',) int32 :attr:`MeshAdjacency.entry_spring` in the same layout.
         spring_a, spring_b: (M,) int32 the springs' ends in the class order; spring_rest: (M,) their rest lengths.
+        rest_shape: (N,) the mesh's rest positions, for :attr:`~warpcloth.kernels.mesh_step.MeshLayout.rest_shape`
+            (CUDA's layout, where the rest lengths are those of the rest shape), else None.
     """
 
     stride: int
@@ -134,6 +136,7 @@ class DeviceAdjacency:
     spring_a: wp.array
     spring_b: wp.array
     spring_rest: wp.array
+    rest_shape: wp.array | None = None
 
     @property
     def layout(self) -> MeshLayout:
@@ -183,6 +186,12 @@ def upload_adjacency(mesh: ClothMesh, adjacency: MeshAdjacency, dtype, stride: i
         return out
 
     order = adjacency.order
+    rest_shape = None
+    if stride > 1:  # CUDA: where the rest lengths are the rest shape's, its forward passes may measure them there
+        x = np.asarray(mesh.rest_positions, dtype=np.float64)
+        measured = np.linalg.norm(x[np.asarray(mesh.spring_b)] - x[np.asarray(mesh.spring_a)], axis=1)
+        if np.allclose(measured, mesh.rest_length, rtol=1e-12, atol=0.0):
+            rest_shape = wp.array(x, dtype=wp.types.vector(3, dtype))
     return DeviceAdjacency(stride=stride, slice_start=wp.array(slice_start.astype(np.int32), dtype=wp.int32),
                            counts=wp.array(counts.astype(np.int32), dtype=wp.int32),
                            offset=wp.array(laid_out(offset, np.int16 if short else np.int32),
@@ -191,7 +200,8 @@ def upload_adjacency(mesh: ClothMesh, adjacency: MeshAdjacency, dtype, stride: i
                            entry_spring=wp.array(laid_out(adjacency.entry_spring, np.int32), dtype=wp.int32),
                            spring_a=wp.array(np.asarray(mesh.spring_a)[order], dtype=wp.int32),
                            spring_b=wp.array(np.asarray(mesh.spring_b)[order], dtype=wp.int32),
-                           spring_rest=wp.array(np.asarray(mesh.rest_length)[order], dtype=dtype))
+                           spring_rest=wp.array(np.asarray(mesh.rest_length)[order], dtype=dtype),
+                           rest_shape=rest_shape)
 
 
 def mass_weights(mass: np.ndarray) -> tuple[float, np.ndarray | None]:
@@ -216,10 +226,13 @@ class MeshPasses:
             gather the forces (kernels/mesh_springs.py), and one thread walks each copy in both passes, instead of
             a thread a vertex evaluating its springs (kernels/mesh_step.py; CUDA's). The two agree bit for bit.
         fast_math: CUDA's forward kernels with approximate float32 arithmetic (``SolverOptions.fast_math``).
+        rest_shape: the forward kernels measure each spring's rest length in the rest shape
+            (:attr:`~warpcloth.kernels.mesh_step.MeshLayout.rest_shape`; the adjacency must hold it); ``None``:
+            where CUDA's float32 passes compile with fast math.
     """
 
     def __init__(self, model, *, collide: bool, differentiable: bool = False, each_spring_once: bool = False,
-                 fast_math: bool = False):
+                 fast_math: bool = False, rest_shape: bool | None = None):
         s, dtype, dev = model.scene, model.dtype, model.device
         adj = model.adjacency
         self.model = model
@@ -236,9 +249,19 @@ class MeshPasses:
         holds = {"has_pins": model.has_pins, "sphere": s.sphere is not None, "batched": batched}
         # The differentiable kernels unroll their loops (kernels/mesh_step.py); the forward ones, on CUDA compiled
         # with fast math where asked.
-        forward = dataclasses.replace(model.adjacency_arrays.layout, fast_math=fast_math and dev.is_cuda)
-        layout = (dataclasses.replace(forward, unroll=adj.max_degree, differentiable=True, fast_math=False)
+        fast = fast_math and dev.is_cuda
+        has_shape = model.adjacency_arrays.rest_shape is not None
+        if rest_shape and not has_shape:
+            raise ValueError("MeshPasses(rest_shape=True): the adjacency holds no rest shape (upload_adjacency "
+                             "keeps one for the sliced layout of a mesh whose rest lengths are its rest shape's)")
+        in_shape = (fast and dtype == wp.float32 and has_shape) if rest_shape is None else rest_shape
+        forward = dataclasses.replace(model.adjacency_arrays.layout, fast_math=fast, rest_shape=in_shape)
+        layout = (dataclasses.replace(forward, unroll=adj.max_degree, differentiable=True, fast_math=False,
+                                      rest_shape=False)
                   if differentiable else forward)
+        arrays = model.adjacency_arrays
+        self._rest = arrays.rest_shape if layout.rest_shape else arrays.rest
+        self._provot_rest = arrays.rest_shape if forward.rest_shape else arrays.rest  # the in-place pass's
         if self.each_spring_once:  # one thread a copy (kernels/mesh_springs.py)
             self.pulling = adj.passive_start
             del verlet["batched"]
@@ -272,27 +295,26 @@ class MeshPasses:
                          a.slice_start, a.counts, a.entry_spring, self._weights, *step, mat.ks, mat.damping,
                          mat.mass, *friction, x_in, v_in, self._force, x_out, v_out)
         else:
-            self._verlet(self.n, a.slice_start, a.counts, a.offset, a.rest, self._weights, *step, mat.ks,
+            self._verlet(self.n, a.slice_start, a.counts, a.offset, self._rest, self._weights, *step, mat.ks,
                          mat.damping, mat.mass, *friction, x_in, v_in, x_out, v_out)
 
-    def _provot_pass(self, launch, x_in, v_in, x_out, v_out) -> None:
+    def _provot_pass(self, launch, rest, x_in, v_in, x_out, v_out) -> None:
         m, a = self.model, self.model.adjacency_arrays
         if self.each_spring_once:
             launch(self.n, self.springs, a.spring_a, a.spring_b, a.spring_rest, m.pinned, m.colliders, x_in, v_in,
                    self._acc, x_out, v_out)
         else:
-            launch(self.n, a.slice_start, a.counts, a.offset, a.rest, m.pinned, m.colliders, x_in, v_in, x_out,
-                   v_out)
+            launch(self.n, a.slice_start, a.counts, a.offset, rest, m.pinned, m.colliders, x_in, v_in, x_out, v_out)
 
     def run_verlet(self, mat, last, src, dst) -> None:
         self._verlet_pass(mat, src.x, src.v, dst.x, dst.v)
 
     def run_provot(self, mat, last, src, dst) -> None:
-        self._provot_pass(self._provot, src.x, src.v, dst.x, dst.v)
+        self._provot_pass(self._provot, self._rest, src.x, src.v, dst.x, dst.v)
 
     def run_fused(self, mat, last, src, dst) -> None:
         """Both passes: the Verlet pass writes its positions to a buffer of its own and v to ``dst``, which the
         Provot pass then corrects in place. ``dst`` may be ``src``: each thread reads the v it writes, and the Provot
         pass reads only the new positions."""
         self._verlet_pass(mat, src.x, src.v, self._new_x, dst.v)
-        self._provot_pass(self._provot_in_place, self._new_x, dst.v, dst.x, dst.v)
+        self._provot_pass(self._provot_in_place, self._provot_rest, self._new_x, dst.v, dst.x, dst.v)
