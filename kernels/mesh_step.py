@@ -48,6 +48,9 @@ from .stencil import BENDING_KS_SCALE, pinned_func, vector_type
 # ruff: noqa: UP018, RUF046
 
 COUNT_BITS = 10  # each of a vertex's three counts in its packed ``counts`` word: at most 1023 springs a vertex
+# A spring no longer than this fraction of its Provot limit fails Provot's first test (kernels/grid_mass.py
+# ``spring_correction_func``: longer than sqrt(0.99) = 0.995 of the limit) with a margin far above float32 rounding.
+PROVOT_ROOM = 0.98
 SHORT_OFFSET = 2**15  # 16-bit offsets hold other ends less than this many vertices away
 
 
@@ -73,6 +76,9 @@ class MeshLayout:
             (the far ends' come from the cache, as their positions do). Measured in float32 from the float32
             positions, a spring's rest length is exactly its length in the rest shape, as the solver measures it;
             CUDA's float32 forward passes take it (warpcloth/mesh_passes.py).
+        provot_bound: the fused step's kernels skip Provot where it provably moves nothing (see
+            :func:`mesh_verlet_kernel`): the Verlet pass leaves each vertex's ``headroom`` and displacement, and the
+            Provot pass reads a vertex's springs only where its headroom is below the largest displacement.
     """
 
     stride: int = 1
@@ -81,6 +87,7 @@ class MeshLayout:
     fast_math: bool = False
     short_offsets: bool = False
     rest_shape: bool = False
+    provot_bound: bool = False
 
     @property
     def offset_type(self):
@@ -241,6 +248,40 @@ def spring_forces_func(dtype, layout: MeshLayout):
 
 
 @functools.cache
+def spring_forces_room_func(dtype, layout: MeshLayout):
+    """``forces_room(f, xi, xs, c, i, offset, rest, first, pulling, bending, end) -> (f, room)``: as
+    :func:`spring_forces_func` over the springs below ``bending`` (with ``k`` and ``k_bending``), and the least
+    room any of the vertex's springs ``0 <= s < end`` has left before it could reach Provot's first test: ``PROVOT_ROOM``
+    of its limit less its length (the springs from ``bending`` on pull with no force: Provot alone sees them)."""
+    vec3 = vector_type(dtype)
+    hooke = hooke_func(dtype, reciprocal_root=layout.fast_math and dtype == wp.float32)
+    position = position_func(dtype, direct=True)
+    _, offset_of, _ = model_reads(dtype, layout.offset_type, direct=True)
+    rest_type, own_rest, rest_length = rest_length_funcs(dtype, layout)
+    stride, offsets = layout.stride, layout.offset_type
+
+    @wp.func
+    def forces_room(f: vec3, xi: vec3, xs: wp.array(dtype=vec3), c: int, i: int, offset: wp.array(dtype=offsets),
+                    rest: wp.array(dtype=rest_type), first: int, pulling: int, bending: int, end: int, k: dtype,
+                    k_bending: dtype):
+        own = own_rest(rest, i)
+        room = dtype(3.0e38)
+        s = int(0)
+        while s < end:
+            e = first + s * wp.static(stride)
+            d = offset_of(offset, e)
+            xj = position(xs, c + d)
+            length = rest_length(rest, own, i, d, e)
+            if s < bending:
+                f += hooke(xi, xj, length, wp.where(s < pulling, k, k_bending))
+            room = wp.min(room, dtype(wp.static(PROVOT_ROOM * MAX_STRETCH)) * length - wp.length(xj - xi))
+            s += 1
+        return f, room
+
+    return forces_room
+
+
+@functools.cache
 def provot_mean_func(dtype, layout: MeshLayout, *, has_pins: bool):
     """``provot_mean(xs, c, i, xi, offset, rest, pinned, first, end) -> delta``: the mean correction of the
     over-stretched springs ``0 <= s < end`` (entries as for :func:`spring_forces_func`) of the free vertex i of its
@@ -340,7 +381,15 @@ def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool
                        layout: MeshLayout = CPU_LAYOUT):
     """Kernel: gravity and the springs of every vertex, Verlet, then the plane and the sphere (CS184's order) where
     ``plane``/``sphere`` are set; over ``copies * n`` threads. A pinned vertex keeps its
-    position with a zero displacement. ``layout``: how the adjacency is laid out and walked (:class:`MeshLayout`)."""
+    position with a zero displacement. ``layout``: how the adjacency is laid out and walked (:class:`MeshLayout`).
+
+    With ``layout.provot_bound`` the pass also leaves, for the fused stage's Provot pass, each vertex's displacement
+    ``|d|`` (``moved``) and its ``headroom``: the least room any of its springs has left below ``PROVOT_ROOM`` of its
+    Provot limit, less ``|d|``. A spring is at most as much longer after the pass as its two ends moved, so where a
+    vertex's headroom is at least the largest displacement (warpcloth/mesh_passes.py), none of its springs reaches
+    Provot's first test and the Provot pass need not read them: they would add nothing, and the result is the same
+    bit for bit. Most springs of a cloth are far from their limit, so most vertices cost Provot their position
+    alone, as on the grid."""
     vec3 = vector_type(dtype)
     vertex_of = vertex_of_thread_func(batched)
     is_pinned = pinned_func(has_pins)
@@ -352,6 +401,8 @@ def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool
     integrate = integrate_func(dtype, plane=plane, sphere=sphere)
     offsets = layout.offset_type
     rest_type = rest_length_funcs(dtype, layout)[0]
+    bounded = layout.provot_bound
+    forces_room = spring_forces_room_func(dtype, layout) if bounded else None
 
     @wp.func
     def verlet_vertex(c: int, i: int, copy: int, slice_start: wp.array(dtype=wp.int32),
@@ -360,22 +411,35 @@ def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool
                       colliders: colliders_struct(dtype), ks: wp.array(dtype=dtype), damping: wp.array(dtype=dtype),
                       mass: wp.array(dtype=dtype), plane_friction: wp.array(dtype=dtype),
                       sphere_friction: wp.array(dtype=dtype), x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
-                      x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
+                      x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3), headroom: wp.array(dtype=dtype),
+                      moved: wp.array(dtype=dtype)):
         x = read(x_in, c)
         v = vec3(dtype(0.0))
+        step = dtype(0.0)
+        room = dtype(0.0)
         if is_pinned(pinned, i) == 0:
             m = mass[copy]
             if wp.static(not uniform_mass):
                 m = m * scalar(mass_weight, i)
             k = ks[copy]
-            first, pulling, bending, _ = springs_of(slice_start, counts, i)
+            first, pulling, bending, total = springs_of(slice_start, counts, i)
             f = gravity * m
-            f = forces(f, x, x_in, c, i, offset, rest, first, pulling, bending, k,
-                       k * dtype(wp.static(BENDING_KS_SCALE)))
-            x, v = integrate(x, read(v_in, c), f, m, dtype(1.0) - damping[copy], dt, copy, colliders,
-                             plane_friction, sphere_friction)
+            if wp.static(bounded):
+                f, room = forces_room(f, x, x_in, c, i, offset, rest, first, pulling, bending, total, k,
+                                      k * dtype(wp.static(BENDING_KS_SCALE)))
+            else:
+                f = forces(f, x, x_in, c, i, offset, rest, first, pulling, bending, k,
+                           k * dtype(wp.static(BENDING_KS_SCALE)))
+            x_new, v = integrate(x, read(v_in, c), f, m, dtype(1.0) - damping[copy], dt, copy, colliders,
+                                 plane_friction, sphere_friction)
+            if wp.static(bounded):
+                step = wp.length(x_new - x)
+            x = x_new
         write(x_out, c, x)
         write(v_out, c, v)
+        if wp.static(bounded):
+            headroom[c] = room - step
+            moved[c] = step
 
     @wp.kernel(module="unique", module_options=layout.module_options())
     def mesh_verlet(
@@ -402,11 +466,14 @@ def mesh_verlet_kernel(dtype, *, has_pins: bool, uniform_mass: bool, plane: bool
         # Out:
         x_out: wp.array(dtype=vec3),
         v_out: wp.array(dtype=vec3),
+        # Out with ``provot_bound`` (else not written): each vertex's headroom and displacement.
+        headroom: wp.array(dtype=dtype),
+        moved: wp.array(dtype=dtype),
     ):
         tid = wp.tid()
         copy, i = vertex_of(tid, n)
         verlet_vertex(tid, i, copy, slice_start, counts, offset, rest, mass_weight, pinned, gravity, dt, colliders,
-                      ks, damping, mass, plane_friction, sphere_friction, x_in, v_in, x_out, v_out)
+                      ks, damping, mass, plane_friction, sphere_friction, x_in, v_in, x_out, v_out, headroom, moved)
 
     return mesh_verlet
 
@@ -431,17 +498,25 @@ def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_
     hold = sphere_hold_func(dtype)
     offsets = layout.offset_type
     rest_type = rest_length_funcs(dtype, layout)[0]
+    _, _, scalar = model_reads(dtype, layout.offset_type, direct=direct)
 
     @wp.func
     def provot_vertex(c: int, i: int, slice_start: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
                       offset: wp.array(dtype=offsets), rest: wp.array(dtype=rest_type), pinned: wp.array(dtype=wp.int32),
-                      colliders: colliders_struct(dtype), x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
-                      x_out: wp.array(dtype=vec3), v_out: wp.array(dtype=vec3)):
+                      colliders: colliders_struct(dtype), headroom: wp.array(dtype=dtype), bound: wp.array(dtype=dtype),
+                      x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3), x_out: wp.array(dtype=vec3),
+                      v_out: wp.array(dtype=vec3)):
         x = read(x_in, c)
         delta = vec3(dtype(0.0))
+        # With ``provot_bound``: a spring's length grew by at most the two ends' displacements, and no vertex moved
+        # more than ``bound``: where the headroom is at least that, no spring of the vertex reaches Provot's test.
+        tested = True
+        if wp.static(layout.provot_bound):
+            tested = scalar(headroom, c) < scalar(bound, 0)
         if is_pinned(pinned, i) == 0:
-            first, _, _, total = springs_of(slice_start, counts, i)
-            delta = provot_mean(x_in, c, i, x, offset, rest, pinned, first, total)
+            if tested:
+                first, _, _, total = springs_of(slice_start, counts, i)
+                delta = provot_mean(x_in, c, i, x, offset, rest, pinned, first, total)
             if wp.static(sphere):
                 delta = hold(x + delta, colliders.sphere_origin, colliders.sphere_radius) - x
         moved(x_out, v_in, v_out, c, x, delta)
@@ -456,6 +531,9 @@ def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_
         rest: wp.array(dtype=rest_type),
         pinned: wp.array(dtype=wp.int32),
         colliders: colliders_struct(dtype),
+        # With ``provot_bound`` (else not read): the Verlet pass's headroom, and (1,) the largest displacement.
+        headroom: wp.array(dtype=dtype),
+        bound: wp.array(dtype=dtype),
         # State in:
         x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
@@ -465,6 +543,7 @@ def mesh_provot_kernel(dtype, *, has_pins: bool, sphere: bool, batched: bool, v_
     ):
         tid = wp.tid()
         _, i = vertex_of(tid, n)
-        provot_vertex(tid, i, slice_start, counts, offset, rest, pinned, colliders, x_in, v_in, x_out, v_out)
+        provot_vertex(tid, i, slice_start, counts, offset, rest, pinned, colliders, headroom, bound, x_in, v_in, x_out,
+                      v_out)
 
     return mesh_provot

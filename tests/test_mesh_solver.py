@@ -269,6 +269,46 @@ def test_rest_lengths_measured_in_the_rest_shape_follow_the_listed_ones(device):
         MeshPasses(solver.model, collide=True, rest_shape=True)  # the CPU's CSR keeps none
 
 
+FRAMES_IN = {"pinned4": 8, "sphere": 13}  # frames in which Provot acts
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+@pytest.mark.parametrize("name", ["pinned4", "sphere"])
+def test_provot_bound_skips_only_vertices_provot_leaves_alone(name, precision, device):
+    # The fused stage's Provot pass reads a vertex's springs only where the Verlet pass's bound (the vertex's
+    # headroom against the largest displacement) cannot rule Provot out: the same states bit for bit as without
+    # the bound over 40 substeps in which Provot tests springs (the pinned corners' stretch, the sphere's contact),
+    # with the bound ruling out a part of the vertices, not all.
+    scene = small(name).with_simulation(self_collision=False)
+    mesh = cloth_mesh_from_grid(build_grid(scene))
+    solver = Solver(scene, device=device, precision=precision, mesh=mesh)
+    moving = Simulator(scene, device=device, precision=precision, mesh=mesh)  # the motion, from a few frames in
+    moving.rollout(FRAMES_IN[name])
+    x, v = moving.state.x.numpy(), moving.state.v.numpy()
+    x_last = x - v
+    dtype = wp.float32 if precision == "float32" else wp.float64
+    out, ruled_out, tested = [], [], 0
+    for bound in (False, True):
+        passes = sliced_passes(solver, mesh, dtype, provot_bound=bound)
+        state = state_of(solver, x, x - x_last)
+        for _ in range(40):
+            if not bound:  # the Verlet pass alone, for its positions
+                alone = solver.new_state()
+                passes.run_verlet(solver.material(), state, state, alone)
+            passes.run_fused(solver.material(), state, state, state)
+            if bound:
+                ruled_out.append(float(np.mean(passes._headroom.numpy() >= passes._bound.numpy()[0])))
+            else:  # springs past Provot's first test at the Verlet pass's positions
+                e = alone.x.numpy()[mesh.spring_b] - alone.x.numpy()[mesh.spring_a]
+                tested += int((np.linalg.norm(e, axis=1) > 0.995 * 1.1 * mesh.rest_length).sum())
+        out.append(state.x.numpy())
+    np.testing.assert_array_equal(out[1], out[0])
+    assert tested >= 40, tested
+    assert 0.1 < float(np.mean(ruled_out)) < 1.0, ruled_out
+    with pytest.raises(ValueError, match="bounds the fused stage"):
+        MeshPasses(solver.model, collide=False, provot_bound=True)
+
+
 @pytest.mark.parametrize("differentiable", [False, True], ids=["forward", "differentiable"])
 def test_general_mesh_verlet_and_provot_match_numpy(differentiable, device):
     scene = scene_of("pinned2").with_simulation(self_collision=False)

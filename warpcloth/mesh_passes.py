@@ -17,6 +17,7 @@ import numpy as np
 import warp as wp
 
 from .cloth_mesh import ClothMesh
+from .kernels.largest import Largest
 from .kernels.launch import CachedLaunch, PlainLaunch
 from .kernels.mesh_springs import spring_provot_kernel, spring_verlet_kernel
 from .kernels.mesh_step import COUNT_BITS, SHORT_OFFSET, MeshLayout, mesh_provot_kernel, mesh_verlet_kernel
@@ -229,10 +230,14 @@ class MeshPasses:
         rest_shape: the forward kernels measure each spring's rest length in the rest shape
             (:attr:`~warpcloth.kernels.mesh_step.MeshLayout.rest_shape`; the adjacency must hold it); ``None``:
             where CUDA's float32 passes compile with fast math.
+        provot_bound: the fused stage's Provot pass reads the springs only of the vertices that the Verlet pass's
+            bound leaves in doubt (:attr:`~warpcloth.kernels.mesh_step.MeshLayout.provot_bound`; the same states, bit
+            for bit); ``None``: wherever the stage is fused and a thread walks each vertex (CUDA's forward step
+            without self-collision). :meth:`run_verlet` and :meth:`run_provot` never take it.
     """
 
     def __init__(self, model, *, collide: bool, differentiable: bool = False, each_spring_once: bool = False,
-                 fast_math: bool = False, rest_shape: bool | None = None):
+                 fast_math: bool = False, rest_shape: bool | None = None, provot_bound: bool | None = None):
         s, dtype, dev = model.scene, model.dtype, model.device
         adj = model.adjacency
         self.model = model
@@ -262,6 +267,20 @@ class MeshPasses:
         arrays = model.adjacency_arrays
         self._rest = arrays.rest_shape if layout.rest_shape else arrays.rest
         self._provot_rest = arrays.rest_shape if forward.rest_shape else arrays.rest  # the in-place pass's
+        fused_gather = collide and not differentiable and not self.each_spring_once
+        if provot_bound and not fused_gather:
+            raise ValueError("MeshPasses(provot_bound=True) bounds the fused stage's gather passes (collide=True, "
+                             "forward, a thread a vertex)")
+        self.bounded = fused_gather if provot_bound is None else provot_bound
+        bounded = dataclasses.replace(forward, provot_bound=self.bounded)  # the fused stage's kernels
+        if self.bounded:
+            layout = bounded
+            self._headroom = wp.empty(dim, dtype=dtype, device=dev)
+            self._moved = wp.empty(dim, dtype=dtype, device=dev)
+            self._largest = Largest(self._moved)
+            self._bound = self._largest.value
+        else:  # the kernels take the arrays and do not touch them
+            self._headroom = self._moved = self._bound = wp.empty(1, dtype=dtype, device=dev)
         if self.each_spring_once:  # one thread a copy (kernels/mesh_springs.py)
             self.pulling = adj.passive_start
             del verlet["batched"]
@@ -276,9 +295,11 @@ class MeshPasses:
             self._provot_in_place = launch(spring_provot_kernel(dtype, v_in_place=True, **holds), model.copies, dev)
             self._acc = wp.empty(model.copies * self.n, dtype=wp.types.vector(4, dtype), device=dev)  # scratch
         else:
-            self._provot = launch(mesh_provot_kernel(dtype, layout=layout, **holds), dim, dev)
+            # The Provot pass alone reads no bound: it may follow another Verlet pass than the fused stage's.
+            alone = dataclasses.replace(layout, provot_bound=False)
+            self._provot = launch(mesh_provot_kernel(dtype, layout=alone, **holds), dim, dev)
             # In place: forward only, whatever the solver (never on a tape).
-            self._provot_in_place = launch(mesh_provot_kernel(dtype, v_in_place=True, layout=forward, **holds), dim,
+            self._provot_in_place = launch(mesh_provot_kernel(dtype, v_in_place=True, layout=bounded, **holds), dim,
                                            dev)
         self._dt = dtype(s.simulation.dt)
         # A uniform mesh's kernels read no weights; they still take an array argument.
@@ -296,7 +317,7 @@ class MeshPasses:
                          mat.mass, *friction, x_in, v_in, self._force, x_out, v_out)
         else:
             self._verlet(self.n, a.slice_start, a.counts, a.offset, self._rest, self._weights, *step, mat.ks,
-                         mat.damping, mat.mass, *friction, x_in, v_in, x_out, v_out)
+                         mat.damping, mat.mass, *friction, x_in, v_in, x_out, v_out, self._headroom, self._moved)
 
     def _provot_pass(self, launch, rest, x_in, v_in, x_out, v_out) -> None:
         m, a = self.model, self.model.adjacency_arrays
@@ -304,7 +325,8 @@ class MeshPasses:
             launch(self.n, self.springs, a.spring_a, a.spring_b, a.spring_rest, m.pinned, m.colliders, x_in, v_in,
                    self._acc, x_out, v_out)
         else:
-            launch(self.n, a.slice_start, a.counts, a.offset, rest, m.pinned, m.colliders, x_in, v_in, x_out, v_out)
+            launch(self.n, a.slice_start, a.counts, a.offset, rest, m.pinned, m.colliders, self._headroom,
+                   self._bound, x_in, v_in, x_out, v_out)
 
     def run_verlet(self, mat, last, src, dst) -> None:
         self._verlet_pass(mat, src.x, src.v, dst.x, dst.v)
@@ -317,4 +339,6 @@ class MeshPasses:
         Provot pass then corrects in place. ``dst`` may be ``src``: each thread reads the v it writes, and the Provot
         pass reads only the new positions."""
         self._verlet_pass(mat, src.x, src.v, self._new_x, dst.v)
+        if self.bounded:
+            self._largest()
         self._provot_pass(self._provot_in_place, self._provot_rest, self._new_x, dst.v, dst.x, dst.v)
