@@ -232,7 +232,7 @@ class MeshPasses:
             where CUDA's float32 passes compile with fast math.
         provot_bound: the fused stage's Provot pass reads the springs only of the vertices that the Verlet pass's
             bound leaves in doubt (:attr:`~warpcloth.kernels.mesh_step.MeshLayout.provot_bound`; the same states, bit
-            for bit); ``None``: wherever the stage is fused and a thread walks each vertex (CUDA's forward step
+            for bit); ``None``: on CUDA wherever the stage is fused and a thread walks each vertex (its forward step
             without self-collision). :meth:`run_verlet` and :meth:`run_provot` never take it.
     """
 
@@ -271,7 +271,9 @@ class MeshPasses:
         if provot_bound and not fused_gather:
             raise ValueError("MeshPasses(provot_bound=True) bounds the fused stage's gather passes (collide=True, "
                              "forward, a thread a vertex)")
-        self.bounded = fused_gather if provot_bound is None else provot_bound
+        # On the CPU, whose thread is bound by arithmetic rather than bytes, the bound's root a spring costs more
+        # than the reads it saves (0.124 against 0.084 ms a fused step at 32 x 32, 2-core AMD EPYC).
+        self.bounded = (fused_gather and dev.is_cuda) if provot_bound is None else provot_bound
         bounded = dataclasses.replace(forward, provot_bound=self.bounded)  # the fused stage's kernels
         if self.bounded:
             layout = bounded
