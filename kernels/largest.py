@@ -36,19 +36,20 @@ class Largest:
     """
 
     def __init__(self, values: wp.array):
-        self._kernel = chunk_largest_kernel(values.dtype)
-        self._device = values.device
-        self._passes = []
-        size, src = len(values), values
+        kernel = chunk_largest_kernel(values.dtype)
+        # Each pass is recorded once and replayed (kernels/launch.py: a launch's argument packing would cost more
+        # than its kernel at every substep).
+        self._launches = []
+        src = values
         while True:
-            dst = wp.empty(-(-size // CHUNK), dtype=values.dtype, device=values.device)
-            self._passes.append((src, dst))
+            dst = wp.empty(-(-len(src) // CHUNK), dtype=values.dtype, device=values.device)
+            self._launches.append(wp.launch_tiled(kernel, dim=[len(dst)], inputs=[src], outputs=[dst],
+                                                  block_dim=BLOCK, device=values.device, record_cmd=True))
             if len(dst) == 1:
                 break
-            size, src = len(dst), dst
-        self.value = self._passes[-1][1]
+            src = dst
+        self.value = dst
 
     def __call__(self) -> None:
-        for src, dst in self._passes:
-            wp.launch_tiled(self._kernel, dim=[len(dst)], inputs=[src], outputs=[dst], block_dim=BLOCK,
-                            device=self._device)
+        for launch in self._launches:
+            launch.launch()

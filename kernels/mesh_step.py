@@ -166,6 +166,26 @@ def rest_length_funcs(dtype, layout: MeshLayout):
 
 
 @functools.cache
+def spring_entry_func(dtype, layout: MeshLayout):
+    """``entry(xs, c, i, offset, rest, own, e) -> (d, xj, length)``: adjacency entry ``e`` of vertex i of its copy, at
+    ``c`` in ``xs``: the other end's offset ``d`` (vertex ``i + d``), its position and the spring's rest length
+    (``rest`` and ``own`` as :func:`rest_length_funcs` reads them). Every pass reads its springs through it."""
+    vec3 = vector_type(dtype)
+    position = position_func(dtype, direct=not layout.differentiable)
+    _, offset_of, _ = model_reads(dtype, layout.offset_type, direct=not layout.differentiable)
+    rest_type, _, rest_length = rest_length_funcs(dtype, layout)
+    offsets = layout.offset_type
+
+    @wp.func
+    def entry(xs: wp.array(dtype=vec3), c: int, i: int, offset: wp.array(dtype=offsets),
+              rest: wp.array(dtype=rest_type), own: vec3, e: int):
+        d = offset_of(offset, e)
+        return d, position(xs, c + d), rest_length(rest, own, i, d, e)
+
+    return entry
+
+
+@functools.cache
 def springs_of_func(layout: MeshLayout):
     """``springs_of(slice_start, counts, i) -> (first, pulling, bending, total)``: where vertex i's springs begin,
     how many of them pull with ks, where the bending ones end, and how many there are."""
@@ -208,18 +228,16 @@ def spring_forces_func(dtype, layout: MeshLayout):
     ``first + s * stride``; stiffness ``k`` below ``pulling``, ``k_bending`` from there), the other ends at
     ``c + offset[e]``; ``rest`` as :func:`rest_length_funcs` reads it."""
     vec3 = vector_type(dtype)
-    direct = not layout.differentiable
     hooke = hooke_func(dtype, reciprocal_root=layout.fast_math and dtype == wp.float32)
-    position = position_func(dtype, direct=direct)
-    _, offset_of, _ = model_reads(dtype, layout.offset_type, direct=direct)
-    rest_type, own_rest, rest_length = rest_length_funcs(dtype, layout)
+    entry = spring_entry_func(dtype, layout)
+    rest_type, own_rest, _ = rest_length_funcs(dtype, layout)
     stride, unroll, offsets = layout.stride, layout.unroll, layout.offset_type
 
     @wp.func
     def spring_force(xi: vec3, xs: wp.array(dtype=vec3), c: int, i: int, offset: wp.array(dtype=offsets),
                      rest: wp.array(dtype=rest_type), own: vec3, e: int, k: dtype):
-        d = offset_of(offset, e)
-        return hooke(xi, position(xs, c + d), rest_length(rest, own, i, d, e), k)
+        _d, xj, length = entry(xs, c, i, offset, rest, own, e)
+        return hooke(xi, xj, length, k)
 
     @wp.func
     def forces_loop(f: vec3, xi: vec3, xs: wp.array(dtype=vec3), c: int, i: int, offset: wp.array(dtype=offsets),
@@ -255,9 +273,8 @@ def spring_forces_room_func(dtype, layout: MeshLayout):
     of its limit less its length (the springs from ``bending`` on pull with no force: Provot alone sees them)."""
     vec3 = vector_type(dtype)
     hooke = hooke_func(dtype, reciprocal_root=layout.fast_math and dtype == wp.float32)
-    position = position_func(dtype, direct=True)
-    _, offset_of, _ = model_reads(dtype, layout.offset_type, direct=True)
-    rest_type, own_rest, rest_length = rest_length_funcs(dtype, layout)
+    entry = spring_entry_func(dtype, layout)
+    rest_type, own_rest, _ = rest_length_funcs(dtype, layout)
     stride, offsets = layout.stride, layout.offset_type
 
     @wp.func
@@ -268,10 +285,7 @@ def spring_forces_room_func(dtype, layout: MeshLayout):
         room = dtype(3.0e38)
         s = int(0)
         while s < end:
-            e = first + s * wp.static(stride)
-            d = offset_of(offset, e)
-            xj = position(xs, c + d)
-            length = rest_length(rest, own, i, d, e)
+            _d, xj, length = entry(xs, c, i, offset, rest, own, first + s * wp.static(stride))
             if s < bending:
                 f += hooke(xi, xj, length, wp.where(s < pulling, k, k_bending))
             room = wp.min(room, dtype(wp.static(PROVOT_ROOM * MAX_STRETCH)) * length - wp.length(xj - xi))
@@ -288,19 +302,16 @@ def provot_mean_func(dtype, layout: MeshLayout, *, has_pins: bool):
     copy, at ``c`` in ``xs`` (position ``xi``), zero if none; each spring's correction the grid's
     (kernels/grid_mass.py ``spring_correction_func``), their mean taken as the grid takes it."""
     vec3 = vector_type(dtype)
-    direct = not layout.differentiable
     correction = spring_correction_func(dtype, has_pins=has_pins)
-    position = position_func(dtype, direct=direct)
-    _, offset_of, _ = model_reads(dtype, layout.offset_type, direct=direct)
-    rest_type, own_rest, rest_length = rest_length_funcs(dtype, layout)
+    entry = spring_entry_func(dtype, layout)
+    rest_type, own_rest, _ = rest_length_funcs(dtype, layout)
     stride, unroll, offsets = layout.stride, layout.unroll, layout.offset_type
 
     @wp.func
     def spring_correction(xs: wp.array(dtype=vec3), c: int, i: int, xi: vec3, offset: wp.array(dtype=offsets),
                           rest: wp.array(dtype=rest_type), own: vec3, pinned: wp.array(dtype=wp.int32), e: int):
-        d = offset_of(offset, e)
-        return correction(position(xs, c + d) - xi, dtype(MAX_STRETCH) * rest_length(rest, own, i, d, e), pinned,
-                          i + d)
+        d, xj, length = entry(xs, c, i, offset, rest, own, e)
+        return correction(xj - xi, dtype(MAX_STRETCH) * length, pinned, i + d)
 
     @wp.func
     def provot_loop(xs: wp.array(dtype=vec3), c: int, i: int, xi: vec3, offset: wp.array(dtype=offsets),

@@ -18,6 +18,7 @@ import oracle
 import pytest
 import warp as wp
 from cases import perturbed_start, probe, small, state_of
+from warpcloth.kernels.largest import Largest
 
 from warpcloth.cloth_mesh import ClothMesh, cloth_mesh_from_grid
 from warpcloth.diff.loss import load_target
@@ -267,6 +268,18 @@ def test_rest_lengths_measured_in_the_rest_shape_follow_the_listed_ones(device):
     assert moved[1] == 0.0 and moved[0] > 0.0, moved
     with pytest.raises(ValueError, match="holds no rest shape"):
         MeshPasses(solver.model, collide=True, rest_shape=True)  # the CPU's CSR keeps none
+
+
+@pytest.mark.parametrize("size", [1, 1000, 1025, 1024 * 1024 + 1])  # one, two and three tiled passes
+def test_largest_displacement_is_the_largest_value(size, device):
+    # The Provot bound's largest displacement (kernels/largest.py), re-read at each call: NumPy's maximum.
+    rng = np.random.default_rng(size)
+    values = wp.array(rng.random(size).astype(np.float32), dtype=wp.float32, device=device)
+    largest = Largest(values)
+    for _ in range(2):
+        largest()
+        assert largest.value.numpy()[0] == values.numpy().max()
+        values.assign(rng.random(size).astype(np.float32))
 
 
 FRAMES_IN = {"pinned4": 8, "sphere": 13}  # frames in which Provot acts

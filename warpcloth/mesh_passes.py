@@ -232,8 +232,8 @@ class MeshPasses:
             where CUDA's float32 passes compile with fast math.
         provot_bound: the fused stage's Provot pass reads the springs only of the vertices that the Verlet pass's
             bound leaves in doubt (:attr:`~warpcloth.kernels.mesh_step.MeshLayout.provot_bound`; the same states, bit
-            for bit); ``None``: on CUDA wherever the stage is fused and a thread walks each vertex (its forward step
-            without self-collision). :meth:`run_verlet` and :meth:`run_provot` never take it.
+            for bit); ``None``: on CUDA wherever the solver runs the fused stage and a thread walks each vertex (its
+            forward step without self-collision or mesh colliders). :meth:`run_provot` never reads the bound.
     """
 
     def __init__(self, model, *, collide: bool, differentiable: bool = False, each_spring_once: bool = False,
@@ -266,15 +266,16 @@ class MeshPasses:
                   if differentiable else forward)
         arrays = model.adjacency_arrays
         self._rest = arrays.rest_shape if layout.rest_shape else arrays.rest
-        self._provot_rest = arrays.rest_shape if forward.rest_shape else arrays.rest  # the in-place pass's
-        fused_gather = collide and not differentiable and not self.each_spring_once
+        # The solver runs the fused stage only where no mesh collider's contact comes between the passes.
+        fused_gather = collide and not s.meshes and not differentiable and not self.each_spring_once
         if provot_bound and not fused_gather:
             raise ValueError("MeshPasses(provot_bound=True) bounds the fused stage's gather passes (collide=True, "
                              "forward, a thread a vertex)")
         # On the CPU, whose thread is bound by arithmetic rather than bytes, the bound's root a spring costs more
-        # than the reads it saves (0.124 against 0.084 ms a fused step at 32 x 32, 2-core AMD EPYC).
+        # than the reads it saves (0.124 against 0.084 ms a fused step at 32 x 32, 2-core AMD EPYC, one run).
         self.bounded = (fused_gather and dev.is_cuda) if provot_bound is None else provot_bound
-        bounded = dataclasses.replace(forward, provot_bound=self.bounded)  # the fused stage's kernels
+        # The fused stage's kernels (forward, reading the rest lengths as the other passes do).
+        bounded = dataclasses.replace(forward, provot_bound=self.bounded, rest_shape=layout.rest_shape)
         if self.bounded:
             layout = bounded
             self._headroom = wp.empty(dim, dtype=dtype, device=dev)
@@ -321,20 +322,20 @@ class MeshPasses:
             self._verlet(self.n, a.slice_start, a.counts, a.offset, self._rest, self._weights, *step, mat.ks,
                          mat.damping, mat.mass, *friction, x_in, v_in, x_out, v_out, self._headroom, self._moved)
 
-    def _provot_pass(self, launch, rest, x_in, v_in, x_out, v_out) -> None:
+    def _provot_pass(self, launch, x_in, v_in, x_out, v_out) -> None:
         m, a = self.model, self.model.adjacency_arrays
         if self.each_spring_once:
             launch(self.n, self.springs, a.spring_a, a.spring_b, a.spring_rest, m.pinned, m.colliders, x_in, v_in,
                    self._acc, x_out, v_out)
         else:
-            launch(self.n, a.slice_start, a.counts, a.offset, rest, m.pinned, m.colliders, self._headroom,
+            launch(self.n, a.slice_start, a.counts, a.offset, self._rest, m.pinned, m.colliders, self._headroom,
                    self._bound, x_in, v_in, x_out, v_out)
 
     def run_verlet(self, mat, last, src, dst) -> None:
         self._verlet_pass(mat, src.x, src.v, dst.x, dst.v)
 
     def run_provot(self, mat, last, src, dst) -> None:
-        self._provot_pass(self._provot, self._rest, src.x, src.v, dst.x, dst.v)
+        self._provot_pass(self._provot, src.x, src.v, dst.x, dst.v)
 
     def run_fused(self, mat, last, src, dst) -> None:
         """Both passes: the Verlet pass writes its positions to a buffer of its own and v to ``dst``, which the
@@ -343,4 +344,4 @@ class MeshPasses:
         self._verlet_pass(mat, src.x, src.v, self._new_x, dst.v)
         if self.bounded:
             self._largest()
-        self._provot_pass(self._provot_in_place, self._provot_rest, self._new_x, dst.v, dst.x, dst.v)
+        self._provot_pass(self._provot_in_place, self._new_x, dst.v, dst.x, dst.v)

@@ -170,9 +170,9 @@ class SubstepAdjoint:
         self._springs = CachedLaunch(spring_adjoint_kernel(dtype, directions), dim, dev)
         self._gradient = CachedLaunch(material_gradient_kernel(dtype), solver.copies, dev)
         # CUDA's layout sums the masses' derivatives in two passes (kernels/grid_adjoint.py material_partials_kernel).
-        self._chunks = 1 if self._scatter else min(GRADIENT_CHUNKS, self.n)
         self._partials = None
         if not self._scatter:
+            self._chunks = min(GRADIENT_CHUNKS, self.n)
             self._partials_launch = CachedLaunch(material_partials_kernel(), solver.copies * self._chunks, dev)
             self._partials = wp.zeros((len(GRAD_ROWS), solver.copies * self._chunks), dtype=wp.float64, device=dev)
         self.dtype = dtype
