@@ -15,6 +15,8 @@ against the tape's over the horizons of tests/test_grad_rollout.py.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import warp as wp
@@ -23,7 +25,7 @@ from cases import small
 import warpcloth
 from warpcloth.diff.loss import load_target
 from warpcloth.diff.params import material_values, scene_with
-from warpcloth.diff.rollout import Rollout
+from warpcloth.diff.rollout import Rollout, warn_hand_on_cuda
 from warpcloth.diff.substep_adjoint import SubstepAdjoint
 from warpcloth.model import build_grid, grid_positions
 from warpcloth.scene import Scene, parse_scene
@@ -184,6 +186,24 @@ def test_hand_written_adjoint_refuses_what_it_does_not_cover():
     with pytest.raises(ValueError, match="hand-written adjoint covers grid cloths"):
         Rollout(scene, adjoint="hand")
     assert Rollout(scene)._hand is None  # "auto" takes the tape
+
+
+def test_hand_written_adjoint_on_cuda_is_asked_for_with_a_warning():
+    # Its CUDA passes have been measured wrong on a large cloth: asked for there, it says so; on the CPU it is silent.
+    with pytest.warns(RuntimeWarning, match=r"adjoint='hand' on cuda:0: .* check them against adjoint='tape'"):
+        warn_hand_on_cuda(wp.get_device("cuda:0") if wp.get_cuda_device_count() else _StandInCuda())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert Rollout(small("pinned2"), adjoint="hand")._hand is not None
+
+
+class _StandInCuda:
+    """What warn_hand_on_cuda reads of a CUDA device, where the machine has none."""
+
+    is_cuda = True
+
+    def __str__(self) -> str:
+        return "cuda:0"
 
 
 @pytest.mark.parametrize("name", ["sphere", "selfCollision"])

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,6 +39,17 @@ __all__ = ["MATERIAL_FIELDS", "Evaluation", "Rollout"]
 
 MATERIAL_FIELDS = ("ks", "damping", "mass", "sphere_friction", "plane_friction")
 DEFAULT_MEMORY_BUDGET = 2 * 1024**3  # bytes a taped rollout may use before "auto" checkpoints it
+
+
+def warn_hand_on_cuda(device) -> None:
+    """Warns where the hand-written adjoint is asked for on a CUDA device: its gradients there agreed with the tape's
+    on a 256 x 256 cloth and not on a 1024 x 1024 one (docs/gradients.md, "On CUDA"), and a wrong gradient is
+    otherwise silent."""
+    if device.is_cuda:
+        warnings.warn(f"adjoint='hand' on {device}: the hand-written adjoint's CUDA passes have given wrong "
+                      "gradients on a 1024 x 1024 cloth (they agree with the tape at 256 x 256); check them against "
+                      "adjoint='tape', CUDA's default, before trusting them (docs/gradients.md, 'On CUDA')",
+                      RuntimeWarning, stacklevel=3)
 
 
 class _PairsOverflow(Exception):
@@ -94,8 +106,9 @@ class Rollout:
             adjoints backward (warpcloth/diff/substep_adjoint.py: a grid cloth with Provot's mean); ``"tape"``,
             the differentiable solver on ``wp.Tape`` with Warp's generated adjoints; ``"auto"`` (default): the
             former where it covers the scene, on the CPU; on CUDA the tape, whose gradients have been measured
-            equal to the CPU's on a GPU, while the hand-written passes' CUDA layout has been checked only on the
-            CPU, whose threads run in order (``"hand"`` chooses it on CUDA too).
+            equal to the CPU's on a GPU. ``"hand"`` chooses the hand-written passes on CUDA too, with a
+            ``RuntimeWarning``: there they have agreed with the tape on a 256 x 256 cloth and not on a 1024 x 1024
+            one (docs/gradients.md).
 
     Raises:
         PrecisionError: float32 cannot represent the scene's motion at its substep count.
@@ -135,6 +148,8 @@ class Rollout:
         hand = adjoint == "hand" or (adjoint == "auto" and self.solver.device.is_cpu
                                      and SubstepAdjoint.covers(self.solver))
         if hand:
+            if adjoint == "hand":
+                warn_hand_on_cuda(self.solver.device)
             self._hand = SubstepAdjoint(self.solver, graph=graph is not False)
             self.pairs = self._hand.pairs
         self.material = self.solver.material(requires_grad=True)
