@@ -589,7 +589,7 @@ def _fit_one(result: FitResult, start: dict[str, float], space: _Space, schedule
     info = None
     late: dict[int, list[int]] = {}  # the horizons of each parameter that the first stage cannot see
     fitted: set[int] = set()  # the parameters fitted by some stage so far
-    nonfinite = [0]  # evaluations whose loss was finite and gradient not
+    nonfinite = 0  # evaluations whose loss was finite and gradient not
     while True:
         if info is None or np.max(np.abs(info.u - space.u(current)), initial=0.0) > REUSE:
             info = yield from _probe(space, current, target, frames, result)
@@ -623,13 +623,14 @@ def _fit_one(result: FitResult, start: dict[str, float], space: _Space, schedule
         box = [None]  # the stage's loss scale: its loss at its start
 
         def fg(u_trial: np.ndarray, horizon=horizon, box=box) -> Generator[Request, Any, tuple[float, np.ndarray]]:
+            nonlocal nonfinite
             values = space.values(u_trial)
             loss, grads = yield ("grad", horizon, values)
             if not math.isfinite(loss) or not all(math.isfinite(grads[n]) for n in names):
                 # A gradient that overflowed where the loss did not (float32 over a long horizon) would send the
                 # search to NaN parameters; it is taken as a diverged point, which the search backs off from.
                 if math.isfinite(loss):
-                    nonfinite[0] += 1
+                    nonfinite += 1
                 return math.inf, np.zeros(len(names))
             result.evaluations += 1
             if len(evaluated) > 32:
@@ -651,10 +652,10 @@ def _fit_one(result: FitResult, start: dict[str, float], space: _Space, schedule
                         "frames": horizon, "iteration": len(result.loss_history) - 1, "loss": f * box[0],
                         "params": values, "elapsed_s": time.perf_counter() - start_time})
 
-        seen = nonfinite[0]
+        seen = nonfinite
         f0, g0 = yield from fg(u)
         if not math.isfinite(f0):
-            what = "its gradient is not finite" if nonfinite[0] > seen else "the rollout diverges"
+            what = "its gradient is not finite" if nonfinite > seen else "the rollout diverges"
             reason = f"failed: {what} over {horizon} frames at {current}"
             break
         if result.stages[:-1] and not np.array_equal(stage_start, u):
