@@ -148,8 +148,7 @@ class Rollout:
         hand = adjoint == "hand" or (adjoint == "auto" and self.solver.device.is_cpu
                                      and SubstepAdjoint.covers(self.solver))
         if hand:
-            if adjoint == "hand":
-                warn_hand_on_cuda(self.solver.device)
+            warn_hand_on_cuda(self.solver.device)  # "auto" takes the hand-written passes on the CPU alone
             self._hand = SubstepAdjoint(self.solver, graph=graph is not False)
             self.pairs = self._hand.pairs
         self.material = self.solver.material(requires_grad=True)
